@@ -1,0 +1,5 @@
+import sys
+
+from safecontract.cli import main
+
+sys.exit(main())

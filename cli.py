@@ -1,0 +1,66 @@
+"""The `safecontract` command line.
+
+Each subcommand lives in `safecontract.commands.<module>` and exposes `register(subparsers)`, which
+adds its parser and sets `func`. Heavy imports (uvicorn, gym, torch, rerun) happen inside `func`, so
+`safecontract --help` stays fast.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from safecontract._version import __version__
+
+# Order is the order shown in --help.
+COMMAND_MODULES: tuple[str, ...] = (
+    "demo",
+    "proxy",
+    "policy_server",
+    "sim",
+    "record_demos",
+    "calibrate",
+    "select",
+    "experiment",
+)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="safecontract",
+        description=(
+            "A runtime safety proxy for robot policies: calibrated contracts (split-conformal bounds, "
+            "velocity limits), enforcement, black-box health monitors, CUSUM alarms, live Rerun view."
+        ),
+        epilog="Run 'safecontract COMMAND --help' for the options of a command.",
+    )
+    parser.add_argument("--version", action="version", version=f"safecontract {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name in COMMAND_MODULES:
+        try:
+            module = importlib.import_module(f"safecontract.commands.{name}")
+        except ModuleNotFoundError as exc:
+            if exc.name == f"safecontract.commands.{name}":
+                continue  # command not built yet
+            raise
+        module.register(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "func", None):
+        parser.print_help()
+        return 2
+    try:
+        rc = args.func(args)
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+    return int(rc or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""Subcommands of the safecontract CLI, one module each (see cli.py)."""

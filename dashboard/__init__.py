@@ -1,0 +1,1 @@
+"""Rerun dashboard: a non-blocking subscriber to the proxy's events."""
