@@ -1,0 +1,250 @@
+"""Proxy latency benchmark: the same openpi request stream direct to the policy server and through the proxy.
+
+    python -m safecontract.bench.proxy [--requests 2000] [--sessions 16] [--hz 10] [--duration 10] [--json]
+
+One process tree, one run:
+
+- an echo policy server (child process, openpi protocol): answers each observation with its
+  ``"chunk"`` entry, a (50, 14) float32 chunk, as ``actions`` (plus ``server_timing`` like openpi);
+- the proxy (child process, ``safecontract proxy``) in front of it, with a contract calibrated from
+  synthetic demonstrations (conformal scorer, so p-values + CUSUM run) and clip mode: every monitor on;
+- the robot side in this process: openpi-client ``WebsocketClientPolicy``; the round trip is
+  ``policy.infer(obs)`` wall time (client encode + send + server + receive + decode), the number a
+  robot sees.
+
+Part 1 (sequential): ``--requests`` requests per path after ``--warmup``, in alternating blocks
+(direct, proxy, direct, ...) so that drift of the machine affects both paths alike.
+Part 2 (concurrent): ``--sessions`` robots, each paced at ``--hz`` for ``--duration`` s, first
+direct, then through the proxy.
+Printed: median and p99 per path and the added latency (proxy minus direct), plus the proxy's own
+in-process time per chunk from ``proxy_timing`` (total_ms - upstream_ms).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing as mp
+import os
+import sys
+import tempfile
+import threading
+import time
+import warnings
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+H, D = 50, 14
+
+
+def _echo_server(port_queue: Any) -> None:
+    """Child process: openpi-protocol echo policy server on a free loopback port."""
+    import asyncio
+
+    from websockets.asyncio.server import serve
+
+    from safecontract.clients import wire
+
+    async def handler(ws: Any) -> None:
+        await ws.send(wire.packb({"policy": "echo", "action_horizon": H, "action_dim": D}))
+        async for message in ws:
+            t0 = time.perf_counter()
+            obs = wire.unpackb(message)
+            response = {"actions": obs["chunk"], "server_timing": {"infer_ms": (time.perf_counter() - t0) * 1e3}}
+            await ws.send(wire.packb(response))
+
+    async def main() -> None:
+        async with serve(handler, "127.0.0.1", 0, compression=None, max_size=None) as server:
+            port_queue.put(next(iter(server.sockets)).getsockname()[1])
+            await asyncio.Future()
+
+    asyncio.run(main())
+
+
+def _demos(n: int, t: int, seed: int) -> list[np.ndarray]:
+    """Smooth random-walk episodes (T, 14), the distribution the benchmark chunks come from."""
+    rng = np.random.default_rng(seed)
+    eps = []
+    for _ in range(n):
+        vel = np.cumsum(rng.normal(0.0, 0.002, size=(t, D)), axis=0)
+        eps.append(np.cumsum(vel, axis=0) + rng.uniform(-0.5, 0.5, size=D))
+    return eps
+
+
+def _requests(demos: list[np.ndarray], n: int, seed: int) -> list[dict[str, np.ndarray]]:
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(n):
+        ep = demos[int(rng.integers(len(demos)))]
+        start = int(rng.integers(ep.shape[0] - H))
+        chunk = ep[start : start + H].astype(np.float32)
+        out.append({"state": chunk[0].copy(), "chunk": chunk})
+    return out
+
+
+def _stats(ms: list[float]) -> dict[str, float]:
+    a = np.asarray(ms)
+    return {"n": int(a.size), "median_ms": float(np.median(a)), "p99_ms": float(np.percentile(a, 99)), "max_ms": float(a.max())}
+
+
+def _connect(url: str) -> Any:
+    from openpi_client.websocket_client_policy import WebsocketClientPolicy
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)  # openpi-client 0.1.2 + websockets >= 15
+        return WebsocketClientPolicy(url)
+
+
+def sequential(direct_url: str, proxy_url: str, reqs: list[dict], warmup: int, block: int) -> dict[str, Any]:
+    clients = {"direct": _connect(direct_url), "proxy": _connect(proxy_url)}
+    for name, c in clients.items():
+        for r in reqs[:warmup]:
+            c.infer(r)
+    times: dict[str, list[float]] = {"direct": [], "proxy": []}
+    overhead: list[float] = []
+    for b0 in range(0, len(reqs), block):
+        for name in ("direct", "proxy"):
+            c = clients[name]
+            for r in reqs[b0 : b0 + block]:
+                t0 = time.perf_counter()
+                out = c.infer(r)
+                times[name].append((time.perf_counter() - t0) * 1e3)
+                if name == "proxy":
+                    pt = out["proxy_timing"]
+                    overhead.append(pt["total_ms"] - pt["upstream_ms"])
+    for c in clients.values():
+        c._ws.close()
+    return {"direct": _stats(times["direct"]), "proxy": _stats(times["proxy"]), "proxy_internal": _stats(overhead)}
+
+
+def concurrent(url: str, reqs: list[dict], sessions: int, hz: float, duration: float) -> dict[str, Any]:
+    period = 1.0 / hz
+    results: list[list[float]] = [[] for _ in range(sessions)]
+    errors: list[BaseException] = []
+    clients = [_connect(url) for _ in range(sessions)]
+    barrier = threading.Barrier(sessions)
+
+    def robot(i: int) -> None:
+        try:
+            c = clients[i]
+            c.infer(reqs[i])  # warm
+            barrier.wait()
+            # Spread the sessions' phases across the period, as independent robots would be.
+            next_t = time.perf_counter() + period * i / sessions
+            end = time.perf_counter() + duration
+            k = 0
+            while next_t < end:
+                delay = next_t - time.perf_counter()
+                if delay > 0:
+                    time.sleep(delay)
+                r = reqs[(i * 7919 + k) % len(reqs)]
+                t0 = time.perf_counter()
+                c.infer(r)
+                results[i].append((time.perf_counter() - t0) * 1e3)
+                next_t += period
+                k += 1
+        except BaseException as exc:  # reported after join
+            errors.append(exc)
+
+    threads = [threading.Thread(target=robot, args=(i,)) for i in range(sessions)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    for c in clients:
+        c._ws.close()
+    if errors:
+        raise RuntimeError(f"{len(errors)} robot sessions failed: {errors[0]!r}")
+    return _stats([x for r in results for x in r])
+
+
+def run(args: argparse.Namespace) -> dict[str, Any]:
+    from safecontract.proxy.calibrate import calibrate
+    from safecontract.proxy.service.server import ProxyProcess
+
+    ctx = mp.get_context("spawn")
+    q = ctx.Queue()
+    echo = ctx.Process(target=_echo_server, args=(q,), daemon=True)
+    echo.start()
+    proxy = None
+    try:
+        echo_port = q.get(timeout=30)
+        demos = _demos(40, 400, seed=args.seed)
+        contract, report = calibrate(demos, alpha=0.05, seed=args.seed, name="bench")
+        tmp = Path(tempfile.mkdtemp(prefix="safecontract-bench-"))
+        contract.to_json(tmp / "bench.json")
+        proxy = ProxyProcess.spawn(
+            [
+                "--upstream", f"ws://127.0.0.1:{echo_port}",
+                "--contract", str(tmp / "bench.json"),
+                "--mode", "clip",
+                "--db", str(tmp / "bench.db"),
+                "--log-level", "warning",
+            ],
+            log_path=str(tmp / "proxy.log"),
+        )
+        direct_url, proxy_url = f"ws://127.0.0.1:{echo_port}", proxy.ws_url
+        reqs = _requests(demos, args.requests + args.warmup, seed=args.seed + 1)
+        seq = sequential(direct_url, proxy_url, reqs[args.warmup:], args.warmup, args.block)
+        conc_direct = concurrent(direct_url, reqs, args.sessions, args.hz, args.duration)
+        conc_proxy = concurrent(proxy_url, reqs, args.sessions, args.hz, args.duration)
+        return {
+            "chunk": [H, D],
+            "contract": {"conformal": "conformal" in contract.metadata, "mode": "clip", "n_demo_episodes": len(demos)},
+            "sequential": {**seq, "added_median_ms": seq["proxy"]["median_ms"] - seq["direct"]["median_ms"],
+                           "added_p99_ms": seq["proxy"]["p99_ms"] - seq["direct"]["p99_ms"]},
+            "concurrent": {
+                "sessions": args.sessions, "hz": args.hz, "duration_s": args.duration,
+                "direct": conc_direct, "proxy": conc_proxy,
+                "added_median_ms": conc_proxy["median_ms"] - conc_direct["median_ms"],
+                "added_p99_ms": conc_proxy["p99_ms"] - conc_direct["p99_ms"],
+            },
+            "cpus": os.cpu_count(),
+        }
+    finally:
+        if proxy is not None:
+            proxy.terminate()
+        echo.terminate()
+        echo.join(5)
+
+
+def _print(res: dict[str, Any]) -> None:
+    def row(name: str, s: dict[str, float]) -> str:
+        return f"  {name:<24} n={s['n']:>6}  median {s['median_ms']:7.3f} ms  p99 {s['p99_ms']:7.3f} ms  max {s['max_ms']:8.2f} ms"
+
+    s, c = res["sequential"], res["concurrent"]
+    print(f"SafeContract proxy benchmark: (50, 14) float32 chunks, calibrated contract, clip, all monitors; {res['cpus']} CPUs")
+    print("sequential (one robot, back to back):")
+    print(row("direct", s["direct"]))
+    print(row("through proxy", s["proxy"]))
+    print(row("proxy in-process time", s["proxy_internal"]))
+    print(f"  added latency: median {s['added_median_ms']:+.3f} ms (target <= 0.5), p99 {s['added_p99_ms']:+.3f} ms (target <= 2)")
+    print(f"concurrent ({c['sessions']} robots at {c['hz']:g} Hz for {c['duration_s']:g} s each path):")
+    print(row("direct", c["direct"]))
+    print(row("through proxy", c["proxy"]))
+    print(f"  added latency: median {c['added_median_ms']:+.3f} ms, p99 {c['added_p99_ms']:+.3f} ms")
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m safecontract.bench.proxy", description=__doc__.split("\n")[0])
+    p.add_argument("--requests", type=int, default=2000, help="measured requests per path (sequential part)")
+    p.add_argument("--warmup", type=int, default=200)
+    p.add_argument("--block", type=int, default=250, help="alternation block size")
+    p.add_argument("--sessions", type=int, default=16)
+    p.add_argument("--hz", type=float, default=10.0)
+    p.add_argument("--duration", type=float, default=10.0, help="seconds per path (concurrent part)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--json", action="store_true", help="print the result as JSON")
+    args = p.parse_args(argv)
+    res = run(args)
+    if args.json:
+        print(json.dumps(res, indent=2))
+    else:
+        _print(res)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

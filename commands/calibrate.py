@@ -1,0 +1,74 @@
+"""`safecontract calibrate DEMOS --out CONTRACT.json`: offline split-conformal calibration."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "calibrate",
+        help="calibrate a contract from demonstration episodes (offline)",
+        description=(
+            "Calibrate a safety contract from demonstrations with split-conformal prediction: "
+            "episode-level split, L-infinity z-score nonconformity, finite-sample quantile, bounds "
+            "mu +/- q*sigma, per-joint velocity limits at a percentile of within-episode deltas, "
+            "optionally capped by a hard envelope (e.g. a robot profile's joint limits). Prints the "
+            "calibration report (holdout coverage, q-hat, width vs 4 sigma) and writes the contract."
+        ),
+    )
+    p.add_argument("demos", help="demonstrations: .npz (one (T, D) array per episode) or .json "
+                   '({"episodes": [{"actions": [[...], ...]}, ...]})')
+    p.add_argument("--out", required=True, help="where to write the contract JSON")
+    p.add_argument("--name", default=None, help="contract name (default: the output file's stem)")
+    p.add_argument("--alpha", type=float, default=0.05, help="miscoverage level (default 0.05)")
+    p.add_argument("--cal-fraction", type=float, default=0.8,
+                   help="fraction of episodes used for calibration; the rest is holdout (default 0.8)")
+    p.add_argument("--velocity-percentile", type=float, default=99.0,
+                   help="percentile of |within-episode deltas| for velocity limits (default 99)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the episode split (default 0)")
+    p.add_argument("--envelope", default=None,
+                   help="robot profile JSON with 'lower'/'upper' (and optional 'joint_names'): "
+                   "calibrated bounds never exceed it")
+    p.add_argument("--json", action="store_true", help="print the report as JSON instead of a table")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from safecontract.formats import load_episodes
+    from safecontract.proxy import calibrate
+
+    try:
+        episodes = load_episodes(args.demos)
+        envelope = None
+        joint_names = None
+        if args.envelope:
+            prof = json.loads(Path(args.envelope).read_text())
+            envelope = (np.asarray(prof["lower"], float), np.asarray(prof["upper"], float))
+            joint_names = prof.get("joint_names")
+        name = args.name or Path(args.out).stem
+        contract, report = calibrate(
+            episodes,
+            alpha=args.alpha,
+            cal_fraction=args.cal_fraction,
+            velocity_percentile=args.velocity_percentile,
+            seed=args.seed,
+            envelope=envelope,
+            joint_names=joint_names,
+            name=name,
+        )
+    except (ValueError, KeyError, OSError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    contract.to_json(args.out)
+    if args.json:
+        print(json.dumps(report.to_dict(), indent=2))
+    else:
+        print(report.format_table())
+        print(f"\ncontract '{contract.name}' ({contract.dim} joints) written to {args.out}")
+    return 0

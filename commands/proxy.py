@@ -1,0 +1,95 @@
+"""``safecontract proxy``: the runtime safety proxy between a robot and its policy server."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import sys
+
+HELP = "run the safety proxy (openpi WebSocket relay + REST API)"
+
+EPILOG = """\
+The robot connects to ws://HOST:PORT (any path) exactly as it would to the openpi policy server;
+every action chunk is checked and enforced against the contract, and answered in the same protocol
+with a "safety" report added. REST API and OpenAPI docs: http://HOST:PORT/docs
+
+Contract: --contract NAME uses the latest version stored under NAME at the moment each robot
+connects (PUT /v1/contracts/NAME or POST /v1/contracts/NAME/calibrate); --contract FILE.json uses a
+file. Without --contract the proxy runs MONITOR-ONLY (nothing is enforced except NaN/Inf/shape
+holds) and says so loudly.
+
+Watchdog: an upstream that does not answer within --upstream-timeout, disconnects or sends an
+invalid answer makes the proxy answer with a hold (last safe action repeated) and LATCH: holds
+continue, without contacting the upstream, until POST /v1/sessions/ID/reset.
+
+Security: binds 127.0.0.1 by default. POST/PUT/DELETE need 'Authorization: Bearer TOKEN' (or
+'Api-Key TOKEN'); the token comes from --token or, better (not visible in ps), the environment
+variable SAFECONTRACT_TOKEN. Without a token those endpoints answer 403 unless
+--insecure-no-token is given. --require-robot-token makes the WebSocket side require openpi's
+'Authorization: Api-Key TOKEN' header (WebsocketClientPolicy(api_key=TOKEN)).
+
+Storage: SQLite at --db (default $SAFECONTRACT_DB, else $XDG_DATA_HOME/safecontract/safecontract.db,
+i.e. ~/.local/share/safecontract/safecontract.db): contracts with version history and the audit log.
+"""
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    from safecontract.proxy.service.config import MODES, default_db_path
+
+    p = subparsers.add_parser(
+        "proxy", help=HELP, description=HELP, epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    p.add_argument("--upstream", required=True, metavar="URL", help="policy server, ws://HOST:PORT")
+    p.add_argument("--host", default="127.0.0.1", help="listen address (default 127.0.0.1)")
+    p.add_argument("--port", type=int, default=8765, help="listen port (default 8765; 0 = any free port)")
+    p.add_argument("--contract", metavar="NAME_OR_FILE", help="stored contract name or contract JSON file")
+    p.add_argument("--mode", choices=MODES, default="clip", help="enforcement mode (default clip)")
+    p.add_argument("--exec-steps", type=int, metavar="K", help="steps of each chunk the robot executes (default: all)")
+    p.add_argument("--upstream-timeout", type=float, default=5.0, metavar="S", help="watchdog deadline per chunk (default 5 s)")
+    p.add_argument("--upstream-connect-timeout", type=float, default=5.0, metavar="S", help="upstream connect deadline (default 5 s)")
+    p.add_argument("--hold-horizon", type=int, default=50, metavar="H",
+                   help="hold chunk length before any chunk was seen (default 50, or the upstream metadata's action_horizon)")
+    p.add_argument("--token", metavar="T", help="API token (default: $SAFECONTRACT_TOKEN)")
+    p.add_argument("--require-robot-token", action="store_true", help="robots must send 'Authorization: Api-Key TOKEN'")
+    p.add_argument("--insecure-no-token", action="store_true", help="allow POST/PUT/DELETE without a token (local development only)")
+    p.add_argument("--db", metavar="PATH", help=f"SQLite database (default {default_db_path()})")
+    p.add_argument("--log-level", default="info", choices=["critical", "error", "warning", "info", "debug"])
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from safecontract.proxy.service.config import TOKEN_ENV, ProxyConfig, default_db_path
+    from safecontract.proxy.service.server import serve
+
+    logging.basicConfig(
+        level=getattr(logging, args.log_level.upper()),
+        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+        stream=sys.stderr,
+    )
+    token = args.token or os.environ.get(TOKEN_ENV) or None
+    try:
+        config = ProxyConfig(
+            upstream=args.upstream,
+            host=args.host,
+            port=args.port,
+            contract=args.contract,
+            mode=args.mode,
+            exec_steps=args.exec_steps,
+            upstream_timeout=args.upstream_timeout,
+            upstream_connect_timeout=args.upstream_connect_timeout,
+            hold_horizon=args.hold_horizon,
+            token=token,
+            require_robot_token=args.require_robot_token,
+            insecure_no_token=args.insecure_no_token,
+            db_path=args.db or default_db_path(),
+            log_level=args.log_level,
+        )
+        serve(config, ready_stream=sys.stdout)
+    except ValueError as exc:
+        print(f"safecontract proxy: error: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:
+        print(f"safecontract proxy: error: cannot listen on {args.host}:{args.port}: {exc}", file=sys.stderr)
+        return 1
+    return 0

@@ -1,0 +1,88 @@
+"""The dashboard's Rerun blueprint, built in code and sent by the sink's worker thread.
+
+One tab per session (newest active). Each tab, top to bottom:
+
+- **Actions**: a grid with one time-series plot per joint (raw, enforced, lower and upper bound
+  on the same axes);
+- **Monitors** (a grid, one small plot per streaming monitor) beside **Detector** (conformal p-values;
+  CUSUM statistic with its threshold plus alarm markers) and **Events** (violation markers by joint
+  index; episode / hold / fault / alarm lanes);
+- **Log**: the TextLog (lifecycle, violations, holds, faults, alarms).
+
+A camera view is added when the session has logged frames.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import rerun.blueprint as rrb
+
+from safecontract.dashboard.layout import Paths
+
+
+@dataclass
+class SessionView:
+    """What the blueprint needs to know about one session."""
+
+    session_id: str
+    title: str
+    action_labels: list[str] = field(default_factory=list)
+    monitor_names: list[str] = field(default_factory=list)
+    has_camera: bool = False
+
+
+def _grid(views: list[rrb.View], name: str) -> rrb.Grid:
+    cols = max(1, min(4, math.ceil(math.sqrt(len(views))))) if views else 1
+    return rrb.Grid(*views, grid_columns=cols, name=name)
+
+
+def session_tab(view: SessionView) -> rrb.Container:
+    """The layout of one session's tab."""
+    p = Paths(view.session_id)
+    actions = [
+        rrb.TimeSeriesView(origin=p.action(label), contents="$origin", name=label) for label in view.action_labels
+    ] or [rrb.TimeSeriesView(origin=f"{p.root}/actions", name="actions")]
+    monitors = [
+        rrb.TimeSeriesView(origin=p.monitor(name), contents="$origin", name=name) for name in view.monitor_names
+    ] or [rrb.TimeSeriesView(origin=f"{p.root}/monitors", name="monitors")]
+    detector = rrb.Vertical(
+        rrb.TimeSeriesView(origin=p.p_value, contents="$origin", name="conformal p-value"),
+        rrb.TimeSeriesView(
+            origin=f"{p.root}/detector", contents=[p.cusum, p.alarm_marker], name="CUSUM statistic / threshold"
+        ),
+        rrb.TimeSeriesView(
+            origin=p.root,
+            contents=[f"{p.root}/violations/**", f"{p.root}/events/**"],
+            name="violations (joint index) / events",
+        ),
+        name="Detector",
+    )
+    middle: list[rrb.Container | rrb.View] = [_grid(monitors, "Monitors"), detector]
+    if view.has_camera:
+        middle.append(rrb.Spatial2DView(origin=p.camera, name="camera"))
+    return rrb.Vertical(
+        _grid(actions, "Actions: raw / enforced / bounds"),
+        rrb.Horizontal(*middle, column_shares=[2, 1.4] + ([1] if view.has_camera else [])),
+        rrb.TextLogView(origin=p.log, contents="$origin", name="Log"),
+        row_shares=[3, 2.2, 1.1],
+        name=view.title,
+    )
+
+
+def build_blueprint(sessions: Sequence[SessionView]) -> rrb.Blueprint:
+    """The whole dashboard: one tab per session, the newest one active; a log-only tab when empty."""
+    if not sessions:
+        root: rrb.Container | rrb.View = rrb.TextLogView(origin="/sessions", name="SafeContract: waiting for sessions")
+    else:
+        tabs = [session_tab(v) for v in sessions]
+        root = rrb.Tabs(*tabs, active_tab=len(tabs) - 1, name="Sessions")
+    return rrb.Blueprint(
+        root,
+        rrb.BlueprintPanel(state="collapsed"),
+        rrb.SelectionPanel(state="collapsed"),
+        rrb.TimePanel(state="collapsed"),
+        auto_views=False,
+    )

@@ -1,0 +1,85 @@
+"""Configuration of the proxy service (one immutable object, built by the CLI or by tests)."""
+
+from __future__ import annotations
+
+import ipaddress
+import os
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+TOKEN_ENV = "SAFECONTRACT_TOKEN"
+DB_ENV = "SAFECONTRACT_DB"
+MODES: tuple[str, ...] = ("monitor", "clip", "scale", "reject")
+
+
+def default_db_path() -> Path:
+    """Where the SQLite store lives when ``--db`` is not given.
+
+    ``$SAFECONTRACT_DB`` if set, else ``$XDG_DATA_HOME/safecontract/safecontract.db`` (XDG default
+    ``~/.local/share``). A per-user data directory rather than ``./safecontract.db`` so that
+    contracts do not depend on the directory the proxy happened to be started from.
+    """
+    env = os.environ.get(DB_ENV)
+    if env:
+        return Path(env).expanduser()
+    base = os.environ.get("XDG_DATA_HOME") or str(Path.home() / ".local" / "share")
+    return Path(base).expanduser() / "safecontract" / "safecontract.db"
+
+
+def is_loopback(host: str) -> bool:
+    """True for 127.0.0.0/8, ::1 and 'localhost'."""
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+@dataclass(frozen=True)
+class ProxyConfig:
+    """Everything the service needs. Times in seconds."""
+
+    upstream: str  # ws://HOST:PORT[/path] of the policy server
+    host: str = "127.0.0.1"
+    port: int = 8765
+    contract: str | None = None  # a contract name in the store, or a path to a contract JSON file
+    mode: str = "clip"
+    exec_steps: int | None = None  # K steps of each chunk the robot executes (None = all)
+    upstream_timeout: float = 5.0  # watchdog deadline per request
+    upstream_connect_timeout: float = 5.0
+    token: str | None = None  # REST (and, with require_robot_token, WebSocket) token
+    require_robot_token: bool = False
+    insecure_no_token: bool = False  # allow mutating REST calls when no token is configured
+    db_path: Path | str = ":memory:"
+    hold_horizon: int = 50  # hold length when no chunk has been seen yet (openpi's usual H)
+    max_frame_bytes: int = 64 * 1024 * 1024  # robot/upstream frame cap (wire limit)
+    max_calibration_bytes: int = 512 * 1024 * 1024  # POST .../calibrate body cap
+    audit_flush_interval: float = 0.05  # the audit writer commits at least this often when busy
+    audit_queue_size: int = 200_000
+    metrics_queue_size: int = 65_536
+    sessions_kept: int = 1000  # finished sessions kept in memory for GET /v1/sessions
+    log_level: str = "info"
+
+    def __post_init__(self) -> None:
+        if not (self.upstream.startswith("ws://") or self.upstream.startswith("wss://")):
+            raise ValueError(f"--upstream must be a ws:// or wss:// URL, got {self.upstream!r}")
+        if self.mode not in MODES:
+            raise ValueError(f"--mode must be one of {MODES}, got {self.mode!r}")
+        if self.exec_steps is not None and self.exec_steps < 1:
+            raise ValueError(f"--exec-steps must be >= 1, got {self.exec_steps}")
+        if not self.upstream_timeout > 0:
+            raise ValueError(f"--upstream-timeout must be > 0 s, got {self.upstream_timeout}")
+        if not 0 <= self.port <= 65535:
+            raise ValueError(f"--port must be in 0..65535, got {self.port}")
+        if self.hold_horizon < 1:
+            raise ValueError(f"hold_horizon must be >= 1, got {self.hold_horizon}")
+        if self.token is not None and len(self.token) < 8:
+            raise ValueError("the token must be at least 8 characters")
+        if self.require_robot_token and not self.token:
+            raise ValueError(
+                f"--require-robot-token needs a token: pass --token T or set {TOKEN_ENV}"
+            )
+
+    def with_(self, **changes: object) -> ProxyConfig:
+        return replace(self, **changes)  # type: ignore[arg-type]

@@ -1,0 +1,418 @@
+"""SQLite persistence: contracts with version history, and the audit log.
+
+Durability, stated honestly:
+
+- **Contracts** (``PUT``, ``calibrate``, ``DELETE``) are written synchronously: the transaction is
+  committed with ``PRAGMA synchronous=FULL`` before the REST call answers 200, so an acknowledged
+  contract survives a process kill and a power cut.
+- **Audit events** (sessions, violations, holds, faults, alarms, resets, outcomes) go through the
+  EventBus to the ``AuditWriter`` thread, which commits them in batches (WAL,
+  ``synchronous=NORMAL``) at most ``flush_interval`` (default 50 ms) after they were published.
+  A committed batch survives a process kill (SIGKILL); the last batches before a power cut may be
+  lost. "Acknowledged" for an audit event means: visible through ``GET /v1/audit`` (which reads
+  the database, so it only shows committed rows) or ``AuditWriter.flush()`` returned True.
+  The relay never waits for the database.
+
+Deleting a contract hides it (404 afterwards) but keeps its versions for the audit trail; a later
+PUT of the same name continues the version numbering.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import sqlite3
+import threading
+import time
+from collections.abc import Iterable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from safecontract.proxy.service.events import Event, EventBus, Subscription
+
+log = logging.getLogger("safecontract.proxy.store")
+
+SCHEMA_VERSION = 1
+# Audited event kinds: everything except the per-chunk stream (that goes to metrics/dashboard).
+AUDIT_KINDS: tuple[str, ...] = (
+    "session_start",
+    "violation",
+    "hold",
+    "fault",
+    "alarm",
+    "reset",
+    "outcome",
+    "session_end",
+)
+
+_SCHEMA = """
+CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
+CREATE TABLE IF NOT EXISTS contract_names (
+    name TEXT PRIMARY KEY,
+    latest INTEGER NOT NULL,
+    deleted_at REAL
+);
+CREATE TABLE IF NOT EXISTS contract_versions (
+    name TEXT NOT NULL,
+    version INTEGER NOT NULL,
+    body TEXT NOT NULL,
+    created_at REAL NOT NULL,
+    source TEXT NOT NULL,
+    PRIMARY KEY (name, version)
+);
+CREATE TABLE IF NOT EXISTS audit (
+    id INTEGER PRIMARY KEY AUTOINCREMENT,
+    time REAL NOT NULL,
+    session_id TEXT NOT NULL,
+    kind TEXT NOT NULL,
+    payload TEXT NOT NULL
+);
+CREATE INDEX IF NOT EXISTS audit_by_session ON audit (session_id, id);
+CREATE INDEX IF NOT EXISTS audit_by_kind ON audit (kind, id);
+CREATE TABLE IF NOT EXISTS sessions (
+    session_id TEXT PRIMARY KEY,
+    started_at REAL NOT NULL,
+    ended_at REAL,
+    contract TEXT,
+    contract_version INTEGER,
+    mode TEXT,
+    upstream TEXT,
+    outcome TEXT,
+    summary TEXT
+);
+"""
+
+
+def to_jsonable(obj: Any, *, max_array: int = 4096) -> Any:
+    """Strict-JSON-safe copy: NaN/Inf -> None, ndarray -> list (or a summary if huge), bytes -> len.
+
+    Starlette's JSONResponse refuses NaN (allow_nan=False), and violation values can be NaN.
+    """
+    if obj is None or isinstance(obj, (bool, str)):
+        return obj
+    if isinstance(obj, int):
+        return obj
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {str(k if not isinstance(k, bytes) else k.decode("utf-8", "replace")): to_jsonable(v, max_array=max_array) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [to_jsonable(v, max_array=max_array) for v in obj]
+    if isinstance(obj, np.ndarray):
+        if obj.dtype.kind in "biuf" and obj.size <= max_array:
+            return to_jsonable(obj.tolist(), max_array=max_array)
+        return {"ndarray": {"shape": list(obj.shape), "dtype": obj.dtype.str}}
+    if isinstance(obj, np.generic):
+        return to_jsonable(obj.item(), max_array=max_array)
+    if isinstance(obj, (bytes, bytearray, memoryview)):
+        return {"bytes": len(obj)}
+    return str(obj)
+
+
+def dumps(obj: Any) -> str:
+    return json.dumps(to_jsonable(obj), separators=(",", ":"), allow_nan=False)
+
+
+@dataclass(frozen=True)
+class ContractRecord:
+    name: str
+    version: int
+    body: dict[str, Any]
+    created_at: float
+    source: str
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "name": self.name,
+            "version": self.version,
+            "created_at": self.created_at,
+            "source": self.source,
+            "contract": self.body,
+        }
+
+
+class Store:
+    """One SQLite connection shared under a lock by the REST handlers and the audit writer.
+
+    A single connection (rather than one per thread) keeps ``:memory:`` databases working for
+    tests and serialises writers without SQLITE_BUSY retries; every operation is short.
+    """
+
+    def __init__(self, path: Path | str) -> None:
+        self.path = str(path)
+        if self.path != ":memory:":
+            Path(self.path).expanduser().parent.mkdir(parents=True, exist_ok=True)
+            self.path = str(Path(self.path).expanduser())
+        self._lock = threading.Lock()
+        self._conn = sqlite3.connect(self.path, check_same_thread=False, isolation_level=None)
+        self._conn.execute("PRAGMA busy_timeout=5000")
+        if self.path != ":memory:":
+            mode = self._conn.execute("PRAGMA journal_mode=WAL").fetchone()[0]
+            if str(mode).lower() != "wal":
+                log.warning("SQLite at %s refused WAL (journal_mode=%s)", self.path, mode)
+        self._conn.execute("PRAGMA synchronous=NORMAL")
+        with self._lock:
+            self._conn.executescript(_SCHEMA)
+            row = self._conn.execute("SELECT value FROM meta WHERE key='schema_version'").fetchone()
+            if row is None:
+                self._conn.execute(
+                    "INSERT INTO meta(key, value) VALUES ('schema_version', ?)", (str(SCHEMA_VERSION),)
+                )
+            elif int(row[0]) != SCHEMA_VERSION:
+                raise ValueError(
+                    f"database {self.path} has schema version {row[0]}, this proxy needs {SCHEMA_VERSION}"
+                )
+        self._closed = False
+
+    # ------------------------------------------------------------------ contracts
+
+    def put_contract(self, name: str, body: dict[str, Any], *, source: str = "put") -> int:
+        """Store a new version of ``name`` (committed durably before returning); its number."""
+        text = dumps(body)
+        now = time.time()
+        with self._lock:
+            self._conn.execute("PRAGMA synchronous=FULL")
+            try:
+                self._conn.execute("BEGIN IMMEDIATE")
+                row = self._conn.execute(
+                    "SELECT MAX(version) FROM contract_versions WHERE name=?", (name,)
+                ).fetchone()
+                version = int(row[0] or 0) + 1
+                self._conn.execute(
+                    "INSERT INTO contract_versions(name, version, body, created_at, source) VALUES (?,?,?,?,?)",
+                    (name, version, text, now, source),
+                )
+                self._conn.execute(
+                    "INSERT INTO contract_names(name, latest, deleted_at) VALUES (?,?,NULL) "
+                    "ON CONFLICT(name) DO UPDATE SET latest=excluded.latest, deleted_at=NULL",
+                    (name, version),
+                )
+                self._conn.execute("COMMIT")
+            except BaseException:
+                self._conn.execute("ROLLBACK")
+                raise
+            finally:
+                self._conn.execute("PRAGMA synchronous=NORMAL")
+        return version
+
+    def get_contract(self, name: str, version: int | None = None) -> ContractRecord | None:
+        """The latest (or the given) version of a contract that is not deleted."""
+        with self._lock:
+            head = self._conn.execute(
+                "SELECT latest FROM contract_names WHERE name=? AND deleted_at IS NULL", (name,)
+            ).fetchone()
+            if head is None:
+                return None
+            v = int(head[0]) if version is None else version
+            row = self._conn.execute(
+                "SELECT version, body, created_at, source FROM contract_versions WHERE name=? AND version=?",
+                (name, v),
+            ).fetchone()
+        if row is None:
+            return None
+        return ContractRecord(name, int(row[0]), json.loads(row[1]), float(row[2]), str(row[3]))
+
+    def list_contracts(self) -> list[dict[str, Any]]:
+        with self._lock:
+            rows = self._conn.execute(
+                "SELECT n.name, n.latest, v.created_at, v.source, "
+                "(SELECT COUNT(*) FROM contract_versions c WHERE c.name=n.name) "
+                "FROM contract_names n JOIN contract_versions v ON v.name=n.name AND v.version=n.latest "
+                "WHERE n.deleted_at IS NULL ORDER BY n.name"
+            ).fetchall()
+        return [
+            {"name": r[0], "version": int(r[1]), "updated_at": float(r[2]), "source": r[3], "n_versions": int(r[4])}
+            for r in rows
+        ]
+
+    def contract_versions(self, name: str) -> list[dict[str, Any]] | None:
+        """Version history of a live contract (None if unknown or deleted)."""
+        with self._lock:
+            head = self._conn.execute(
+                "SELECT 1 FROM contract_names WHERE name=? AND deleted_at IS NULL", (name,)
+            ).fetchone()
+            if head is None:
+                return None
+            rows = self._conn.execute(
+                "SELECT version, created_at, source FROM contract_versions WHERE name=? ORDER BY version",
+                (name,),
+            ).fetchall()
+        return [{"version": int(r[0]), "created_at": float(r[1]), "source": r[2]} for r in rows]
+
+    def delete_contract(self, name: str) -> bool:
+        """Hide a contract (its versions stay for the audit trail). False if it was not live."""
+        with self._lock:
+            self._conn.execute("PRAGMA synchronous=FULL")
+            try:
+                cur = self._conn.execute(
+                    "UPDATE contract_names SET deleted_at=? WHERE name=? AND deleted_at IS NULL",
+                    (time.time(), name),
+                )
+            finally:
+                self._conn.execute("PRAGMA synchronous=NORMAL")
+        return cur.rowcount > 0
+
+    # ------------------------------------------------------------------ audit
+
+    def write_events(self, events: Iterable[Event]) -> int:
+        """Append events to the audit log in one transaction; the number written."""
+        rows = []
+        session_ops: list[tuple[str, tuple[Any, ...]]] = []
+        for ev in events:
+            payload = dumps(ev.payload)
+            rows.append((ev.time, ev.session_id, ev.kind, payload))
+            p = ev.payload
+            if ev.kind == "session_start":
+                session_ops.append(
+                    (
+                        "INSERT OR REPLACE INTO sessions(session_id, started_at, contract, contract_version, mode, upstream) "
+                        "VALUES (?,?,?,?,?,?)",
+                        (ev.session_id, ev.time, p.get("contract"), p.get("contract_version"), p.get("mode"), p.get("upstream")),
+                    )
+                )
+            elif ev.kind == "session_end":
+                session_ops.append(
+                    ("UPDATE sessions SET ended_at=?, summary=? WHERE session_id=?", (ev.time, payload, ev.session_id))
+                )
+            elif ev.kind == "outcome":
+                session_ops.append(("UPDATE sessions SET outcome=? WHERE session_id=?", (payload, ev.session_id)))
+        if not rows:
+            return 0
+        with self._lock:
+            self._conn.execute("BEGIN")
+            try:
+                self._conn.executemany(
+                    "INSERT INTO audit(time, session_id, kind, payload) VALUES (?,?,?,?)", rows
+                )
+                for sql, args in session_ops:
+                    self._conn.execute(sql, args)
+                self._conn.execute("COMMIT")
+            except BaseException:
+                self._conn.execute("ROLLBACK")
+                raise
+        return len(rows)
+
+    def audit(
+        self,
+        *,
+        session_id: str | None = None,
+        kind: str | None = None,
+        after: int = 0,
+        limit: int = 1000,
+    ) -> list[dict[str, Any]]:
+        """Committed audit rows with ``id > after``, oldest first."""
+        sql = "SELECT id, time, session_id, kind, payload FROM audit WHERE id > ?"
+        args: list[Any] = [after]
+        if session_id is not None:
+            sql += " AND session_id = ?"
+            args.append(session_id)
+        if kind is not None:
+            sql += " AND kind = ?"
+            args.append(kind)
+        sql += " ORDER BY id LIMIT ?"
+        args.append(limit)
+        with self._lock:
+            rows = self._conn.execute(sql, args).fetchall()
+        return [
+            {"id": int(r[0]), "time": float(r[1]), "session_id": r[2], "kind": r[3], "payload": json.loads(r[4])}
+            for r in rows
+        ]
+
+    def session_record(self, session_id: str) -> dict[str, Any] | None:
+        """The persisted record of a session (from before a restart, too)."""
+        with self._lock:
+            r = self._conn.execute(
+                "SELECT session_id, started_at, ended_at, contract, contract_version, mode, upstream, outcome, summary "
+                "FROM sessions WHERE session_id=?",
+                (session_id,),
+            ).fetchone()
+        if r is None:
+            return None
+        return {
+            "session_id": r[0],
+            "started_at": r[1],
+            "ended_at": r[2],
+            "contract": r[3],
+            "contract_version": r[4],
+            "mode": r[5],
+            "upstream": r[6],
+            "outcome": json.loads(r[7]) if r[7] else None,
+            "summary": json.loads(r[8]) if r[8] else None,
+            "persisted": True,
+        }
+
+    def close(self) -> None:
+        with self._lock:
+            if not self._closed:
+                self._conn.close()
+                self._closed = True
+
+
+class AuditWriter:
+    """Thread that drains an EventBus subscription into the Store in batched transactions."""
+
+    def __init__(
+        self,
+        store: Store,
+        bus: EventBus,
+        *,
+        flush_interval: float = 0.05,
+        queue_size: int = 200_000,
+        batch_size: int = 2000,
+    ) -> None:
+        self.store = store
+        self.flush_interval = flush_interval
+        self.batch_size = batch_size
+        self.sub: Subscription = bus.subscribe("audit", maxsize=queue_size, kinds=AUDIT_KINDS)
+        self._done = 0  # events committed or failed (monotone); compared with sub.enqueued
+        self._cond = threading.Condition()
+        self._stop = threading.Event()
+        self.errors = 0
+        self.written = 0
+        self._thread = threading.Thread(target=self._run, name="safecontract-audit", daemon=True)
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def _run(self) -> None:
+        while True:
+            batch = self.sub.get_batch(self.batch_size, timeout=self.flush_interval)
+            if batch:
+                # Gather more for up to flush_interval so a burst becomes one transaction.
+                deadline = time.monotonic() + self.flush_interval
+                while len(batch) < self.batch_size and time.monotonic() < deadline and len(self.sub):
+                    batch.extend(self.sub.get_batch(self.batch_size - len(batch), timeout=0))
+                try:
+                    self.written += self.store.write_events(batch)
+                except Exception:  # a bad payload or disk error must not kill the writer
+                    self.errors += 1
+                    log.exception("audit writer: could not write %d events", len(batch))
+                with self._cond:
+                    self._done += len(batch)
+                    self._cond.notify_all()
+            elif self._stop.is_set():
+                return
+
+    def flush(self, timeout: float = 5.0) -> bool:
+        """Wait until every audited event published before this call is committed."""
+        target = self.sub.enqueued
+        deadline = time.monotonic() + timeout
+        with self._cond:
+            while self._done + self.sub.dropped < target:
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    return False
+                self._cond.wait(min(remaining, 0.05))
+        return True
+
+    def stop(self, timeout: float = 5.0) -> None:
+        """Flush what is queued, then end the thread."""
+        self.flush(timeout)
+        self._stop.set()
+        self.sub.close()
+        if self._thread.is_alive():
+            self._thread.join(timeout)

@@ -1,0 +1,240 @@
+"""Demonstrations: in-process expert rollouts and the demo file format calibration reads.
+
+Demo files (what ``safecontract calibrate DEMOS`` accepts):
+
+* ``.npz``: one array per episode, named ``episode_0000``, ``episode_0001``, ...; each (T_i, D)
+  float64 actions in env units (PushT: absolute agent targets, px);
+* ``.json``: ``{"episodes": [{"actions": [[...], ...], ...}, ...]}`` (extra keys per episode, e.g.
+  seed/success/steps, are allowed and ignored by calibration).
+
+``rollout_local`` runs a ChunkPolicy in-process, executing K steps of each (H, D) chunk the way
+openpi's ActionChunkBroker does, with the same observation contract as the network runner (the
+first observation carries ``"reset": True, "seed": seed``). No server is involved: this is the
+fast path for recording expert demos and for benchmarks.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from safecontract.sim_server.tasks import SimTask
+
+
+@dataclass
+class LocalEpisode:
+    """One in-process rollout. ``actions``: (T, D) executed actions in env units."""
+
+    seed: int
+    success: bool
+    steps: int
+    actions: np.ndarray
+    coverage: float | None = None  # final (PushT)
+    max_coverage: float | None = None
+    wall_s: float = 0.0
+    infer_ms: list[float] = field(default_factory=list)  # wall time of each policy.infer call
+
+    def record(self) -> dict[str, Any]:
+        """JSON-safe summary (no actions)."""
+        return {"seed": self.seed, "success": self.success, "steps": self.steps, "coverage": self.coverage,
+                "max_coverage": self.max_coverage, "wall_s": round(self.wall_s, 4)}
+
+
+def rollout_local(task: SimTask, policy: Any, seed: int, *, exec_steps: int | None = None) -> LocalEpisode:
+    """Run one seeded episode of ``policy`` (a ChunkPolicy) on ``task`` in-process.
+
+    ``exec_steps`` K (default: the policy's metadata action_horizon) leading steps of each chunk
+    are executed before the policy is asked again.
+    """
+    k = int(exec_steps if exec_steps is not None else policy.metadata["action_horizon"])
+    if k < 1:
+        raise ValueError(f"exec_steps must be >= 1, got {k}")
+    t0 = time.perf_counter()
+    policy.reset(seed)
+    obs = dict(task.reset(seed))
+    obs["reset"] = True
+    obs["seed"] = int(seed)
+    actions: list[np.ndarray] = []
+    infer_ms: list[float] = []
+    info: dict[str, Any] = {}
+    done = False
+    while not done and len(actions) < task.max_steps:
+        ti = time.perf_counter()
+        chunk = np.asarray(policy.infer(obs), dtype=np.float64)
+        infer_ms.append((time.perf_counter() - ti) * 1e3)
+        if chunk.ndim != 2 or chunk.shape[1] != task.action_dim or chunk.shape[0] < 1:
+            raise ValueError(f"policy returned a chunk of shape {chunk.shape}, expected (H, {task.action_dim})")
+        for a in chunk[:k]:
+            obs, done, info = task.step(a)
+            actions.append(a)
+            if done or len(actions) >= task.max_steps:
+                break
+    cov = info.get("coverage")
+    mcov = info.get("max_coverage", cov)
+    return LocalEpisode(seed=int(seed), success=bool(info.get("success", False)), steps=len(actions),
+                        actions=np.asarray(actions, dtype=np.float64).reshape(-1, task.action_dim),
+                        coverage=None if cov is None else float(cov),
+                        max_coverage=None if mcov is None else float(mcov),
+                        wall_s=time.perf_counter() - t0, infer_ms=infer_ms)
+
+
+def save_demos(path: str | Path, episodes: Sequence[np.ndarray], meta: Sequence[dict[str, Any]] | None = None) -> Path:
+    """Write (T_i, D) episodes as ``.npz`` (``episode_0000``, ...) or ``.json`` (by suffix).
+
+    ``meta`` (JSON only): extra per-episode keys such as seed and steps. Returns the path written.
+    """
+    p = Path(path)
+    if not episodes:
+        raise ValueError("no episodes to save")
+    eps = [np.asarray(e, dtype=np.float64) for e in episodes]
+    for i, e in enumerate(eps):
+        if e.ndim != 2 or e.shape[0] < 1:
+            raise ValueError(f"episode {i} must be a non-empty (T, D) array, got shape {e.shape}")
+    if len({e.shape[1] for e in eps}) != 1:
+        raise ValueError("all episodes must have the same action dimension D")
+    p.parent.mkdir(parents=True, exist_ok=True)
+    suffix = p.suffix.lower()
+    if suffix == ".npz":
+        tmp = p.with_name(p.name + ".tmp.npz")
+        np.savez_compressed(tmp, **{f"episode_{i:04d}": e for i, e in enumerate(eps)})
+    elif suffix == ".json":
+        tmp = p.with_name(p.name + ".tmp")
+        items = []
+        for i, e in enumerate(eps):
+            item = dict(meta[i]) if meta is not None and i < len(meta) else {}
+            item["actions"] = e.tolist()
+            items.append(item)
+        tmp.write_text(json.dumps({"episodes": items}))
+    else:
+        raise ValueError(f"demo file must end in .npz or .json, got {p.name!r}")
+    os.replace(tmp, p)
+    return p
+
+
+def load_demos(path: str | Path) -> list[np.ndarray]:
+    """Read a demo file with the reader ``safecontract calibrate`` uses: (T_i, D) float64 episodes."""
+    from safecontract.formats import load_episodes
+
+    return load_episodes(path)
+
+
+@dataclass
+class DemoSummary:
+    """What record_demos did."""
+
+    path: Path | None
+    attempted: int
+    kept: int
+    successes: int
+    frames: int
+    wall_s: float
+    records: list[dict[str, Any]]
+
+    def format(self) -> str:
+        where = str(self.path) if self.path else "(nothing written)"
+        return (f"{self.successes}/{self.attempted} episodes succeeded; kept {self.kept} episodes, "
+                f"{self.frames} frames -> {where} ({self.wall_s:.1f} s)")
+
+
+def _record_worker(args: tuple[str, str, int, int | None, dict[str, Any], dict[str, Any]]
+                   ) -> tuple[dict[str, Any], np.ndarray]:
+    task_name, policy_spec, seed, exec_steps, policy_kw, task_kw = args
+    task, policy = _local_pair(task_name, policy_spec, policy_kw, task_kw)
+    try:
+        ep = rollout_local(task, policy, seed, exec_steps=exec_steps)
+    finally:
+        task.close()
+    return ep.record(), ep.actions
+
+
+_POLICIES: dict[str, str] = {"pusht": "pusht-expert", "aloha-transfer-cube": "aloha-expert",
+                             "aloha-insertion": "aloha-expert"}
+
+
+def _local_pair(task_name: str, policy_spec: str | None, policy_kw: dict[str, Any],
+                task_kw: dict[str, Any] | None = None) -> tuple[SimTask, Any]:
+    """(task, expert policy) built in-process. Only scripted experts are supported here."""
+    from safecontract.sim_server.tasks import make_task
+
+    spec = policy_spec or _POLICIES.get(task_name)
+    if spec == "pusht-expert":
+        from safecontract.clients.policies.pusht_expert import PushTExpert
+
+        policy = PushTExpert(**policy_kw)
+    elif spec:
+        # Other experts come from the policy factory of DESIGN.md (clients.policies.make_policy).
+        try:
+            from safecontract.clients.policies import make_policy  # type: ignore[attr-defined]
+        except ImportError as exc:
+            raise ValueError(f"no in-process policy {spec!r} for task {task_name!r}: {exc}") from exc
+        # Task-specific experts (e.g. AlohaExpert(task=...)) need the task; the factory passes
+        # only the options a policy accepts.
+        policy = make_policy(spec, **{"task": task_name, **policy_kw})
+    else:
+        raise ValueError(f"no in-process expert for task {task_name!r}; name one with policy=...")
+    task = make_task(task_name, **{"obs_keys": policy.metadata.get("obs_keys"), **(task_kw or {})})
+    return task, policy
+
+
+def record_demos(task_name: str, episodes: int, seed: int, out: str | Path | None, *, keep_failed: bool = False,
+                 exec_steps: int | None = None, workers: int = 1, policy: str | None = None,
+                 policy_kw: dict[str, Any] | None = None, task_kw: dict[str, Any] | None = None,
+                 progress: bool = True) -> DemoSummary:
+    """Record ``episodes`` expert episodes (seeds ``seed .. seed+episodes-1``) in-process.
+
+    Keeps only successful episodes unless ``keep_failed``; writes ``out`` (.npz or .json) when given
+    and at least one episode is kept. ``task_kw`` goes to the task constructor (e.g. ``max_steps``).
+    """
+    if episodes < 1:
+        raise ValueError(f"episodes must be >= 1, got {episodes}")
+    if workers < 1:
+        raise ValueError(f"workers must be >= 1, got {workers}")
+    t0 = time.perf_counter()
+    jobs = [(task_name, policy or _POLICIES.get(task_name, ""), seed + i, exec_steps, dict(policy_kw or {}),
+             dict(task_kw or {})) for i in range(episodes)]
+    results: list[tuple[dict[str, Any], np.ndarray]] = []
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=episodes, desc=f"demos {task_name}", unit="ep", dynamic_ncols=True)
+    try:
+        if workers == 1:
+            task, pol = _local_pair(task_name, jobs[0][1], jobs[0][4], jobs[0][5])
+            try:
+                for _, _, s, k, _, _ in jobs:
+                    ep = rollout_local(task, pol, s, exec_steps=k)
+                    results.append((ep.record(), ep.actions))
+                    if bar is not None:
+                        bar.update(1)
+                        bar.set_postfix(success=sum(r[0]["success"] for r in results))
+            finally:
+                task.close()
+        else:
+            import multiprocessing as mp
+            from concurrent.futures import ProcessPoolExecutor
+
+            with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as pool:
+                for res in pool.map(_record_worker, jobs):  # map keeps the seed order
+                    results.append(res)
+                    if bar is not None:
+                        bar.update(1)
+                        bar.set_postfix(success=sum(r[0]["success"] for r in results))
+    finally:
+        if bar is not None:
+            bar.close()
+    kept = [(r, a) for r, a in results if (keep_failed or r["success"]) and len(a) > 0]
+    path: Path | None = None
+    if out is not None and kept:
+        path = save_demos(out, [a for _, a in kept], [r for r, _ in kept])
+    return DemoSummary(path=path, attempted=len(results), kept=len(kept),
+                       successes=sum(1 for r, _ in results if r["success"]),
+                       frames=int(sum(len(a) for _, a in kept)), wall_s=time.perf_counter() - t0,
+                       records=[r for r, _ in results])

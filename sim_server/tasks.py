@@ -1,0 +1,70 @@
+"""The SimTask interface (DESIGN.md "Simulated tasks") and the task factory.
+
+A SimTask wraps one simulated robot. Its observations are what goes on the wire to the policy
+server (str keys, numpy values); its actions are (D,) arrays in env units. Implementations live in
+``sim_server/pusht.py`` and ``sim_server/aloha.py`` and are imported lazily, so asking for PushT
+never imports MuJoCo and vice versa.
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import Any, Protocol, runtime_checkable
+
+import numpy as np
+
+
+@runtime_checkable
+class SimTask(Protocol):
+    """One simulated robot with episodes of at most ``max_steps`` control steps."""
+
+    name: str  # "pusht", "aloha-transfer-cube", "aloha-insertion"
+    action_dim: int
+    max_steps: int  # 300 for both (gym TimeLimit)
+
+    def reset(self, seed: int) -> dict:
+        """Exactly ONE seeded env reset; returns the wire observation."""
+        ...
+
+    def step(self, action: np.ndarray) -> tuple[dict, bool, dict]:
+        """Apply a (action_dim,) action: (observation, done, info{"success", "coverage"?, ...})."""
+        ...
+
+    def robot_profile(self) -> dict:
+        """{"name", "joint_names": [...], "lower": [...], "upper": [...], "source": "mjcf"|"env"}."""
+        ...
+
+    def close(self) -> None:
+        ...
+
+
+# name -> (module, class, fixed constructor kwargs)
+TASKS: dict[str, tuple[str, str, dict[str, Any]]] = {
+    "pusht": ("safecontract.sim_server.pusht", "PushTTask", {}),
+    "aloha-transfer-cube": ("safecontract.sim_server.aloha", "AlohaTask", {"task": "aloha-transfer-cube"}),
+    "aloha-insertion": ("safecontract.sim_server.aloha", "AlohaTask", {"task": "aloha-insertion"}),
+}
+
+
+def task_names() -> tuple[str, ...]:
+    """The task names make_task accepts."""
+    return tuple(TASKS)
+
+
+def make_task(name: str, **kw: Any) -> SimTask:
+    """Build a task by name; extra keyword arguments go to its constructor (e.g. ``obs_keys``).
+
+    Raises ValueError for an unknown name, and ValueError naming the missing piece when the task's
+    module or its dependencies are not installed.
+    """
+    if name not in TASKS:
+        raise ValueError(f"unknown task {name!r}; choose one of {', '.join(TASKS)}")
+    module_name, cls_name, fixed = TASKS[name]
+    try:
+        module = importlib.import_module(module_name)
+    except ModuleNotFoundError as exc:
+        raise ValueError(f"task {name!r} is unavailable: cannot import {exc.name!r} ({exc})") from exc
+    cls = getattr(module, cls_name, None)
+    if cls is None:
+        raise ValueError(f"task {name!r} is unavailable: {module_name} has no {cls_name}")
+    return cls(**{**fixed, **kw})

@@ -1,0 +1,203 @@
+"""SafetyGuard: the composition of contract, enforcement, monitors and change detection per session."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from safecontract.proxy import Contract, MonitorConfig, SafetyGuard, episode_metrics
+from safecontract.proxy.guard import NoSafeActionError, calibrate_contract
+
+
+def demo_episodes(n: int = 30, length: int = 200, dim: int = 3, seed: int = 0) -> list[np.ndarray]:
+    """Smooth, exchangeable demonstration episodes (random walks in velocity), env units."""
+    rng = np.random.default_rng(seed)
+    eps = []
+    for _ in range(n):
+        vel = np.cumsum(rng.normal(0, 0.01, size=(length, dim)), axis=0)
+        eps.append(np.cumsum(vel, axis=0) * 0.1 + rng.normal(0, 1.0, size=dim))
+    return eps
+
+
+@pytest.fixture(scope="module")
+def demos() -> list[np.ndarray]:
+    return demo_episodes()
+
+
+@pytest.fixture(scope="module")
+def guard_contract(demos):
+    contract, report = calibrate_contract(demos, alpha=0.05, seed=0, name="synthetic")
+    return contract, report
+
+
+def strictly_json(obj) -> str:
+    return json.dumps(obj, allow_nan=False)
+
+
+def test_compliant_chunk_passes_unchanged_and_report_is_wire_safe(guard_contract):
+    contract, _ = guard_contract
+    guard = SafetyGuard(contract, "clip")
+    mid = (contract.lower + contract.upper) / 2
+    chunk = mid + np.zeros((10, contract.dim))
+    enforced, report = guard.step(chunk)
+    np.testing.assert_array_equal(enforced, chunk)
+    assert report.violations == [] and not report.held and report.modified_steps == 0
+    d = report.to_dict()
+    text = strictly_json(d)  # no NaN, no ndarray, no numpy scalars
+    assert "ndarray" not in text
+    assert d["n_steps"] == 10 and d["executed_steps"] == 10 and len(d["p_values"]) == 10
+    assert set(d["monitors"]) >= {"reversal_rate", "jerk_mean", "stall_rate"}
+
+
+def test_out_of_bounds_spike_is_clipped_and_recorded_with_its_global_step(guard_contract):
+    contract, _ = guard_contract
+    guard = SafetyGuard(contract, "clip")
+    mid = (contract.lower + contract.upper) / 2
+    guard.step(np.tile(mid, (10, 1)))  # steps 0..9
+    chunk = np.tile(mid, (10, 1))
+    chunk[4, 1] = contract.upper[1] + 100.0
+    enforced, report = guard.step(chunk)  # steps 10..19
+    assert np.all(enforced <= contract.upper) and np.all(enforced >= contract.lower)
+    deltas = np.abs(np.diff(np.vstack([mid, enforced]), axis=0))
+    assert np.all(deltas <= contract.max_delta + 1e-12)
+    bounds = [v for v in report.violations if v.kind == "bounds"]
+    assert len(bounds) == 1 and bounds[0].step == 14 and bounds[0].chunk == 1 and bounds[0].joint == 1
+    assert report.violation_counts["bounds"] == 1 and report.modified_steps >= 1
+
+
+@pytest.mark.parametrize(
+    "bad",
+    [
+        np.full((10, 3), np.nan),
+        np.array([[0.0, np.inf, 0.0]] * 10),
+        np.zeros((10, 4)),  # wrong D
+        np.zeros(3),  # wrong rank
+        np.array([["a", "b", "c"]] * 10),  # not numeric
+        [[0.0, 1.0], [0.0]],  # ragged
+    ],
+    ids=["nan", "inf", "wrong-dim", "1-d", "strings", "ragged"],
+)
+def test_invalid_chunks_never_pass_in_any_mode(guard_contract, bad):
+    contract, _ = guard_contract
+    for mode in ("monitor", "clip", "scale", "reject"):
+        guard = SafetyGuard(contract, mode)
+        mid = (contract.lower + contract.upper) / 2
+        first, _ = guard.step(np.tile(mid, (10, 1)))
+        enforced, report = guard.step(bad)
+        assert report.held, mode
+        assert enforced.ndim == 2 and enforced.shape[1] == contract.dim and np.isfinite(enforced).all()
+        np.testing.assert_array_equal(enforced, np.tile(first[-1], (enforced.shape[0], 1)))
+        assert report.violations and report.violations[0].kind in ("non_finite", "shape", "dtype")
+        strictly_json(report.to_dict())
+
+
+def test_executed_steps_sets_the_carried_action_and_the_monitored_prefix(guard_contract):
+    contract, _ = guard_contract
+    k = 4
+    guard = SafetyGuard(contract, "clip", executed_steps=k)
+    rng = np.random.default_rng(1)
+    mid = (contract.lower + contract.upper) / 2
+    raw_executed = []
+    for _ in range(6):
+        chunk = mid + np.cumsum(rng.normal(0, 0.2 * contract.max_delta, size=(10, contract.dim)), axis=0)
+        enforced, report = guard.step(chunk)
+        assert report.executed_steps == k and len(report.p_values) == k
+        raw_executed.append(chunk[:k])
+        np.testing.assert_array_equal(guard.last_action, enforced[k - 1])
+    offline = episode_metrics(np.vstack(raw_executed), guard._monitor_config)
+    streamed = guard.episode_metrics()
+    for name, value in offline.items():
+        assert streamed[name] == pytest.approx(value, rel=1e-9, abs=1e-12), name
+    assert guard.summary()["steps"] == 6 * k
+
+
+def test_detector_alarms_on_a_sustained_shift_and_not_on_demo_like_data(demos, guard_contract):
+    contract, _ = guard_contract
+    guard = SafetyGuard(contract, "monitor")
+    # In distribution: replay held-out-like demo data (fresh episodes from the same process).
+    fresh = demo_episodes(n=3, length=200, seed=99)
+    alarms_in = 0
+    for ep in fresh:
+        guard.reset()
+        for start in range(0, 200, 10):
+            alarms_in += guard.step(ep[start:start + 10])[1].alarm
+    assert alarms_in == 0
+    guard.reset()
+    shifted = np.tile(contract.upper + 0.5 * (contract.upper - contract.lower), (10, 1))
+    fired_at = None
+    for i in range(30):
+        _, report = guard.step(shifted)
+        assert all(p < 0.05 for p in report.p_values)
+        if report.alarm:
+            fired_at = i
+            break
+    assert fired_at is not None, "a stream of out-of-distribution actions must raise an alarm"
+    assert report.detector["n_alarms"] >= 1 and report.detector["statistic"] is not None
+
+
+def test_reset_starts_a_new_episode(guard_contract):
+    contract, _ = guard_contract
+    guard = SafetyGuard(contract, "clip")
+    mid = (contract.lower + contract.upper) / 2
+    guard.step(np.tile(mid, (10, 1)))
+    far = np.tile(contract.upper, (10, 1))
+    guard.reset()
+    enforced, report = guard.step(far)  # no predecessor after reset: no velocity clamp from `mid`
+    np.testing.assert_array_equal(enforced, far)
+    assert report.chunk == 0 and report.step_start == 0 and guard.summary()["chunks"] == 1
+
+
+def test_watchdog_hold_repeats_the_last_executed_action(guard_contract):
+    contract, _ = guard_contract
+    guard = SafetyGuard(contract, "clip", executed_steps=5)
+    mid = (contract.lower + contract.upper) / 2
+    chunk = mid + np.linspace(0, 1, 10)[:, None] * 0.5 * contract.max_delta
+    enforced, _ = guard.step(chunk)
+    hold, report = guard.hold(reason="timeout", fault={"kind": "timeout"})
+    assert hold.shape == (10, contract.dim)
+    np.testing.assert_array_equal(hold, np.tile(enforced[4], (10, 1)))
+    assert report.held and report.hold_reason == "timeout" and report.to_dict()["fault"] == {"kind": "timeout"}
+
+
+def test_monitor_only_guard_passes_actions_but_never_invents_a_pose():
+    guard = SafetyGuard(None, "monitor")
+    chunk = np.arange(20.0).reshape(10, 2)
+    out, report = guard.step(chunk)
+    np.testing.assert_array_equal(out, chunk)
+    assert report.contract == "none" and report.violations == []
+    nan = np.full((10, 2), np.nan)
+    out, report = guard.step(nan)
+    assert report.held and np.isfinite(out).all()
+    np.testing.assert_array_equal(out, np.tile(chunk[-1], (10, 1)))
+    fresh = SafetyGuard(None, "monitor")
+    with pytest.raises(NoSafeActionError):
+        fresh.step(nan)
+    with pytest.raises(NoSafeActionError):
+        SafetyGuard(None, "monitor").hold(10)
+    with pytest.raises(ValueError):
+        SafetyGuard(None, "clip")
+
+
+def test_a_stored_contract_rebuilds_the_same_guard(guard_contract):
+    contract, _ = guard_contract
+    restored = Contract.from_dict(json.loads(json.dumps(contract.to_dict())))
+    a, b = SafetyGuard(contract, "clip"), SafetyGuard(restored, "clip")
+    rng = np.random.default_rng(3)
+    mid = (contract.lower + contract.upper) / 2
+    for _ in range(5):
+        chunk = mid + rng.normal(0, 2.0, size=(10, contract.dim))
+        ea, ra = a.step(chunk)
+        eb, rb = b.step(chunk)
+        np.testing.assert_array_equal(ea, eb)
+        assert ra.p_values == rb.p_values and ra.monitors == rb.monitors
+    assert MonitorConfig.from_dict(restored.metadata["monitors"]) == a._monitor_config
+
+
+def test_from_demos_reports_calibration(demos):
+    guard = SafetyGuard.from_demos(demos, alpha=0.1, mode="scale", seed=2)
+    assert guard.mode == "scale" and guard.calibration_report is not None
+    assert guard.calibration_report.alpha == 0.1
+    with pytest.raises(ValueError):
+        SafetyGuard.from_demos(demos, mode="teleport")

@@ -1,0 +1,456 @@
+"""The relay end to end: real uvicorn proxy, real openpi-client robot, real upstream fixture server."""
+
+from __future__ import annotations
+
+import contextlib
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import httpx
+import msgpack
+import numpy as np
+import pytest
+import websockets.exceptions
+import websockets.sync.client
+from openpi_client import msgpack_numpy
+from openpi_client.action_chunk_broker import ActionChunkBroker
+from openpi_client.websocket_client_policy import WebsocketClientPolicy
+
+from safecontract.proxy.contract import Contract
+from safecontract.proxy.service.config import ProxyConfig
+from safecontract.proxy.service.server import ProxyServer
+
+sys.path.insert(0, str(Path(__file__).parent))
+from upstream_fixtures import UpstreamServer, compliant_chunk  # noqa: E402
+
+# openpi-client 0.1.2 calls websockets' connect() without a context manager (protocols.md §1.1).
+pytestmark = pytest.mark.filterwarnings("ignore:connect\\(\\) must be used as a context manager:DeprecationWarning")
+
+TOKEN = "test-token-0123456789"
+AUTH = {"Authorization": f"Bearer {TOKEN}"}
+H, D = 10, 4
+MAX_DELTA = 0.1
+
+
+def box_contract() -> Contract:
+    return Contract.box(lower=-1.0, upper=1.0, max_delta=MAX_DELTA, dim=D, name="box")
+
+
+@contextlib.contextmanager
+def running(upstream: UpstreamServer, tmp_path: Path, *, contract: Contract | None = None, **overrides) -> Iterator[ProxyServer]:
+    cfile = None
+    if contract is not None:
+        cfile = tmp_path / f"{contract.name}.json"
+        contract.to_json(cfile)
+    cfg = ProxyConfig(
+        upstream=upstream.url,
+        port=0,
+        contract=str(cfile) if cfile else None,
+        token=TOKEN,
+        db_path=tmp_path / "proxy.db",
+        upstream_timeout=overrides.pop("upstream_timeout", 2.0),
+        log_level="warning",
+        **overrides,
+    )
+    with ProxyServer(cfg) as srv:
+        yield srv
+
+
+def robot(srv: ProxyServer, **kw) -> WebsocketClientPolicy:
+    return WebsocketClientPolicy(srv.ws_url, **kw)
+
+
+def close(policy: WebsocketClientPolicy) -> None:
+    policy._ws.close()
+
+
+def obs(i: int = 0) -> dict:
+    return {"state": np.full(D, 0.1 * i, dtype=np.float32), "prompt": "push the block"}
+
+
+@pytest.fixture
+def upstream() -> Iterator[UpstreamServer]:
+    with UpstreamServer(horizon=H, dim=D) as up:
+        yield up
+
+
+# ---------------------------------------------------------------------------------- happy path
+
+
+def test_metadata_is_relayed_with_a_safety_entry(upstream, tmp_path) -> None:
+    upstream.metadata = {"reset_pose": [0, -1.5, 1.5, 0], "action_horizon": H}
+    with running(upstream, tmp_path, contract=box_contract(), exec_steps=5, mode="scale") as srv:
+        policy = robot(srv)
+        meta = policy.get_server_metadata()
+        close(policy)
+    assert meta["reset_pose"] == [0, -1.5, 1.5, 0] and meta["action_horizon"] == H
+    safety = meta["safety"]
+    assert safety["contract"] == "box" and safety["mode"] == "scale" and safety["exec_steps"] == 5
+    assert safety["monitor_only"] is False and "warning" not in safety
+    assert len(safety["session_id"]) == 16 and safety["proxy_version"]
+
+
+def test_compliant_chunks_pass_unchanged_and_observations_are_forwarded_verbatim(upstream, tmp_path) -> None:
+    with running(upstream, tmp_path, contract=box_contract()) as srv:
+        policy = robot(srv)
+        for i in range(3):
+            out = policy.infer(obs(i))
+            expected = compliant_chunk(i * H, H, D, np.float32)
+            assert out["actions"].dtype == np.float32
+            np.testing.assert_array_equal(out["actions"], expected)
+            np.testing.assert_array_equal(out["safety"]["raw_actions"], expected)
+            assert out["safety"]["n_violations"] == 0 and out["safety"]["held"] is False
+            assert out["safety"]["chunk"] == i
+            assert set(out["proxy_timing"]) == {"upstream_ms", "guard_ms", "total_ms"}
+            assert out["proxy_timing"]["total_ms"] >= out["proxy_timing"]["upstream_ms"] > 0
+            assert "infer_ms" in out["server_timing"] and out["policy_timing"] == {"infer_ms": 0.5}
+        # Byte for byte what openpi-client sent.
+        assert upstream.raw_requests[-1] == msgpack_numpy.packb(obs(2))
+        sid = policy.get_server_metadata()["safety"]["session_id"]
+        detail = httpx.get(f"{srv.http_url}/v1/sessions/{sid}").json()
+        close(policy)
+    assert detail["chunks"] == 3 and detail["faulted"] is False and detail["latest_report"]["chunk"] == 2
+    assert detail["contract"] == "box" and detail["state"] == "active"
+
+
+def test_float64_upstream_dtype_is_kept(tmp_path) -> None:
+    with UpstreamServer(horizon=H, dim=D, dtype=np.float64, behavior="oob") as up:
+        with running(up, tmp_path, contract=box_contract()) as srv:
+            policy = robot(srv)
+            out = policy.infer(obs())
+            close(policy)
+    assert out["actions"].dtype == np.float64 and out["actions"][:, 0].max() <= 1.0
+
+
+@pytest.mark.parametrize("mode", ["monitor", "clip", "scale", "reject"])
+@pytest.mark.parametrize("fault", ["oob", "fast"])
+def test_out_of_bounds_and_too_fast_chunks_are_enforced_in_each_mode(upstream, tmp_path, mode, fault) -> None:
+    with running(upstream, tmp_path, contract=box_contract(), mode=mode) as srv:
+        policy = robot(srv)
+        first = policy.infer(obs(0))["actions"]  # compliant: sets the carried last action
+        upstream.behavior = fault
+        out = policy.infer(obs(1))
+        close(policy)
+    raw = out["safety"]["raw_actions"]
+    actions = out["actions"].astype(np.float64)
+    expected_kind = "bounds" if fault == "oob" else "velocity"
+    assert out["safety"]["violation_counts"].get(expected_kind, 0) > 0
+    assert out["safety"]["n_violations"] == sum(out["safety"]["violation_counts"].values())
+    assert out["actions"].shape == (H, D) and out["actions"].dtype == np.float32
+    if mode == "monitor":
+        np.testing.assert_array_equal(out["actions"], raw)
+        assert out["safety"]["held"] is False
+        return
+    assert np.all(actions <= 1.0) and np.all(actions >= -1.0)
+    path = np.vstack([first[-1:].astype(np.float64), actions])
+    assert np.all(np.abs(np.diff(path, axis=0)) <= MAX_DELTA + 1e-6)
+    if mode == "reject":
+        assert out["safety"]["held"] is True
+        np.testing.assert_array_equal(actions, np.repeat(first[-1:].astype(np.float64), H, axis=0))
+    else:
+        assert out["safety"]["held"] is False and out["safety"]["modified_steps"] > 0
+        assert not np.array_equal(out["actions"], raw)
+
+
+def test_nan_chunk_is_held_without_latching(upstream, tmp_path) -> None:
+    with running(upstream, tmp_path, contract=box_contract()) as srv:
+        policy = robot(srv)
+        first = policy.infer(obs(0))["actions"]
+        upstream.behavior = "nan"
+        out = policy.infer(obs(1))
+        assert np.isfinite(out["actions"]).all() and out["safety"]["held"] is True
+        np.testing.assert_array_equal(out["actions"], np.repeat(first[-1:], H, axis=0))
+        assert "fault" not in out["safety"]
+        assert not np.isfinite(out["safety"]["raw_actions"]).all()  # the robot can record what came in
+        upstream.behavior = "compliant"
+        again = policy.infer(obs(2))
+        close(policy)
+    assert again["safety"]["held"] is False and "fault" not in again["safety"]
+
+
+def test_broker_slices_every_leaf_through_the_proxy(upstream, tmp_path) -> None:
+    k = 4
+    upstream.stride = k
+    with running(upstream, tmp_path, contract=box_contract(), exec_steps=k) as srv:
+        inner = robot(srv)
+        broker = ActionChunkBroker(inner, action_horizon=k)
+        executed = []
+        for t in range(3 * k):
+            step = broker.infer(obs(t))
+            assert step["actions"].shape == (D,)
+            assert step["safety"]["raw_actions"].shape == (D,)
+            assert isinstance(step["safety"]["monitors"], dict) and "upstream_ms" in step["proxy_timing"]
+            executed.append(step["actions"])
+        close(inner)
+    assert len(upstream.requests) == 3
+    expected = np.vstack([compliant_chunk(c * k, H, D)[:k] for c in range(3)])
+    np.testing.assert_array_equal(np.vstack(executed), expected)
+
+
+# ---------------------------------------------------------------------------------- watchdog
+
+
+def test_upstream_timeout_holds_latches_alarms_and_reset_clears(upstream, tmp_path) -> None:
+    with running(upstream, tmp_path, contract=box_contract(), upstream_timeout=0.3) as srv:
+        policy = robot(srv)
+        sid = policy.get_server_metadata()["safety"]["session_id"]
+        first = policy.infer(obs(0))["actions"]
+        upstream.behavior, upstream.delay = "slow", 1.5
+        t0 = time.monotonic()
+        out = policy.infer(obs(1))
+        assert time.monotonic() - t0 < 1.2  # the deadline, not the upstream, decided
+        fault = out["safety"]["fault"]
+        assert fault["kind"] == "timeout" and fault["latched"] is True
+        assert out["safety"]["held"] is True and out["safety"]["hold_reason"] == "fault:timeout"
+        np.testing.assert_array_equal(out["actions"], np.repeat(first[-1:], H, axis=0))
+        assert out["actions"].dtype == np.float32 and "raw_actions" not in out["safety"]
+
+        upstream.behavior = "compliant"
+        n_requests = len(upstream.requests)
+        latched = policy.infer(obs(2))
+        assert latched["safety"]["hold_reason"] == "latched:timeout" and latched["safety"]["fault"]["kind"] == "timeout"
+        assert len(upstream.requests) == n_requests  # latched: the upstream is not contacted
+
+        detail = httpx.get(f"{srv.http_url}/v1/sessions/{sid}").json()
+        assert detail["faulted"] is True and detail["fault"]["kind"] == "timeout" and detail["alarms"] >= 1
+
+        assert httpx.post(f"{srv.http_url}/v1/sessions/{sid}/reset").status_code == 401  # token needed
+        r = httpx.post(f"{srv.http_url}/v1/sessions/{sid}/reset", headers=AUTH, timeout=10)
+        assert r.status_code == 200, r.text
+        assert r.json()["reconnected"] is True and r.json()["cleared_fault"]["kind"] == "timeout"
+        healthy = policy.infer(obs(3))
+        assert healthy["safety"]["held"] is False and "fault" not in healthy["safety"]
+        assert healthy["safety"]["chunk"] == 0  # reset started a new episode
+        close(policy)
+        srv.service.writer.flush(5.0)
+        kinds = [e["kind"] for e in httpx.get(f"{srv.http_url}/v1/audit", params={"session_id": sid}).json()["events"]]
+        metrics = httpx.get(f"{srv.http_url}/metrics").text
+    assert {"session_start", "fault", "alarm", "hold", "reset"} <= set(kinds)
+    assert 'safecontract_faults_total{kind="timeout"} 1.0' in metrics
+    assert 'safecontract_alarms_total{source="fault"} 1.0' in metrics
+
+
+def test_upstream_death_mid_episode_then_reset_only_when_it_is_back(upstream, tmp_path) -> None:
+    with running(upstream, tmp_path, contract=box_contract()) as srv:
+        policy = robot(srv)
+        sid = policy.get_server_metadata()["safety"]["session_id"]
+        first = policy.infer(obs(0))["actions"]
+        upstream.stop()
+        out = policy.infer(obs(1))
+        assert out["safety"]["fault"]["kind"] == "disconnected"
+        np.testing.assert_array_equal(out["actions"], np.repeat(first[-1:], H, axis=0))
+        r = httpx.post(f"{srv.http_url}/v1/sessions/{sid}/reset", headers=AUTH, timeout=10)
+        assert r.status_code == 503 and "latched" in r.json()["detail"]
+        assert policy.infer(obs(2))["safety"]["hold_reason"] == "latched:disconnected"
+        upstream.restart()
+        assert httpx.post(f"{srv.http_url}/v1/sessions/{sid}/reset", headers=AUTH, timeout=10).status_code == 200
+        assert "fault" not in policy.infer(obs(3))["safety"]
+        close(policy)
+
+
+def test_upstream_abort_during_request_is_a_fault(upstream, tmp_path) -> None:
+    with running(upstream, tmp_path, contract=box_contract()) as srv:
+        policy = robot(srv)
+        policy.infer(obs(0))
+        upstream.behavior = "die"
+        out = policy.infer(obs(1))
+        close(policy)
+    assert out["safety"]["fault"]["kind"] == "disconnected" and np.isfinite(out["actions"]).all()
+
+
+@pytest.mark.parametrize(
+    ("behavior", "kind"),
+    [("garbage", "invalid_response"), ("no_actions", "invalid_response"), ("bad_actions", "invalid_response"),
+     ("text_error", "upstream_error")],
+)
+def test_invalid_upstream_answers_are_faults_without_leaking_internals(upstream, tmp_path, behavior, kind) -> None:
+    with running(upstream, tmp_path, contract=box_contract()) as srv:
+        policy = robot(srv)
+        policy.infer(obs(0))
+        upstream.behavior = behavior
+        out = policy.infer(obs(1))
+        close(policy)
+    fault = out["safety"]["fault"]
+    assert fault["kind"] == kind and "secret" not in fault["message"] and "Traceback" not in fault["message"]
+    assert out["actions"].shape == (H, D) and np.isfinite(out["actions"]).all()
+
+
+def test_fault_on_the_first_chunk_holds_at_the_contract_midpoint(upstream, tmp_path) -> None:
+    upstream.behavior, upstream.delay = "slow", 1.0
+    contract = Contract.box(lower=[0.0, -2.0, 1.0, -1.0], upper=[2.0, 0.0, 3.0, 1.0], max_delta=MAX_DELTA, name="offset")
+    with running(upstream, tmp_path, contract=contract, upstream_timeout=0.2) as srv:
+        policy = robot(srv)
+        out = policy.infer(obs(0))
+        close(policy)
+    # No last action yet: SafetyGuard's documented rule (contract midpoint); H from the metadata.
+    assert out["actions"].shape == (H, D) and out["actions"].dtype == np.float32
+    np.testing.assert_allclose(out["actions"], np.tile([1.0, -1.0, 2.0, 0.0], (H, 1)))
+    assert out["safety"]["fault"]["kind"] == "timeout"
+
+
+def test_proxy_answers_robot_pings_while_waiting_on_the_upstream(upstream, tmp_path) -> None:
+    upstream.behavior, upstream.delay = "slow", 1.0
+    with running(upstream, tmp_path, contract=box_contract(), upstream_timeout=5.0) as srv:
+        with websockets.sync.client.connect(srv.ws_url, compression=None, max_size=None) as ws:
+            msgpack_numpy.unpackb(ws.recv())
+            ws.send(msgpack_numpy.packb(obs()))
+            t0 = time.monotonic()
+            pong = ws.ping()
+            assert pong.wait(0.8), "no pong while the upstream was busy"
+            pong_s = time.monotonic() - t0
+            reply = msgpack_numpy.unpackb(ws.recv(timeout=5))
+            assert time.monotonic() - t0 > 0.8 > pong_s
+    assert "fault" not in reply["safety"]
+
+
+def test_monitor_only_without_contract_warns_and_passes_chunks(upstream, tmp_path) -> None:
+    upstream.behavior = "oob"
+    with running(upstream, tmp_path, contract=None, mode="clip") as srv:
+        policy = robot(srv)
+        safety = policy.get_server_metadata()["safety"]
+        out = policy.infer(obs())
+        upstream.behavior = "nan"
+        nan_out = policy.infer(obs())
+        close(policy)
+    assert safety["monitor_only"] is True and safety["mode"] == "monitor" and safety["contract"] is None
+    assert "NOT" in safety["warning"] and "--contract" in safety["warning"]
+    np.testing.assert_array_equal(out["actions"], out["safety"]["raw_actions"])  # nothing enforced
+    assert nan_out["safety"]["held"] is True and np.isfinite(nan_out["actions"]).all()
+
+
+# ---------------------------------------------------------------------------------- robot-side errors
+
+_ND = b"__ndarray__"
+
+
+def _arr(data: bytes, dtype: str, shape: list, extra: dict | None = None) -> dict:
+    return {_ND: True, b"data": data, b"dtype": dtype, b"shape": shape, **(extra or {})}
+
+
+def _nested(depth: int) -> list:
+    value: list = [1]
+    for _ in range(depth):
+        value = [value]
+    return value
+
+
+def _frame(value) -> bytes:
+    return msgpack.packb(value, use_bin_type=True)
+
+
+MALFORMED: dict[str, bytes | str] = {
+    "text frame": "hello",
+    "not msgpack": b"\xc1\xc1\xc1",
+    "truncated": _frame({"state": _arr(b"\x00" * 16, "<f4", [4])})[:-3],
+    "trailing bytes": _frame({"a": 1}) + b"\x00",
+    "not a map": _frame([1, 2, 3]),
+    "ext type": msgpack.packb({"a": msgpack.ExtType(1, b"x")}),
+    "too deep": _frame({"a": _nested(40)}),
+    "int map key": _frame({1: 2}),
+    "object dtype": {"state": _arr(b"\x00" * 8, "|O", [1])},
+    "complex dtype": {"state": _arr(b"\x00" * 16, "<c16", [1])},
+    "extra ndarray key": {"state": _arr(b"\x00" * 4, "<f4", [1], {b"x": 1})},
+    "marker not true": {"state": {_ND: 1, b"data": b"\x00" * 4, b"dtype": "<f4", b"shape": [1]}},
+    "data not bin": {"state": _arr("abcd", "<f4", [1])},
+    "dtype not str": {"state": _arr(b"\x00" * 4, b"<f4", [1])},
+    "shape not list": {"state": _arr(b"\x00" * 4, "<f4", 1)},
+    "negative dim": {"state": _arr(b"", "<f4", [-1])},
+    "bool dim": {"state": _arr(b"\x00" * 4, "<f4", [True])},
+    "rank too large": {"state": _arr(b"\x00" * 4, "<f4", [1] * 9)},
+    "dimension too large": {"state": _arr(b"", "<f4", [1 << 27, 0])},
+    "too many elements": {"state": _arr(b"", "<f4", [1 << 14, 1 << 14])},
+    "buffer too short": {"state": _arr(b"\x00" * 4, "<f4", [4])},
+    "buffer too long": {"state": _arr(b"\x00" * 20, "<f4", [4])},
+    "bool bytes": {"state": _arr(b"\x02", "|b1", [1])},
+    "bad unicode": {"state": _arr(b"\x00\xd8\x00\x00", "<U1", [1])},
+    "npgeneric mismatch": {"x": {b"__npgeneric__": True, b"data": "str", b"dtype": "<i4"}},
+    "npgeneric out of range": {"x": {b"__npgeneric__": True, b"data": 300, b"dtype": "|u1"}},
+}
+
+
+def _encode_malformed(value: bytes | str | dict) -> bytes | str:
+    return _frame(value) if isinstance(value, dict) else value
+
+
+@pytest.fixture(scope="module")
+def shared_proxy(tmp_path_factory) -> Iterator[tuple[UpstreamServer, ProxyServer]]:
+    tmp = tmp_path_factory.mktemp("malformed")
+    with UpstreamServer(horizon=H, dim=D) as up:
+        with running(up, tmp, contract=box_contract(), max_frame_bytes=1 << 20) as srv:
+            yield up, srv
+
+
+@pytest.mark.parametrize("case", list(MALFORMED))
+def test_malformed_robot_frame_closes_only_that_connection(shared_proxy, case) -> None:
+    up, srv = shared_proxy
+    bystander = robot(srv)  # another robot, mid-episode
+    bystander.infer(obs(0))
+    n_before = len(up.raw_requests)
+    with websockets.sync.client.connect(srv.ws_url, compression=None, max_size=None) as ws:
+        msgpack_numpy.unpackb(ws.recv())
+        ws.send(_encode_malformed(MALFORMED[case]))
+        error = ws.recv(timeout=5)
+        assert isinstance(error, str) and error.startswith("invalid observation")
+        assert "Traceback" not in error and len(error) < 200
+        with pytest.raises(websockets.exceptions.ConnectionClosedError) as closed:
+            ws.recv(timeout=5)
+        assert closed.value.rcvd.code == 1011
+    assert len(up.raw_requests) == n_before + 0  # never forwarded
+    assert "fault" not in bystander.infer(obs(1))["safety"]  # unaffected
+    close(bystander)
+
+
+def test_oversized_frame_gets_the_openpi_error(shared_proxy) -> None:
+    _, srv = shared_proxy
+    with websockets.sync.client.connect(srv.ws_url, compression=None, max_size=None) as ws:
+        ws.recv()
+        ws.send(_frame({"img": _arr(b"\x00" * (1 << 20), "|u1", [1 << 20])}))
+        assert ws.recv(timeout=5) == "invalid observation: frame too large"
+        with pytest.raises(websockets.exceptions.ConnectionClosedError) as closed:
+            ws.recv(timeout=5)
+        assert closed.value.rcvd.code == 1011
+
+
+def test_healthz_like_openpi(shared_proxy) -> None:
+    _, srv = shared_proxy
+    r = httpx.get(f"{srv.http_url}/healthz")
+    assert r.status_code == 200 and r.text == "OK\n"
+
+
+def test_websocket_accepted_on_any_path(shared_proxy) -> None:
+    _, srv = shared_proxy
+    policy = WebsocketClientPolicy(srv.ws_url + "/some/deep/path")
+    assert "safety" in policy.get_server_metadata()
+    assert policy.infer(obs())["actions"].shape == (H, D)
+    close(policy)
+
+
+# ---------------------------------------------------------------------------------- connection refusals
+
+
+def test_robot_token_required_when_configured(upstream, tmp_path) -> None:
+    with running(upstream, tmp_path, contract=box_contract(), require_robot_token=True) as srv:
+        for key in (None, "wrong-token-xxxxxxxx"):
+            with pytest.raises(websockets.exceptions.InvalidStatus) as err:
+                robot(srv, api_key=key)
+            assert err.value.response.status_code == 401
+        policy = robot(srv, api_key=TOKEN)
+        assert policy.infer(obs())["actions"].shape == (H, D)
+        close(policy)
+        metrics = httpx.get(f"{srv.http_url}/metrics").text
+    assert 'safecontract_auth_failures_total{reason="missing",surface="ws"} 1.0' in metrics
+    assert 'safecontract_auth_failures_total{reason="invalid",surface="ws"} 1.0' in metrics
+    # the robot's token is ours: it is not passed on to the upstream
+    assert len(upstream.requests) == 1
+
+
+def test_unreachable_upstream_refuses_the_robot_with_503(tmp_path) -> None:
+    up = UpstreamServer(horizon=H, dim=D).start()
+    up.stop()  # a port that nothing listens on any more
+    with running(up, tmp_path, contract=box_contract(), upstream_connect_timeout=1.0) as srv:
+        with pytest.raises(websockets.exceptions.InvalidStatus) as err:
+            robot(srv)
+        assert err.value.response.status_code == 503
+        assert b"upstream" in err.value.response.body
