@@ -104,6 +104,7 @@ def sequential(direct_url: str, proxy_url: str, reqs: list[dict], warmup: int, b
             c.infer(r)
     times: dict[str, list[float]] = {"direct": [], "proxy": []}
     overhead: list[float] = []
+    guard: list[float] = []
     for b0 in range(0, len(reqs), block):
         for name in ("direct", "proxy"):
             c = clients[name]
@@ -114,9 +115,16 @@ def sequential(direct_url: str, proxy_url: str, reqs: list[dict], warmup: int, b
                 if name == "proxy":
                     pt = out["proxy_timing"]
                     overhead.append(pt["total_ms"] - pt["upstream_ms"])
+                    guard.append(pt["guard_ms"])
     for c in clients.values():
         c._ws.close()
-    return {"direct": _stats(times["direct"]), "proxy": _stats(times["proxy"]), "proxy_internal": _stats(overhead)}
+    return {
+        "direct": _stats(times["direct"]),
+        "proxy": _stats(times["proxy"]),
+        "proxy_internal": _stats(overhead),
+        "guard_step": _stats(guard),
+        "proxy_internal_without_guard": _stats([o - g for o, g in zip(overhead, guard)]),
+    }
 
 
 def concurrent(url: str, reqs: list[dict], sessions: int, hz: float, duration: float) -> dict[str, Any]:
@@ -179,7 +187,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             [
                 "--upstream", f"ws://127.0.0.1:{echo_port}",
                 "--contract", str(tmp / "bench.json"),
-                "--mode", "clip",
+                "--mode", args.mode,
+                *(["--exec-steps", str(args.exec_steps)] if args.exec_steps else []),
                 "--db", str(tmp / "bench.db"),
                 "--log-level", "warning",
             ],
@@ -192,7 +201,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         conc_proxy = concurrent(proxy_url, reqs, args.sessions, args.hz, args.duration)
         return {
             "chunk": [H, D],
-            "contract": {"conformal": "conformal" in contract.metadata, "mode": "clip", "n_demo_episodes": len(demos)},
+            "contract": {"conformal": "conformal" in contract.metadata, "mode": args.mode, "exec_steps": args.exec_steps,
+                         "n_demo_episodes": len(demos)},
             "sequential": {**seq, "added_median_ms": seq["proxy"]["median_ms"] - seq["direct"]["median_ms"],
                            "added_p99_ms": seq["proxy"]["p99_ms"] - seq["direct"]["p99_ms"]},
             "concurrent": {
@@ -215,11 +225,15 @@ def _print(res: dict[str, Any]) -> None:
         return f"  {name:<24} n={s['n']:>6}  median {s['median_ms']:7.3f} ms  p99 {s['p99_ms']:7.3f} ms  max {s['max_ms']:8.2f} ms"
 
     s, c = res["sequential"], res["concurrent"]
-    print(f"SafeContract proxy benchmark: (50, 14) float32 chunks, calibrated contract, clip, all monitors; {res['cpus']} CPUs")
+    c0 = res["contract"]
+    print(f"SafeContract proxy benchmark: (50, 14) float32 chunks, calibrated contract, mode {c0['mode']}, "
+          f"exec_steps {c0['exec_steps'] or 'all'}, all monitors; {res['cpus']} CPUs")
     print("sequential (one robot, back to back):")
     print(row("direct", s["direct"]))
     print(row("through proxy", s["proxy"]))
     print(row("proxy in-process time", s["proxy_internal"]))
+    print(row("  of which guard.step", s["guard_step"]))
+    print(row("  of which the rest", s["proxy_internal_without_guard"]))
     print(f"  added latency: median {s['added_median_ms']:+.3f} ms (target <= 0.5), p99 {s['added_p99_ms']:+.3f} ms (target <= 2)")
     print(f"concurrent ({c['sessions']} robots at {c['hz']:g} Hz for {c['duration_s']:g} s each path):")
     print(row("direct", c["direct"]))
@@ -236,6 +250,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--hz", type=float, default=10.0)
     p.add_argument("--duration", type=float, default=10.0, help="seconds per path (concurrent part)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--mode", choices=["monitor", "clip", "scale", "reject"], default="clip")
+    p.add_argument("--exec-steps", type=int, default=None, help="proxy --exec-steps (default: all 50)")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     args = p.parse_args(argv)
     res = run(args)

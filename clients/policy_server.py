@@ -16,7 +16,9 @@ Wire behaviour, matching openpi's `WebsocketPolicyServer` where it is sound:
 
 Differences from openpi, on purpose: inference runs in a worker thread (`asyncio.to_thread`) so
 keepalive pings are answered during slow inference; calls into the policy are serialised by a lock
-(policies are stateful and not thread-safe), so concurrent clients are served one chunk at a time;
+(policies are stateful and not thread-safe), so concurrent clients of a *shared* policy are served
+one chunk at a time; given a factory, every connection gets its own policy instance (episode state
+never leaks between robots); several policies can be served by URL path (`routes`);
 incoming frames are bounded by `WireLimits.max_frame_bytes` (openpi: unbounded) and fully
 validated; an optional `api_key` makes the server require `Authorization: Api-Key <key>` (openpi
 sends the header but never checks it).
@@ -31,6 +33,8 @@ import http
 import logging
 import threading
 import time
+import urllib.parse
+from collections.abc import Callable, Mapping
 from typing import Any
 
 import numpy as np
@@ -41,7 +45,7 @@ from websockets.http11 import Request, Response
 from safecontract.clients.policies.base import ChunkPolicy, PolicyDisconnect, PolicyInputError, as_chunk
 from safecontract.clients.wire import DEFAULT_LIMITS, DecodeError, WireLimits, packb, unpackb
 
-__all__ = ["PolicyServer", "PolicyServerThread", "serve", "start_policy_server"]
+__all__ = ["PolicyServer", "PolicyServerThread", "PolicySource", "serve", "start_policy_server"]
 
 log = logging.getLogger(__name__)
 
@@ -70,38 +74,103 @@ def _is_true(value: Any) -> bool:
     return value is True or isinstance(value, np.bool_) and bool(value)
 
 
+PolicySource = ChunkPolicy | Callable[[], ChunkPolicy]
+"""A policy instance (shared by every connection, calls serialised) or a zero-argument factory
+(one fresh instance per connection: the right choice for stateful policies and concurrent robots)."""
+
+
+class _Route:
+    """One served policy: its metadata frame and where connections get their policy from."""
+
+    def __init__(self, path: str, source: PolicySource, metadata_extra: dict | None) -> None:
+        if isinstance(source, ChunkPolicy) and not isinstance(source, type):
+            self.shared: ChunkPolicy | None = source
+            self.factory: Callable[[], ChunkPolicy] | None = None
+            probe = source
+        elif callable(source):
+            self.shared, self.factory = None, source
+            probe = source()  # one instance up front: validates the spec and gives the metadata
+            if not isinstance(probe, ChunkPolicy):
+                raise ValueError(f"policy factory for {path!r} did not return a ChunkPolicy")
+        else:
+            raise ValueError(f"policy for {path!r} must be a ChunkPolicy or a factory returning one")
+        self.path = path
+        self.metadata = {**dict(probe.metadata), **(metadata_extra or {})}
+        for key in ("policy", "action_dim", "action_horizon"):
+            if key not in self.metadata:
+                raise ValueError(f"policy metadata lacks {key!r} (see ChunkPolicy in clients/policies/base.py)")
+        self.metadata_frame = packb(self.metadata)  # fails early if metadata is not msgpack-safe
+        self.horizon = int(self.metadata["action_horizon"])
+        self.dim = int(self.metadata["action_dim"])
+        self._spare: ChunkPolicy | None = probe if self.factory is not None else None
+        self.lock = asyncio.Lock()
+
+    def connection_policy(self) -> tuple[ChunkPolicy, asyncio.Lock]:
+        """The policy (and the lock serialising calls into it) for a new connection."""
+        if self.shared is not None:
+            return self.shared, self.lock
+        policy, self._spare = (self._spare, None) if self._spare is not None else (self.factory(), None)
+        return policy, asyncio.Lock()
+
+
+def _normalise_path(path: str) -> str:
+    path = path.split("?", 1)[0]
+    return "/" + urllib.parse.unquote(path).strip("/")
+
+
 class PolicyServer:
-    """Serves one ChunkPolicy over the openpi protocol. Use `start()` / `stop()` inside a running
+    """Serves ChunkPolicies over the openpi protocol. Use `start()` / `stop()` inside a running
     event loop, or `PolicyServerThread` / `serve()` from synchronous code.
 
+    policy: a ChunkPolicy instance (shared by all connections; calls serialised) or a factory
+        (a fresh instance per connection, so concurrent robots never share episode state).
+    routes: more policies by URL path, e.g. {"/pusht-expert+noise": factory}. Without routes the
+        policy answers on **any** path (openpi behaviour); with routes, `policy` answers on "/"
+        only and an unknown path gets an error frame listing the served paths.
     host/port: bind address; port 0 picks a free port (read `.port` after `start()`).
     limits: decoder limits for incoming observations (also the WebSocket max_size).
     api_key: if set, the upgrade must carry `Authorization: Api-Key <api_key>` (else 401).
-    metadata_extra: merged into the metadata frame (e.g. deployment info); JSON/msgpack-safe.
+    metadata_extra: merged into every metadata frame (e.g. deployment info); JSON/msgpack-safe.
     """
 
-    def __init__(self, policy: ChunkPolicy, host: str = "127.0.0.1", port: int = 0, *,
+    def __init__(self, policy: PolicySource, host: str = "127.0.0.1", port: int = 0, *,
+                 routes: Mapping[str, PolicySource] | None = None,
                  limits: WireLimits = DEFAULT_LIMITS, api_key: str | None = None,
                  metadata_extra: dict | None = None) -> None:
-        self.policy = policy
         self.host = host
         self.requested_port = int(port)
         self.limits = limits
         self.api_key = api_key
-        self.metadata = {**dict(policy.metadata), **(metadata_extra or {})}
-        self._metadata_frame = packb(self.metadata)  # fails early if metadata is not msgpack-safe
-        self._horizon = int(self.metadata["action_horizon"])
-        self._dim = int(self.metadata["action_dim"])
-        self._lock = asyncio.Lock()
+        self._default = _Route("/", policy, metadata_extra)
+        self._routes: dict[str, _Route] = {}
+        for path, source in (routes or {}).items():
+            norm = _normalise_path(path)
+            if norm == "/" or norm in self._routes:
+                raise ValueError(f"duplicate or root route path {path!r}")
+            self._routes[norm] = _Route(norm, source, metadata_extra)
+        self.policy = self._default.shared if self._default.shared is not None else None
+        self.metadata = self._default.metadata
         self._server: Server | None = None
         self.port: int | None = None
         self.requests_served = 0
+
+    @property
+    def paths(self) -> list[str]:
+        """The URL paths served ("/" first)."""
+        return ["/", *self._routes]
+
+    def _route_for(self, path: str) -> _Route | None:
+        if not self._routes:
+            return self._default
+        norm = _normalise_path(path)
+        return self._default if norm == "/" else self._routes.get(norm)
 
     # ------------------------------------------------------------------------------ lifecycle
 
     async def start(self) -> None:
         """Bind and start accepting connections (returns once listening)."""
-        self._lock = asyncio.Lock()  # bind the lock to the running loop
+        for route in (self._default, *self._routes.values()):
+            route.lock = asyncio.Lock()  # bind the locks to the running loop
         self._server = await ws_serve(
             self._handler, self.host, self.requested_port,
             compression=None, max_size=self.limits.max_frame_bytes,
@@ -109,7 +178,8 @@ class PolicyServer:
         )
         sockets = list(self._server.sockets)
         self.port = int(sockets[0].getsockname()[1])
-        log.info("policy server %r listening on ws://%s:%d", self.metadata.get("policy"), self.host, self.port)
+        log.info("policy server %r listening on ws://%s:%d (paths: %s)", self.metadata.get("policy"),
+                 self.host, self.port, ", ".join(self.paths))
 
     async def stop(self) -> None:
         """Stop listening and close open connections (code 1001)."""
@@ -149,14 +219,26 @@ class PolicyServer:
 
     async def _handler(self, ws: ServerConnection) -> None:
         peer = ws.remote_address
-        log.info("connection from %s", peer)
+        path = ws.request.path if ws.request is not None else "/"
+        route = self._route_for(path)
+        if route is None:
+            log.warning("connection from %s for unknown path %r", peer, path)
+            await self._send_error(ws, f"no policy at path {path!r}; served paths: {', '.join(self.paths)}")
+            return
+        log.info("connection from %s on %s", peer, route.path)
         try:
-            await ws.send(self._metadata_frame)
+            policy, lock = await asyncio.to_thread(route.connection_policy)
+        except Exception:
+            log.exception("could not create the policy for %s", peer)
+            await self._send_error(ws, "internal policy error; see the policy server log")
+            return
+        try:
+            await ws.send(route.metadata_frame)
             prev_total_ms: float | None = None
             while True:
                 t_start = time.perf_counter()
                 message = await ws.recv()
-                response = await self._respond(message, prev_total_ms)
+                response = await self._respond(route, policy, lock, message, prev_total_ms)
                 await ws.send(packb(response))
                 prev_total_ms = (time.perf_counter() - t_start) * 1000.0
         except ConnectionClosed:
@@ -179,7 +261,8 @@ class PolicyServer:
             await ws.send(text)
             await ws.close(1011, _CLOSE_REASON)
 
-    async def _respond(self, message: str | bytes, prev_total_ms: float | None) -> dict:
+    async def _respond(self, route: _Route, policy: ChunkPolicy, lock: asyncio.Lock, message: str | bytes,
+                       prev_total_ms: float | None) -> dict:
         if isinstance(message, str):
             raise _RequestError("bad observation: expected a binary msgpack frame, got text")
         try:
@@ -190,9 +273,9 @@ class PolicyServer:
             raise _RequestError("bad observation: expected a map with str keys")
         reset = _is_true(obs.pop("reset", False))
         seed = _parse_seed(obs.pop("seed", None))
-        async with self._lock:
+        async with lock:
             t0 = time.perf_counter()
-            actions, policy_ms = await asyncio.to_thread(self._infer, obs, reset, seed)
+            actions, policy_ms = await asyncio.to_thread(self._infer, route, policy, obs, reset, seed)
             infer_ms = (time.perf_counter() - t0) * 1000.0
         self.requests_served += 1
         server_timing = {"infer_ms": infer_ms}
@@ -200,17 +283,19 @@ class PolicyServer:
             server_timing["prev_total_ms"] = prev_total_ms
         return {"actions": actions, "server_timing": server_timing, "policy_timing": {"infer_ms": policy_ms}}
 
-    def _infer(self, obs: dict, reset: bool, seed: int | None) -> tuple[np.ndarray, float]:
+    @staticmethod
+    def _infer(route: _Route, policy: ChunkPolicy, obs: dict, reset: bool,
+               seed: int | None) -> tuple[np.ndarray, float]:
         """Worker thread: optional reset, then inference. Returns (chunk, policy ms)."""
         if reset:
-            self.policy.reset(seed)
+            policy.reset(seed)
         t0 = time.perf_counter()
         try:
-            raw = self.policy.infer(obs)
+            raw = policy.infer(obs)
         except PolicyInputError as exc:
             raise _RequestError(f"bad observation: {exc}") from exc
         policy_ms = (time.perf_counter() - t0) * 1000.0
-        return as_chunk(raw, self._horizon, self._dim), policy_ms
+        return as_chunk(raw, route.horizon, route.dim), policy_ms
 
 
 @contextlib.asynccontextmanager
@@ -231,7 +316,7 @@ class PolicyServerThread:
         client = WebsocketClientPolicy(srv.host, srv.port)
     """
 
-    def __init__(self, policy: ChunkPolicy, host: str = "127.0.0.1", port: int = 0, *,
+    def __init__(self, policy: PolicySource, host: str = "127.0.0.1", port: int = 0, *,
                  start_timeout_s: float = 30.0, **kwargs: Any) -> None:
         self.server = PolicyServer(policy, host, port, **kwargs)
         self.host = host
@@ -299,7 +384,7 @@ class PolicyServerThread:
         self.stop()
 
 
-def serve(policy: ChunkPolicy, host: str = "127.0.0.1", port: int = 8000, **kwargs: Any) -> None:
+def serve(policy: PolicySource, host: str = "127.0.0.1", port: int = 8000, **kwargs: Any) -> None:
     """Serve `policy` until SIGINT/SIGTERM (blocking)."""
     import signal
 
@@ -308,6 +393,8 @@ def serve(policy: ChunkPolicy, host: str = "127.0.0.1", port: int = 8000, **kwar
         await server.start()
         print(f"serving {server.metadata.get('policy')!r} on {server.url} (healthz: http://{server.url[5:]}/healthz)",
               flush=True)
+        for path in server.paths[1:]:
+            print(f"  and {path} on {server.url}{path}", flush=True)
         stop = asyncio.Event()
         loop = asyncio.get_running_loop()
         for sig in (signal.SIGINT, signal.SIGTERM):

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import functools
 import os
 import sys
 
@@ -38,6 +39,8 @@ examples:
   safecontract policy-server --policy pusht-expert+quantize+stall --seed 3
   safecontract policy-server --policy sine --horizon 50 --fault noise:sigma=25,spike:p=0.02
   safecontract policy-server --policy ./checkpoints/act_pusht --horizon 8
+  safecontract policy-server --policy pusht-expert --policy pusht-expert+noise:sigma=25
+      (one server, two policies: ws://127.0.0.1:8000/pusht-expert+noise:sigma=25 ...)
 
 An observation may carry "reset": true (and "seed": int) to reset the policy at an episode start.
 """
@@ -51,7 +54,13 @@ def register(sub: argparse._SubParsersAction) -> None:
         epilog=_EPILOG,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("--policy", required=True, metavar="NAME_OR_PATH", help="policy spec (see above)")
+    p.add_argument("--policy", required=True, action="append", metavar="NAME_OR_PATH",
+                   help="policy spec (see above). Repeat to serve several policies from one server: "
+                   "each is served at ws://HOST:PORT/SPEC, and the first also at /")
+    p.add_argument("--shared-instance", action="store_true",
+                   help="serve every connection from ONE policy instance (calls serialised). Default: "
+                   "a fresh instance per connection, so concurrent robots never share episode state; "
+                   "use this for large checkpoints that are slow to load, with one robot at a time")
     p.add_argument("--host", default="127.0.0.1",
                    help="bind address (default 127.0.0.1; use 0.0.0.0 to accept remote robots)")
     p.add_argument("--port", type=int, default=8000, help="TCP port (default 8000; 0 picks a free one)")
@@ -83,14 +92,21 @@ def run(args: argparse.Namespace) -> int:
     if not 0 <= args.port <= 65535:
         print(f"error: --port must be in [0, 65535], got {args.port}", file=sys.stderr)
         return 2
+
+    def source(spec: str):
+        build = functools.partial(make_policy, spec, faults=args.fault, seed=args.seed, horizon=args.horizon,
+                                  executed_steps=args.executed_steps, device=args.device)
+        return build() if args.shared_instance else build
+
     try:
-        policy = make_policy(args.policy, faults=args.fault, seed=args.seed, horizon=args.horizon,
-                             executed_steps=args.executed_steps, device=args.device)
+        sources = [source(spec) for spec in args.policy]
+        routes = {f"/{spec}": src for spec, src in zip(args.policy, sources, strict=True)} if len(sources) > 1 else None
+        # The server builds one instance per route up front, so a bad spec fails here, not on the
+        # first connection.
+        serve(sources[0], args.host, args.port, api_key=args.api_key, routes=routes)
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    try:
-        serve(policy, args.host, args.port, api_key=args.api_key)
     except OSError as exc:  # e.g. port in use
         print(f"error: cannot serve on {args.host}:{args.port}: {exc}", file=sys.stderr)
         return 1

@@ -46,7 +46,8 @@ def session_tab(view: SessionView) -> rrb.Container:
         rrb.TimeSeriesView(origin=p.action(label), contents="$origin", name=label) for label in view.action_labels
     ] or [rrb.TimeSeriesView(origin=f"{p.root}/actions", name="actions")]
     monitors = [
-        rrb.TimeSeriesView(origin=p.monitor(name), contents="$origin", name=name) for name in view.monitor_names
+        rrb.TimeSeriesView(origin=p.monitor(name), contents="$origin", name=name, plot_legend=rrb.PlotLegend(visible=False))
+        for name in view.monitor_names
     ] or [rrb.TimeSeriesView(origin=f"{p.root}/monitors", name="monitors")]
     detector = rrb.Vertical(
         rrb.TimeSeriesView(origin=p.p_value, contents="$origin", name="conformal p-value"),
@@ -67,7 +68,7 @@ def session_tab(view: SessionView) -> rrb.Container:
         _grid(actions, "Actions: raw / enforced / bounds"),
         rrb.Horizontal(*middle, column_shares=[2, 1.4] + ([1] if view.has_camera else [])),
         rrb.TextLogView(origin=p.log, contents="$origin", name="Log"),
-        row_shares=[3, 2.2, 1.1],
+        row_shares=[3, 3, 1.5],
         name=view.title,
     )
 
@@ -83,6 +84,7 @@ def build_blueprint(sessions: Sequence[SessionView]) -> rrb.Blueprint:
         root,
         rrb.BlueprintPanel(state="collapsed"),
         rrb.SelectionPanel(state="collapsed"),
-        rrb.TimePanel(state="collapsed"),
+        # The session-global step is the natural x axis; "following" keeps a live view at the newest data.
+        rrb.TimePanel(state="collapsed", timeline="step", play_state="following"),
         auto_views=False,
     )

@@ -106,6 +106,7 @@ class _Session:
     last_chunk: int | None = None  # the guard's (episode-relative) index of the last chunk seen
     last_g_chunk: int = -1
     last_g_start: int = 0
+    last_k: int = 0  # executed steps of the last chunk
     dim: int | None = None
     names: list[str] = field(default_factory=list)
     groups: list[list[int]] = field(default_factory=list)
@@ -193,6 +194,7 @@ class RerunSink:
         self._procs: list[ViewerProcess] = []
         self._closed = False
         self._spawn_url: str | None = None
+        self._stop_deadline = math.inf
 
         # Worker-thread state (never touched by other threads once started).
         self._rec: rr.RecordingStream | None = None
@@ -244,22 +246,24 @@ class RerunSink:
             raise
         return self
 
-    def close(self, timeout_s: float = 10.0) -> None:
-        """Drain what is queued (up to half of ``timeout_s``), flush every output, stop viewers.
+    def close(self, timeout_s: float = 15.0) -> None:
+        """Drain what is queued (up to 3 s), flush and finalise every output, stop the web viewer.
 
-        Idempotent. The web viewer process is stopped; a ``spawn`` viewer window stays open.
+        Idempotent; returns within about ``timeout_s``. A gRPC peer that never answered costs the
+        SDK's own ~5 s final connection attempt before the .rrd files are finalised, hence the
+        default. A ``spawn`` viewer window stays open (it is the user's).
         """
         if self._closed:
             return
         self._closed = True
         if self._sub is not None:
             self._sub.close()  # unsubscribe: the relay's later events no longer reach this queue
-        self._stop_deadline = time.monotonic() + timeout_s / 2
+        self._stop_deadline = time.monotonic() + min(3.0, timeout_s / 4)
         self._stop.set()
         if self._thread is not None:
             self._thread.join(timeout_s)
             if self._thread.is_alive():
-                log.error("Rerun sink worker did not stop within %.1f s; abandoning it", timeout_s)
+                log.error("Rerun sink worker did not stop within %.1f s; abandoning it (outputs may be incomplete)", timeout_s)
         for proc in self._procs:
             proc.stop()
 
@@ -347,7 +351,7 @@ class RerunSink:
             return
         try:
             self._send_rows()
-            rec.flush(timeout_sec=3.0)
+            rec.flush(timeout_sec=2.0)
         except Exception as exc:  # a dead viewer: flush times out; the file sinks are still complete
             log.warning("Rerun sink: flush incomplete at close: %s", exc)
         try:
@@ -545,7 +549,7 @@ class RerunSink:
         k = max(0, min(k, horizon))
         g_chunk = st.chunk_base + idx
         g_start = st.step_base + int(rep.get("step_start", st.next_step - st.step_base))
-        st.last_chunk, st.last_g_chunk, st.last_g_start = idx, g_chunk, g_start
+        st.last_chunk, st.last_g_chunk, st.last_g_start, st.last_k = idx, g_chunk, g_start, k
         st.next_step = max(st.next_step, g_start + k)
         last_step = g_start + max(k - 1, 0)
         wall = ev.time
@@ -611,11 +615,14 @@ class RerunSink:
             self._style(entity, rr.SeriesPoints(names=[kind], colors=[color], markers=["cross"], marker_sizes=[4.0]))
             self._add(entity, step, chunk, ev.time, np.array([float(joint)]))
             name = st.names[joint] if 0 <= joint < len(st.names) else ("all" if joint < 0 else str(joint))
+            index = int(v.get("index", 0))
+            # The guard checks all H raw steps; only the first K reach the robot.
+            proposed = " (proposed, not executed)" if index >= st.last_k else ""
             self._text(
                 st, step, chunk, ev.time, _LEVEL_WARN,
                 f"violation {kind}: joint {name} ({joint}) value={_num(v.get('value')):.6g} "
                 f"limit={_num(v.get('limit')):.6g} magnitude={_num(v.get('magnitude')):.3g} "
-                f"(chunk {v.get('chunk')}, step {v.get('step')}, episode {st.episode})",
+                f"(chunk {v.get('chunk')}, step {v.get('step')}, episode {st.episode}){proposed}",
             )
         total = int(p.get("total", len(listed)))
         if total > len(listed):

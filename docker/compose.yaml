@@ -3,19 +3,25 @@
 #   export SAFECONTRACT_TOKEN="$(python3 -c 'import secrets; print(secrets.token_urlsafe(32))')"
 #   docker compose -f docker/compose.yaml up --build          # runs the episodes, then the robot exits
 #   docker compose -f docker/compose.yaml --profile viewer up -d viewer   # Rerun web viewer on :9090
-#   docker compose -f docker/compose.yaml -f docker/compose.gpu.yaml up --build   # policy on an NVIDIA GPU
+#   docker compose -f docker/compose.yaml -f docker/compose.gpu.yaml up --build   # LeRobot policy on a GPU
 #
-# Start order is health-gated: the proxy starts once the policy server answers /healthz, the robot
-# once the proxy does. Only the proxy (and the viewer) are published, on 127.0.0.1 unless
-# SAFECONTRACT_BIND says otherwise; the policy server is reachable only from inside the network,
-# so a robot cannot bypass the proxy. The store and the recordings live on named volumes.
+# Order, each step gated on the previous one:
+#   demos    (one-shot) records PushT scripted-expert demonstrations to the data volume
+#   contract (one-shot) calibrates the contract from them (split conformal) -> /data/pusht-contract.json
+#   policy   the policy server; healthy once GET /healthz answers
+#   proxy    starts when policy is healthy and the contract exists; healthy once its /healthz answers
+#   sim      the simulated robot, started when the proxy is healthy; runs the episodes and exits
+# Only the proxy (and the viewer) are published, on 127.0.0.1 unless SAFECONTRACT_BIND says
+# otherwise; the policy server is reachable only inside the compose network, so a robot cannot
+# bypass the proxy. The store, contracts, recordings and run folders live on named volumes.
 #
 # Settings (environment or an .env file next to this file; never commit the token):
 #   SAFECONTRACT_TOKEN     required: the proxy's API token (>= 8 characters); the robot uses it to
 #                          post episode outcomes
 #   SAFECONTRACT_POLICY    policy spec for the policy server (default pusht-expert; e.g.
-#                          pusht-expert+quantize+stall, or /models/CHECKPOINT mounted by an override)
-#   SAFECONTRACT_CONTRACT  contract name in the proxy's store, or a path under /data (default pusht)
+#                          pusht-expert+quantize+stall, or a LeRobot checkpoint)
+#   SAFECONTRACT_CONTRACT  contract for the proxy: a name stored in the proxy's database, or a JSON
+#                          file under /data (default /data/pusht-contract.json, made by `contract`)
 #   SAFECONTRACT_MODE      monitor | clip | scale | reject (default clip)
 #   SAFECONTRACT_RUN       run name: /runs/NAME and /recordings/NAME.rrd (default pusht)
 #   SAFECONTRACT_EPISODES  episodes the robot runs (default 20); SAFECONTRACT_SEED (default 0)
@@ -26,7 +32,53 @@ x-hardening: &hardening
   cap_drop: [ALL]
   security_opt: ["no-new-privileges:true"]
 
+# Every service that runs an image also says how to build it, so `up --build` never tries to pull
+# a safecontract/* image from a registry (the builds are cached: one image is built once).
+x-build-proxy: &build-proxy
+  context: ..
+  dockerfile: docker/proxy.Dockerfile
+x-build-sim: &build-sim
+  context: ..
+  dockerfile: docker/sim.Dockerfile
+
 services:
+  demos:
+    <<: *hardening
+    build: *build-sim
+    image: safecontract/sim:0.1.0
+    command:
+      - record-demos
+      - --task
+      - pusht
+      - --episodes
+      - "50"
+      - --seed
+      - "1000"  # apart from the evaluation seeds the robot uses (0, 1, ...)
+      - --out
+      - /data/pusht-demos.npz
+      - --no-progress
+    volumes:
+      - safecontract-data:/data
+    restart: "no"
+
+  contract:
+    <<: *hardening
+    build: *build-sim
+    image: safecontract/sim:0.1.0
+    command:
+      - calibrate
+      - /data/pusht-demos.npz
+      - --out
+      - /data/pusht-contract.json
+      - --name
+      - pusht
+    depends_on:
+      demos:
+        condition: service_completed_successfully
+    volumes:
+      - safecontract-data:/data
+    restart: "no"
+
   policy:
     <<: *hardening
     build:
@@ -55,9 +107,7 @@ services:
 
   proxy:
     <<: *hardening
-    build:
-      context: ..
-      dockerfile: docker/proxy.Dockerfile
+    build: *build-proxy
     image: safecontract/proxy:0.1.0
     command:
       - proxy
@@ -70,7 +120,7 @@ services:
       - --mode
       - ${SAFECONTRACT_MODE:-clip}
       - --contract
-      - ${SAFECONTRACT_CONTRACT:-pusht}
+      - ${SAFECONTRACT_CONTRACT:-/data/pusht-contract.json}
       - --db
       - /data/safecontract.db
       - --rerun
@@ -82,6 +132,8 @@ services:
     depends_on:
       policy:
         condition: service_healthy
+      contract:
+        condition: service_completed_successfully
     ports:
       - ${SAFECONTRACT_BIND:-127.0.0.1}:8765:8765
     volumes:
@@ -97,9 +149,7 @@ services:
 
   sim:
     <<: *hardening
-    build:
-      context: ..
-      dockerfile: docker/sim.Dockerfile
+    build: *build-sim
     image: safecontract/sim:0.1.0
     command:
       - sim
@@ -114,6 +164,7 @@ services:
       - /runs/${SAFECONTRACT_RUN:-pusht}
       - --proxy-api
       - http://proxy:8765
+      - --no-progress
     environment:
       # The robot posts each episode's outcome to the proxy's REST API, which needs the token.
       SAFECONTRACT_TOKEN: ${SAFECONTRACT_TOKEN:?set SAFECONTRACT_TOKEN to a secret of at least 8 characters}
@@ -129,6 +180,7 @@ services:
     # It loads the file as it is when the viewer starts: `docker compose restart viewer` reloads it.
     <<: *hardening
     profiles: [viewer]
+    build: *build-proxy
     image: safecontract/proxy:0.1.0
     entrypoint: [rerun]
     command:

@@ -50,7 +50,8 @@ LABEL org.opencontainers.image.title="safecontract-policy-server" \
 RUN groupadd --system --gid 10001 safecontract \
     && useradd --system --uid 10001 --gid safecontract --create-home --home-dir /home/safecontract \
        --shell /usr/sbin/nologin safecontract \
-    && install -d -o safecontract -g safecontract -m 0750 /home/safecontract/.cache/huggingface /models
+    && install -d -o safecontract -g safecontract -m 0750 /home/safecontract/.cache \
+       /home/safecontract/.cache/huggingface /models
 COPY --from=build /opt/venv /opt/venv
 COPY docker/healthcheck.py /opt/safecontract/healthcheck.py
 # MUJOCO_GL=disable: the ALOHA expert only solves IK on the MJCF; dm-control must not probe for GL.

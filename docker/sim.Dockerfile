@@ -46,7 +46,7 @@ RUN apt-get update \
 RUN groupadd --system --gid 10001 safecontract \
     && useradd --system --uid 10001 --gid safecontract --create-home --home-dir /home/safecontract \
        --shell /usr/sbin/nologin safecontract \
-    && install -d -o safecontract -g safecontract -m 0750 /runs
+    && install -d -o safecontract -g safecontract -m 0750 /runs /data
 COPY --from=build /opt/venv /opt/venv
 # PYOPENGL_PLATFORM must agree with MUJOCO_GL (dm-control sets it too, but only when unset).
 ENV PATH=/opt/venv/bin:$PATH \

@@ -151,7 +151,7 @@ class EnforceResult:
 class _Limits:
     """Contract limits as used internally for one output dtype (see module docstring, Exactness)."""
 
-    __slots__ = ("lo", "hi", "v", "a", "lo_l", "hi_l", "v_l", "a_l", "out_dtype", "v_finite")
+    __slots__ = ("lo", "hi", "v", "a", "lo_l", "hi_l", "v_l", "a_l", "out_dtype", "v_finite", "out_type")
 
     def __init__(self, contract: Contract, dtype: np.dtype) -> None:
         lo, hi = contract.lower, contract.upper
@@ -182,6 +182,9 @@ class _Limits:
         self.lo, self.hi, self.v, self.a = lo, hi, v, a
         self.lo_l, self.hi_l, self.v_l, self.a_l = lo_r, hi_r, v_l, a_l
         self.out_dtype = out
+        # Computed states are rounded to the output dtype at once, so that later steps (and the
+        # identity test against the TRUE limits) see exactly the values the robot will receive.
+        self.out_type = None if out == np.float64 else out.type
         self.v_finite = bool(np.isfinite(v).any())
 
 
@@ -494,50 +497,56 @@ class Enforcer:
 
     @staticmethod
     def _needs_work(raw: np.ndarray, hist: np.ndarray, lim: _Limits) -> np.ndarray:
-        """(H, D) bool: raw step t of joint j breaks the *internal* (tightened) bounds/velocity/accel,
-        judged against the raw predecessors (with the carried history for the first steps)."""
+        """(H, D) bool: steps where enforcement may differ from the raw value, judged against the raw
+        predecessors (carried history first): a broken bound/velocity/acceleration limit, or (with an
+        acceleration limit) a delta outside the braking envelope. Conservative: flagging a step only
+        costs time, the step function is the identity on a compliant, viable step."""
         k = hist.shape[0]
+        H = raw.shape[0]
         ext = np.concatenate([hist, raw]) if k else raw
         d1 = ext[1:] - ext[:-1]
-        bad = (raw < lim.lo_l) | (raw > lim.hi_l)
-        vbad = np.abs(d1) > lim.v_l
-        H = raw.shape[0]
+        bad = (raw < lim.lo) | (raw > lim.hi)
         start = max(0, 1 - k)
-        bad[start:] |= vbad[len(vbad) - (H - start):]
-        if lim.a_l is not None:
-            # Steps whose delta leaves the braking envelope (conservatively: a relative slack of 1e-9
-            # flags borderline steps too; flagging a step only costs time, E is identity on it).
-            start = max(0, 1 - k)
-            prev = ext[len(ext) - 1 - (H - start):-1]
-            dd = d1[len(d1) - (H - start):]
-            up = _brake_limit_vec(lim.hi_l - prev, lim.a_l) * (1.0 - 1e-9)
-            dn = _brake_limit_vec(prev - lim.lo_l, lim.a_l) * (1.0 - 1e-9)
-            bad[start:] |= (dd > up) | (-dd > dn)
-            if len(d1) > 1:
-                d2 = d1[1:] - d1[:-1]
-                abad = np.abs(d2) > lim.a_l
-                start = max(0, 2 - k)
-                if H - start > 0:
-                    bad[start:] |= abad[len(abad) - (H - start):]
+        m = H - start
+        if m > 0:
+            dd = d1[len(d1) - m:]
+            bad[start:] |= np.abs(dd) > lim.v
+            if lim.a_l is not None:
+                prev = ext[len(ext) - 1 - m:-1]
+                up = _brake_limit_vec(lim.hi_l - prev, lim.a_l) * (1.0 - 1e-9)
+                dn = _brake_limit_vec(prev - lim.lo_l, lim.a_l) * (1.0 - 1e-9)
+                bad[start:] |= (dd > up) | (-dd > dn)
+        if lim.a is not None and len(d1) > 1:
+            d2 = d1[1:] - d1[:-1]
+            start = max(0, 2 - k)
+            if H - start > 0:
+                bad[start:] |= np.abs(d2[len(d2) - (H - start):]) > lim.a
         return bad
 
     def _clip(self, raw: np.ndarray, hist: np.ndarray, lim: _Limits) -> np.ndarray:
-        """Sequential clip (per joint independent), computed only where it can differ from raw."""
+        """Sequential clip (joints are independent), computed only where it can differ from raw."""
         bad = self._needs_work(raw, hist, lim)
         out = raw.copy()
         H = raw.shape[0]
         use_a = lim.a_l is not None
-        for j in np.flatnonzero(bad.any(axis=0)).tolist():
+        rnd = lim.out_type
+        cols = np.flatnonzero(bad.any(axis=0))
+        if not use_a and cols.size >= 4:
+            # Many joints to fix: one numpy step over all of them beats per-joint scalar loops.
+            out[:, cols] = _clip_columns(raw[:, cols], hist[:, cols], bad[:, cols].any(axis=1), lim, cols)
+            return out
+        for j in cols.tolist():
             steps = np.flatnonzero(bad[:, j]).tolist()
             r = raw[:, j].tolist()
             x = list(r)
             h = hist[:, j].tolist()
-            lo, hi, v = float(lim.lo_l[j]), float(lim.hi_l[j]), float(lim.v_l[j])
-            a = float(lim.a_l[j]) if use_a else math.inf
+            lims = (float(lim.lo_l[j]), float(lim.hi_l[j]), float(lim.v_l[j]),
+                    float(lim.a_l[j]) if use_a else math.inf, float(lim.v[j]),
+                    float(lim.a[j]) if use_a else math.inf)
             si = 0
             t = steps[0]
             while t < H:
-                # Predecessors from the enforced sequence (or carried history before the chunk).
+                # Predecessors from the enforced sequence (or the carried history before the chunk).
                 p = x[t - 1] if t >= 1 else (h[-1] if h else None)
                 if t >= 2:
                     pp = x[t - 2]
@@ -545,10 +554,13 @@ class Enforcer:
                     pp = h[-1] if h else None
                 else:
                     pp = h[-2] if len(h) >= 2 else None
-                x[t] = _clip_step(r[t], p, pp, lo, hi, v, a)
-                # Re-converged with the raw sequence: identical state, so every step up to the next
-                # raw violation is compliant and stays raw. Jump there.
-                if x[t] == r[t] and (not use_a or t == 0 or x[t - 1] == r[t - 1]):
+                y = _clip_step(r[t], p, pp, *lims)
+                if rnd is not None and y != r[t]:
+                    y = float(rnd(y))
+                x[t] = y
+                # Re-converged with the raw sequence: same state, so every step up to the next flagged
+                # one is compliant and viable and stays raw. Jump there.
+                if y == r[t] and (not use_a or t == 0 or x[t - 1] == r[t - 1]):
                     while si < len(steps) and steps[si] <= t:
                         si += 1
                     if si >= len(steps):
@@ -560,7 +572,7 @@ class Enforcer:
         return out
 
     def _scale(self, raw: np.ndarray, hist: np.ndarray, lim: _Limits) -> np.ndarray:
-        """Sequential direction-preserving scale, computed from the first step that can differ."""
+        """Sequential direction-preserving scale, computed only from steps that can differ."""
         bad = self._needs_work(raw, hist, lim).any(axis=1)
         steps = np.flatnonzero(bad).tolist()
         out = raw.copy()
@@ -568,6 +580,7 @@ class Enforcer:
             return out
         H = raw.shape[0]
         use_a = lim.a_l is not None
+        rnd = lim.out_type
         si = 0
         t = steps[0]
         while t < H:
@@ -578,8 +591,11 @@ class Enforcer:
                 pp = hist[-1] if len(hist) else None
             else:
                 pp = hist[-2] if len(hist) >= 2 else None
-            out[t] = _scale_step(raw[t], p, pp, lim)
-            if (out[t] == raw[t]).all() and (not use_a or t == 0 or (out[t - 1] == raw[t - 1]).all()):
+            y = _scale_step(raw[t], p, pp, lim)
+            if rnd is not None:
+                y = y.astype(rnd).astype(np.float64)
+            out[t] = y
+            if (y == raw[t]).all() and (not use_a or t == 0 or (out[t - 1] == raw[t - 1]).all()):
                 while si < len(steps) and steps[si] <= t:
                     si += 1
                 if si >= len(steps):
@@ -590,25 +606,68 @@ class Enforcer:
         return out
 
 
-def _clip_step(r: float, p: float | None, pp: float | None, lo: float, hi: float, v: float, a: float) -> float:
-    """One joint, one step of clip mode (internal limits). Identity on a compliant, viable step."""
+def _clip_columns(r: np.ndarray, hist: np.ndarray, flagged: np.ndarray, lim: _Limits, cols: np.ndarray) -> np.ndarray:
+    """Clip mode without acceleration limits over several joints at once, step by step.
+
+    Bit-identical to :func:`_clip_step` per joint (same operations, same order); steps where every
+    joint has re-converged with the raw sequence are skipped up to the next flagged step.
+    """
+    lo, hi, v, vt = lim.lo_l[cols], lim.hi_l[cols], lim.v_l[cols], lim.v[cols]
+    rnd = lim.out_type
+    x = r.copy()
+    H = r.shape[0]
+    steps = np.flatnonzero(flagged).tolist()
+    si = 0
+    t = steps[0]
+    while t < H:
+        p = x[t - 1] if t >= 1 else (hist[-1] if len(hist) else None)
+        rt = r[t]
+        b = np.minimum(np.maximum(rt, lo), hi)
+        if p is None:
+            y = b
+        else:
+            y = np.minimum(np.maximum(np.minimum(np.maximum(b, p - v), p + v), lo), hi)
+            y = np.where((b == rt) & (np.abs(rt - p) <= vt), rt, y)
+        if rnd is not None:
+            y = np.where(y == rt, rt, y.astype(rnd).astype(np.float64))
+        x[t] = y
+        if (y == rt).all():
+            while si < len(steps) and steps[si] <= t:
+                si += 1
+            if si >= len(steps):
+                break
+            t = steps[si]
+        else:
+            t += 1
+    return x
+
+
+def _clip_step(r: float, p: float | None, pp: float | None, lo: float, hi: float, v: float, a: float,
+               v_true: float, a_true: float) -> float:
+    """One joint, one step of clip mode.
+
+    Identity when the step complies with the TRUE limits (and lies in the braking envelope);
+    otherwise clamped with the internal (tightened) limits ``lo, hi, v, a``.
+    """
     b = lo if r < lo else (hi if r > hi else r)
     if p is None:
         return b
+    d = r - p
     if a != math.inf:
         u = None if pp is None else p - pp
         sl, sh = _soft_interval(p, u, lo, hi, a)
-        d = r - p
-        if b == r and abs(d) <= v and (u is None or abs(d - u) <= a) and sl <= d <= sh:
+        if b == r and abs(d) <= v_true and (u is None or abs(d - u) <= a_true) and sl <= d <= sh:
             return r
         # Window form (not p + clip(δ)): an inactive clamp returns b exactly.
         b = min(max(b, p + sl), p + sh)
+    elif b == r and abs(d) <= v_true:
+        return r
     x = min(max(b, p - v), p + v)
     return lo if x < lo else (hi if x > hi else x)
 
 
 def _scale_step(r: np.ndarray, p: np.ndarray | None, pp: np.ndarray | None, lim: _Limits) -> np.ndarray:
-    """One step of scale mode (internal limits), vector over joints. Identity on a compliant step."""
+    """One step of scale mode, vector over joints; identity on a compliant (TRUE limits), viable step."""
     lo, hi, v = lim.lo_l, lim.hi_l, lim.v_l
     b = np.clip(r, lo, hi)
     if p is None:
@@ -616,6 +675,7 @@ def _scale_step(r: np.ndarray, p: np.ndarray | None, pp: np.ndarray | None, lim:
     use_a = lim.a_l is not None
     d = b - p
     ad = np.abs(d)
+    in_bounds = bool((b == r).all())
     if use_a:
         a = lim.a_l
         u = None if pp is None else p - pp
@@ -624,11 +684,10 @@ def _scale_step(r: np.ndarray, p: np.ndarray | None, pp: np.ndarray | None, lim:
         for j in range(len(p)):
             sl[j], sh[j] = _soft_interval(float(p[j]), None if u is None else float(u[j]), float(lo[j]),
                                           float(hi[j]), float(a[j]))
-        dr = r - p
-        if ((b == r).all() and (ad <= v).all() and (u is None or (np.abs(dr - u) <= a).all())
-                and ((sl <= dr) & (dr <= sh)).all()):
+        if (in_bounds and (ad <= lim.v).all() and (u is None or (np.abs(d - u) <= lim.a).all())
+                and ((sl <= d) & (d <= sh)).all()):
             return r.copy()
-    elif (b == r).all() and (ad <= v).all():
+    elif in_bounds and (ad <= lim.v).all():
         return r.copy()
     with np.errstate(divide="ignore", invalid="ignore"):
         s_v = float(np.min(np.where(ad > v, v / ad, 1.0)))

@@ -309,28 +309,32 @@ def _windows(block: np.ndarray, w: int) -> np.ndarray:
 
 
 class _SpectralKernel:
-    """Both spectral scores of every length-W window of a block, from two matrix products.
+    """Both spectral scores of every length-W window of a block, from a few matrix products.
 
     Equals ``_spectral_window_scores`` to rounding. The one-sided DFT of the Hann-windowed signal is a fixed
     linear map of the window, and so is the DFT of the mean-removed windowed signal (the mean is linear too:
-    Y_k = Σ_t x_t (h_t f_kt − H_k / W)). So all windows of a block go through one (N·D, W) @ (W, 2·n_bins)
-    product per score on a strided view: no window copies, no FFT per call. Columns are ordered low bins
-    first, so each energy is one contraction. The corrected score works on the block minus its first row
-    (the mean-removed spectrum does not depend on a shift), keeping the centring's cancellation at the scale
-    of the block's displacement rather than its position.
+    Y_k = Σ_t x_t (h_t f_kt − H_k / W), H = DFT of the window itself). So all windows of a block go through
+    (N·D, W) @ (W, n_cols) products on strided views: no window copies, no FFT per call. The paper's score
+    needs only its low bins plus Parseval for the total; the corrected one needs every non-DC bin, computed
+    directly (a Parseval total would subtract large numbers). The corrected score works on the block minus its
+    first row (the mean-removed spectrum does not depend on a shift), keeping the centring's cancellation at
+    the scale of the block's displacement rather than its position.
     """
 
     def __init__(self, config: MonitorConfig) -> None:
         w = config.spectral_window
-        self.w, self.c = w, config.spectral_cutoff_bin
+        self.w, c = w, config.spectral_cutoff_bin
         hann = np.hanning(w)
-        k = np.arange(w // 2 + 1)
-        ang = 2 * np.pi * np.outer(np.arange(w), k) / w
+        ang = 2 * np.pi * np.outer(np.arange(w), np.arange(w // 2 + 1)) / w
         re, im = np.cos(ang) * hann[:, None], -np.sin(ang) * hann[:, None]      # (W, n_bins) each
-        c = self.c
-        # Paper: Re/Im of bins 0..c−1, then of bins c.. (sin of bin 0 and of the Nyquist bin is 0: harmless).
-        self.mat_paper = np.ascontiguousarray(np.hstack((re[:, :c], im[:, :c], re[:, c:], im[:, c:])))
-        self.n_low_paper = 2 * c
+        # Paper: only the low bins 0..c−1 (Re, Im) and the edge bins are needed; the one-sided total follows
+        # from Parseval: Σ_{k=0}^{W//2} E_k = (W·Σ(h·x)² + E_0 + E_{W/2}) / 2 for even W, (W·Σ(h·x)² + E_0) / 2
+        # for odd W (every other bin appears twice in the full spectrum). All terms are >= 0: no cancellation.
+        self.has_nyquist = w % 2 == 0
+        edge = re[:, [w // 2]] if self.has_nyquist else np.zeros((w, 0))
+        self.mat_paper = np.ascontiguousarray(np.hstack((re[:, :c], im[:, 1:c], edge)))
+        self.n_low_paper = 2 * c - 1
+        self.hann_sq = hann * hann
         # Corrected: fold the mean removal into the map, drop the DC bin.
         re_c = re - re.sum(axis=0) / w
         im_c = im - im.sum(axis=0) / w
@@ -338,13 +342,16 @@ class _SpectralKernel:
         self.n_low_nodc = 2 * (c - 1)
 
     def __call__(self, block: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """block: (L, D), L >= W → (paper SER, corrected score), each (L − W + 1,)."""
+        """block: (L, D) C-contiguous, L >= W → (paper SER, corrected score), each (L − W + 1,)."""
         w = self.w
-        block = np.ascontiguousarray(block)
-        xp = _windows(block, w) @ self.mat_paper                               # (N, D, 2·n_bins)
+        xp = _windows(block, w) @ self.mat_paper                               # (N, D, 2c − 1 [+ 1])
         lp = self.n_low_paper
         low = np.einsum("ndk,ndk->n", xp[..., :lp], xp[..., :lp])
-        ser = low / (np.einsum("ndk,ndk->n", xp, xp) + _SER_EPS)
+        energy = (_windows(block * block, w) @ self.hann_sq).sum(axis=1)       # Σ_{t,j} (h·x)²
+        dc_edge = np.einsum("nd,nd->n", xp[..., 0], xp[..., 0])                 # E_0 (+ E_{W/2} below)
+        if self.has_nyquist:
+            dc_edge += np.einsum("nd,nd->n", xp[..., -1], xp[..., -1])
+        ser = low / ((w * energy + dc_edge) / 2 + _SER_EPS)
         ref = block[0]
         x = block - ref
         xc = _windows(x, w) @ self.mat_nodc
@@ -352,10 +359,11 @@ class _SpectralKernel:
         low_c = np.einsum("ndk,ndk->nd", xc[..., :lc], xc[..., :lc])
         total_c = np.einsum("ndk,ndk->nd", xc, xc)
         # Window total variation and mean from prefix sums over the block (local, so no long-run drift).
+        zero = np.zeros((1, x.shape[1]))
         cs = np.cumsum(np.abs(np.diff(x, axis=0)), axis=0)
-        window_tv = cs[w - 2:] - np.vstack((np.zeros((1, x.shape[1])), cs[:-(w - 1)]))
+        window_tv = cs[w - 2:] - np.vstack((zero, cs[:-(w - 1)]))
         cm = np.cumsum(x, axis=0)
-        mean = (cm[w - 1:] - np.vstack((np.zeros((1, x.shape[1])), cm[:-w]))) / w + ref
+        mean = (cm[w - 1:] - np.vstack((zero, cm[:-w]))) / w + ref
         return ser, _hf_fraction(low_c, total_c, window_tv, mean)
 
 
@@ -419,7 +427,7 @@ def episode_metrics(actions: Any, config: MonitorConfig | None = None) -> dict[s
         sg = np.sign(d)
         acc["rev"] = float((sg[1:] != sg[:-1]).sum())
     if t_len >= 4:
-        j3 = a[3:] - 3 * a[2:-1] + 3 * a[1:-2] - a[:-3]
+        j3 = np.diff(a, n=3, axis=0)                      # a_t − 3a_{t−1} + 3a_{t−2} − a_{t−3}
         jm = np.abs(j3).max(axis=1)
         acc["jerk_sum"] = float(jm.sum())
         acc["jerk_sq"] = float((jm * jm).sum())
@@ -490,70 +498,95 @@ class StreamingMonitors:
         if k == 0:
             return self.values()
         cfg, acc = self.config, self._acc
-        m = self._tail.shape[0]                          # remembered rows = min(n, history)
-        ext = np.concatenate((self._tail, new)) if m else new
-        # A per-step quantity with look-back r at new step g needs ext[g−r .. g]; the slice
-        # ext[max(0, m − r):] yields exactly the new steps' values (steps with g < r have none).
-
-        # Deltas (look-back 1) of the new steps.
-        d = np.diff(ext[max(0, m - 1):], axis=0)         # (k or k−1, D)
-        if d.shape[0]:
+        n0 = self._n
+        n1 = n0 + k
+        m = self._tail.shape[0]                          # remembered rows = min(n0, history)
+        ext = np.ascontiguousarray(np.concatenate((self._tail, new))) if m else new
+        # A per-step quantity with look-back r exists for steps g >= r and needs rows g−r..g. The new steps
+        # that have one are the last cnt(r) = n1 − max(n0, r) steps, all inside ext since m >= min(n0, r).
+        w = cfg.momentum_window
+        look = max(3, w)
+        dd = np.diff(ext[max(0, m - look):], axis=0)     # deltas; the last ones belong to the last steps
+        c1 = n1 - max(n0, 1)
+        if c1 > 0:
+            d = dd[-c1:]
             ad = np.abs(d)
             acc["tv"] += float(ad.sum())
             acc["vel"] += int((ad > self._max_delta).any(axis=1).sum())
-            # Stall run counter, vectorised: r_i = i − (last non-moving index) or carried r + i + 1.
-            still = np.sqrt(np.einsum("ij,ij->i", d, d)) < cfg.stall_threshold
-            idx = np.arange(still.size)
-            last_reset = np.maximum.accumulate(np.where(still, -1, idx))
-            run = np.where(last_reset >= 0, idx - last_reset, self._run + idx + 1)
-            run[~still] = 0
-            acc["stall"] += int((run >= cfg.stall_window).sum())
-            self._run = int(run[-1])
-            # Corrected reversal: forward-fill the last non-zero sign per joint across the chunk boundary.
-            s = np.where(ad > cfg.reversal_deadband, np.sign(d), 0.0)
-            stack = np.vstack((self._last_sign, s))                              # (n_d + 1, D)
-            rows = np.arange(stack.shape[0])[:, None]
-            fill = np.maximum.accumulate(np.where(stack != 0, rows, 0), axis=0)
-            filled = np.take_along_axis(stack, fill, axis=0)
-            prev = filled[:-1]
-            opp = (s != 0) & (prev != 0)
-            acc["revf"] += int((opp & (s != prev)).sum())
-            acc["revf_n"] += int(opp.sum())
-            self._last_sign = filled[-1].copy()
-        # Paper reversal (look-back 2): sign changes between consecutive deltas, zeros included.
-        sub = ext[max(0, m - 2):]
-        if sub.shape[0] >= 3:
-            sg = np.sign(np.diff(sub, axis=0))
-            acc["rev"] += float((sg[1:] != sg[:-1]).sum())
-        # Jerk (look-back 3).
-        sub = ext[max(0, m - 3):]
-        if sub.shape[0] >= 4:
-            j3 = sub[3:] - 3 * sub[2:-1] + 3 * sub[1:-2] - sub[:-3]
+            self._update_stall(np.sqrt(np.einsum("ij,ij->i", d, d)) < cfg.stall_threshold)
+            sg = np.sign(d) if cfg.reversal_deadband == 0 else np.where(ad > cfg.reversal_deadband, np.sign(d), 0.0)
+            self._update_reversal_fraction(sg)
+        c2 = n1 - max(n0, 2)
+        if c2 > 0:   # paper reversal: sign changes between consecutive deltas, zeros included
+            sg2 = np.sign(dd[-(c2 + 1):])
+            acc["rev"] += float((sg2[1:] != sg2[:-1]).sum())
+        c3 = n1 - max(n0, 3)
+        if c3 > 0:   # third differences, iterated exactly as np.diff(a, n=3) does offline
+            j3 = np.diff(dd[-(c3 + 2):], n=2, axis=0)
             jm = np.abs(j3).max(axis=1)
             acc["jerk_sum"] += float(jm.sum())
             acc["jerk_sq"] += float(np.dot(jm, jm))
             acc["jerk_viol"] += int(_jerk_exceeds(j3, jm, cfg.jerk_limit).sum())
-        # Momentum coherence (look-back w).
-        w = cfg.momentum_window
-        sub = ext[max(0, m - w):]
-        if sub.shape[0] > w:
-            mom = (sub[w - 1:-1] - sub[:-w]) / (w - 1)
-            cur = sub[w:] - sub[w - 1:-1]
+        cw = n1 - max(n0, w)
+        if cw > 0:   # momentum coherence
+            e = ext.shape[0]
+            mom = (ext[e - cw - 1:e - 1] - ext[e - cw - w:e - w]) / (w - 1)
+            cur = dd[-cw:]
             nm = np.sqrt(np.einsum("ij,ij->i", mom, mom))
             nc = np.sqrt(np.einsum("ij,ij->i", cur, cur))
             small = (nm < _COHERENCE_EPS) | (nc < _COHERENCE_EPS)
             cos = np.where(small, 1.0, np.einsum("ij,ij->i", mom, cur) / np.where(small, 1.0, nm * nc))
             acc["coh_min"] = min(acc["coh_min"], float(cos.min()))
             acc["coh_n"] += int(cos.size)
-        # Spectral (look-back W−1): one batched rfft over the new windows.
         sw = cfg.spectral_window
-        sub = ext[max(0, m - (sw - 1)):]
-        if sub.shape[0] >= sw:
-            ser, hf = self._spectral(sub)
+        cs = n1 - max(n0, sw - 1)
+        if cs > 0:   # spectral: all new windows through one batched kernel call
+            ser, hf = self._spectral(ext[ext.shape[0] - cs - sw + 1:])
             acc["ser_sum"] += float(ser.sum())
             acc["hf_sum"] += float(hf.sum())
             acc["ser_n"] += int(ser.size)
-        self._n += k
+        self._n = n1
         keep = cfg.history
         self._tail = ext[-keep:].copy() if ext.shape[0] > keep else ext.copy()
         return self.values()
+
+    def _update_stall(self, still: np.ndarray) -> None:
+        """Advance the stall run counter over the new steps' (n,) "did not move" flags, vectorised."""
+        wn = self.config.stall_window
+        if not still.any():
+            self._run = 0
+            return
+        n = still.size
+        if still.all():
+            # r = r0 + 1 .. r0 + n; stalled where r >= W.
+            r0 = self._run
+            self._acc["stall"] += max(0, n - max(0, wn - r0 - 1))
+            self._run = r0 + n
+            return
+        idx = np.arange(n)
+        # r_i = i − (last moving index <= i), or carried r0 + i + 1 when no step has moved yet in the chunk.
+        last_move = np.maximum.accumulate(np.where(still, -1, idx))
+        run = np.where(last_move >= 0, idx - last_move, self._run + idx + 1)
+        self._acc["stall"] += int((run >= wn).sum())
+        self._run = int(run[-1])
+
+    def _update_reversal_fraction(self, s: np.ndarray) -> None:
+        """Count reversals vs the previous non-zero sign per joint; s: (n, D) signs with zeros = no motion."""
+        acc = self._acc
+        if s.all():
+            # Common case (continuous actions): the previous non-zero sign is simply the previous row.
+            prev = np.vstack((self._last_sign, s[:-1]))
+            opp = prev != 0
+            acc["revf"] += int((opp & (s != prev)).sum())
+            acc["revf_n"] += int(opp.sum())
+            self._last_sign = s[-1].copy()
+            return
+        stack = np.vstack((self._last_sign, s))                                  # (n + 1, D)
+        rows = np.arange(stack.shape[0])[:, None]
+        fill = np.maximum.accumulate(np.where(stack != 0, rows, 0), axis=0)      # forward-fill non-zeros
+        filled = np.take_along_axis(stack, fill, axis=0)
+        prev = filled[:-1]
+        opp = (s != 0) & (prev != 0)
+        acc["revf"] += int((opp & (s != prev)).sum())
+        acc["revf_n"] += int(opp.sum())
+        self._last_sign = filled[-1].copy()

@@ -14,13 +14,17 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import mujoco  # noqa: E402
 from gym_aloha.constants import ASSETS_DIR, START_ARM_POSE  # noqa: E402
 
-from safecontract.clients.policies.aloha_expert import AlohaExpert  # noqa: E402
+from safecontract.clients.policies.aloha_expert import ACTION_SPAN, AlohaExpert  # noqa: E402
+from safecontract.clients.policies.base import PolicyInputError  # noqa: E402
 from safecontract.sim_server.aloha import AlohaTask, sim_state_layout  # noqa: E402
 from safecontract.sim_server.robot_profile import (  # noqa: E402
     aloha_robot_profile,
     load_robot_profile,
     write_robot_profile,
 )
+
+# openpi-client 0.1.2 opens its websocket without a context manager (used by the policy-server test).
+pytestmark = pytest.mark.filterwarnings("ignore:connect\\(\\) must be used as a context manager:DeprecationWarning")
 
 ARM = ("waist", "shoulder", "elbow", "forearm_roll", "wrist_angle", "wrist_rotate")
 XML = {"transfer-cube": "bimanual_viperx_transfer_cube.xml", "insertion": "bimanual_viperx_insertion.xml"}
@@ -57,6 +61,15 @@ def _episode(task: AlohaTask, policy: AlohaExpert, seed: int, k: int) -> tuple[d
     return info, np.asarray(actions), seen
 
 
+def _assert_no_wrist_flip(actions: np.ndarray) -> None:
+    """Arm targets move < 0.15 rad per step (measured max over seeds 0-49: 0.104 TransferCube, 0.073
+    Insertion); a wrist-singularity roll flip, which the planner's in-plane keyframes avoid, made
+    0.34-0.40 rad steps and drove forearm_roll / wrist_rotate to +-pi."""
+    arm = [0, 1, 2, 3, 4, 5, 7, 8, 9, 10, 11, 12]
+    assert np.abs(np.diff(actions[:, arm], axis=0)).max() < 0.15
+    assert np.abs(actions[:, [3, 5, 10, 12]]).max() < 2.0
+
+
 def _mjcf_limits(task: str) -> tuple[np.ndarray, np.ndarray]:
     """Independent read of the 12 arm joint ranges (gripper slots left NaN)."""
     model = mujoco.MjModel.from_xml_path(str(ASSETS_DIR / XML[task]))
@@ -75,6 +88,11 @@ def test_transfer_cube_expert_succeeds_within_profile(cube_task: AlohaTask) -> N
     prof = cube_task.robot_profile()
     lo, hi = np.asarray(prof["lower"]), np.asarray(prof["upper"])
     assert np.all(actions >= lo) and np.all(actions <= hi)
+    # The metadata span (measured over seeds 0-49) covers this episode and lies inside the profile.
+    span_lo, span_hi = (np.asarray(v) for v in ACTION_SPAN["transfer-cube"])
+    assert np.all(actions >= span_lo) and np.all(actions <= span_hi)
+    assert np.all(span_lo >= lo) and np.all(span_hi <= hi)
+    _assert_no_wrist_flip(actions)
     # The expert really moves (not a hold): arm joints travel, both grippers open and close.
     assert np.ptp(actions[:, 8]) > 0.5
     assert actions[:, [6, 13]].min() == 0.0 and actions[:, [6, 13]].max() == 1.0
@@ -83,11 +101,14 @@ def test_transfer_cube_expert_succeeds_within_profile(cube_task: AlohaTask) -> N
 def test_insertion_expert_succeeds_with_partial_chunks(insertion_task: AlohaTask) -> None:
     # H=20 but only K=10 executed per chunk (openpi's ActionChunkBroker): the expert stays on its
     # schedule through sim_state's step, and the closed-loop insertion phase still succeeds.
-    policy = AlohaExpert("insertion", action_horizon=20)
+    # task="auto" (the default): the task comes from the sim_state length (15 -> Insertion).
+    policy = AlohaExpert(action_horizon=20)
+    assert policy.metadata["task"] == "auto"
     info, actions, _ = _episode(insertion_task, policy, seed=11, k=10)
     assert info["success"] and info["steps"] < 300
     prof = insertion_task.robot_profile()
     assert np.all(actions >= np.asarray(prof["lower"])) and np.all(actions <= np.asarray(prof["upper"]))
+    _assert_no_wrist_flip(actions)
 
 
 def test_expert_depends_only_on_the_observation_stream(cube_task: AlohaTask) -> None:
@@ -129,6 +150,11 @@ def test_one_seeded_reset_and_same_seed_same_state(cube_task: AlohaTask) -> None
 
 
 def test_wire_observation_layout(insertion_task: AlohaTask) -> None:
+    from safecontract.clients.policies.base import ChunkPolicy
+    from safecontract.sim_server.tasks import SimTask
+
+    assert isinstance(insertion_task, SimTask) and isinstance(AlohaExpert(), ChunkPolicy)
+    assert insertion_task.name == "aloha-insertion" and insertion_task.max_steps == 300
     obs = insertion_task.reset(0)
     assert sorted(obs) == ["observation.state", "sim_state"]  # rendering off: no image
     state, ss = obs["observation.state"], obs["sim_state"]
@@ -206,8 +232,12 @@ def test_rendering_off_skips_the_cameras_and_patch_is_reversible(cube_task: Aloh
 
 
 def test_rendering_on_gives_a_shadow_free_top_image() -> None:
-    task = AlohaTask("transfer-cube", obs_keys=["observation.state", "observation.images.top"],
+    from safecontract.sim_server.tasks import make_task
+
+    # Through the factory, the way the runner builds it from a policy's metadata obs_keys.
+    task = make_task("aloha-transfer-cube", obs_keys=["observation.state", "observation.images.top"],
                      image_size=(48, 64))
+    assert isinstance(task, AlohaTask)
     try:
         assert task.render
         assert np.all(task.physics.model.light_castshadow == 0)
@@ -227,13 +257,40 @@ def test_expert_metadata_and_input_errors() -> None:
     assert meta["joint_names"] == aloha_robot_profile("insertion")["joint_names"]
     json.dumps(meta)  # JSON-safe (it is the openpi metadata frame)
     state = np.zeros(14)
-    with pytest.raises(ValueError, match="sim_state"):
+    with pytest.raises(PolicyInputError, match="sim_state"):
         policy.infer({"observation.state": state})
-    with pytest.raises(ValueError, match="15 values"):
+    with pytest.raises(PolicyInputError, match="15 values"):
         policy.infer({"observation.state": state, "sim_state": np.zeros(8)})  # a TransferCube sim_state
-    with pytest.raises(ValueError, match="14 values"):
+    with pytest.raises(PolicyInputError, match="non-finite"):
+        policy.infer({"observation.state": np.full(14, np.nan), "sim_state": np.zeros(15)})
+    with pytest.raises(PolicyInputError, match="14 values"):
         policy.infer({"observation.state": np.zeros(7), "sim_state": np.zeros(15)})
+    with pytest.raises(PolicyInputError, match="8 .TransferCube. or 15"):
+        AlohaExpert("auto").infer({"observation.state": state, "sim_state": np.zeros(9)})
     with pytest.raises(ValueError):
         AlohaExpert("stack-blocks")
     with pytest.raises(ValueError):
         AlohaTask("stack-blocks")
+
+
+def test_expert_through_the_policy_server_matches_in_process(cube_task: AlohaTask) -> None:
+    # The real openpi client: one connection per episode, ActionChunkBroker executing K=10 of H=20.
+    from openpi_client.action_chunk_broker import ActionChunkBroker
+    from openpi_client.websocket_client_policy import WebsocketClientPolicy
+
+    from safecontract.clients.policy_server import PolicyServerThread
+
+    seed, horizon, k = 8, 20, 10
+    info_local, actions_local, _ = _episode(cube_task, AlohaExpert(action_horizon=horizon), seed, k)
+    with PolicyServerThread(AlohaExpert(action_horizon=horizon)) as srv:
+        client = WebsocketClientPolicy("127.0.0.1", srv.port)
+        assert client.get_server_metadata()["policy"] == "aloha-expert"
+        broker = ActionChunkBroker(client, action_horizon=k)
+        obs = dict(cube_task.reset(seed), reset=True, seed=seed)
+        actions, done, info = [], False, {}
+        while not done:
+            a = np.asarray(broker.infer(obs)["actions"])
+            obs, done, info = cube_task.step(a)
+            actions.append(a)
+    assert info["success"] and info_local["success"]
+    np.testing.assert_array_equal(np.asarray(actions), actions_local)

@@ -18,14 +18,14 @@ from hypothesis import strategies as st
 from safecontract.proxy.contract import Contract
 from safecontract.proxy.enforce import KINDS, MODES, EnforceResult, Enforcer, Violation
 
-PROPS = settings(max_examples=120, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+PROPS = settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 
 
 # ---------------------------------------------------------------------------------------- helpers
-def random_case(seed: int, *, accel: bool = False, wide: bool = False, dtype=np.float64):
+def random_case(seed: int, *, accel: bool = False, wide: bool = False, dtype=np.float64, max_dim: int = 4):
     """A random contract and a list of raw chunks mixing random walks, jumps and out-of-bounds values."""
     rng = np.random.default_rng(seed)
-    D = int(rng.integers(1, 5))
+    D = int(rng.integers(1, max_dim + 1))
     lower = rng.uniform(-5, 5, D)
     width = rng.uniform(0, 10, D) * (rng.random(D) > 0.1)  # sometimes a pinned joint (width 0)
     if wide:
@@ -112,32 +112,41 @@ def brake_ref(room: float, a: float) -> float:
     return (room + a * n * (n + 1) / 2) / (n + 1)
 
 
-def ref_clip_step(r, p, pp, lo, hi, v, a):
+def ref_clip_step(r, p, pp, lo, hi, v, a, v_true, a_true):
+    """Identity on a step compliant with the true limits (and inside the braking envelope), else the
+    clamp with the internal limits: bounds, acceleration ∩ braking envelope, velocity, bounds."""
     b = min(max(r, lo), hi)
     if p is None:
         return b
+    d = r - p
     if not math.isinf(a):
         sl, sh = (-math.inf, math.inf) if pp is None else (p - pp - a, p - pp + a)
         if lo <= p <= hi:
             bl, bh = -brake_ref(p - lo, a), brake_ref(hi - p, a)
             if sl > bh:
-                sl = sh = sl
+                sh = sl
             elif sh < bl:
-                sl = sh = sh
+                sl = sh
             else:
                 sl, sh = max(sl, bl), min(sh, bh)
-        d = r - p
-        ok = b == r and abs(d) <= v and (pp is None or abs(d - (p - pp)) <= a) and sl <= d <= sh
-        if ok:
+        if b == r and abs(d) <= v_true and (pp is None or abs(d - (p - pp)) <= a_true) and sl <= d <= sh:
             return r
         b = min(max(b, p + sl), p + sh)
+    elif b == r and abs(d) <= v_true:
+        return r
     x = min(max(b, p - v), p + v)
     return min(max(x, lo), hi)
 
 
 def reference(contract: Contract, mode: str, chunks, K, dtype) -> list[np.ndarray]:
-    """Plain per-step reference of clip / scale (scale without acceleration limits)."""
-    lim = Enforcer(contract, mode)._limits_for(np.dtype(dtype))  # the documented internal limits
+    """Plain per-step reference of clip / scale (scale without acceleration limits).
+
+    Uses the enforcer's documented internal limits (bounds rounded inward to the output dtype,
+    rate limits tightened by a few ulps) for computed steps, and rounds each computed step to the
+    output dtype before it becomes the next step's predecessor.
+    """
+    lim = Enforcer(contract, mode)._limits_for(np.dtype(dtype))
+    out_t = lim.out_dtype.type
     hist = np.empty((0, contract.dim))
     outs = []
     for raw in chunks:
@@ -154,22 +163,26 @@ def reference(contract: Contract, mode: str, chunks, K, dtype) -> list[np.ndarra
                 if mode == "clip":
                     for j in range(D):
                         a = math.inf if lim.a_l is None else float(lim.a_l[j])
+                        at = math.inf if lim.a is None else float(lim.a[j])
                         x[t, j] = ref_clip_step(float(raw[t, j]), None if p is None else float(p[j]),
                                                 None if pp is None else float(pp[j]), float(lim.lo_l[j]),
-                                                float(lim.hi_l[j]), float(lim.v_l[j]), a)
+                                                float(lim.hi_l[j]), float(lim.v_l[j]), a, float(lim.v[j]), at)
                 else:
                     b = np.clip(raw[t], lim.lo_l, lim.hi_l)
                     if p is None:
                         x[t] = b
-                        continue
-                    d = b - p
-                    s = 1.0
-                    for j in range(D):
-                        if abs(d[j]) > lim.v_l[j]:
-                            s = min(s, lim.v_l[j] / abs(d[j]))
-                    y = b if s >= 1.0 else p + s * d
-                    y = np.minimum(np.maximum(y, p - lim.v_l), p + lim.v_l)
-                    x[t] = np.clip(y, lim.lo_l, lim.hi_l)
+                    elif (b == raw[t]).all() and (np.abs(raw[t] - p) <= lim.v).all():
+                        x[t] = raw[t]
+                    else:
+                        d = b - p
+                        s = 1.0
+                        for j in range(D):
+                            if abs(d[j]) > lim.v_l[j]:
+                                s = min(s, lim.v_l[j] / abs(d[j]))
+                        y = b if s >= 1.0 else p + s * d
+                        y = np.minimum(np.maximum(y, p - lim.v_l), p + lim.v_l)
+                        x[t] = np.clip(y, lim.lo_l, lim.hi_l)
+                x[t] = x[t].astype(out_t).astype(np.float64)
         out = x.astype(lim.out_dtype)
         outs.append(out)
         k = H if K is None else min(K, H)
@@ -192,7 +205,7 @@ def run(contract, mode, chunks, K):
 @given(seed=st.integers(0, 2**32 - 1), mode=st.sampled_from(["clip", "scale"]),
        dtype=st.sampled_from([np.float64, np.float32]))
 def test_enforced_actions_respect_bounds_and_velocity(seed: int, mode: str, dtype) -> None:
-    contract, chunks, K = random_case(seed, dtype=dtype)
+    contract, chunks, K = random_case(seed, dtype=dtype, max_dim=8)
     _, results = run(contract, mode, chunks, K)
     for raw, res, pred in zip(chunks, results, executed_stream(results, K)):
         assert res.actions.shape == raw.shape and res.actions.dtype == expected_dtype(contract, dtype)
@@ -205,7 +218,8 @@ def test_enforced_actions_respect_bounds_and_velocity(seed: int, mode: str, dtyp
 @given(seed=st.integers(0, 2**32 - 1), mode=st.sampled_from(["clip", "scale"]),
        dtype=st.sampled_from([np.float64, np.float32]))
 def test_fast_path_matches_per_step_reference(seed: int, mode: str, dtype) -> None:
-    contract, chunks, K = random_case(seed, dtype=dtype)
+    # up to 8 joints: clip switches from per-joint scalar loops to a per-step numpy loop at 4 joints
+    contract, chunks, K = random_case(seed, dtype=dtype, max_dim=8)
     _, results = run(contract, mode, chunks, K)
     for res, ref in zip(results, reference(contract, mode, chunks, K, dtype)):
         np.testing.assert_array_equal(res.actions, ref)
@@ -391,11 +405,9 @@ def test_invalid_chunks_are_held(c2: Contract, mode: str, chunk, kind: str) -> N
     e.enforce(np.array([[0.1, 5.0]] * 4), 1, 1)
     again = e.enforce(chunk, 2, 5)
     assert again.held and (again.actions == [0.1, 5.0]).all()
-    expected_h = 3 if (np.ndim(chunk) == 2 and np.shape(chunk)[0] >= 1 and kind != "shape") else None
-    if expected_h is not None:
-        assert again.actions.shape == (3, 2)
-    elif isinstance(chunk, np.ndarray) and chunk.ndim == 2 and chunk.shape[0] >= 1:
-        assert again.actions.shape == (chunk.shape[0], 2)
+    arr = chunk if isinstance(chunk, np.ndarray) else None
+    if arr is not None and arr.ndim == 2 and arr.shape[0] >= 1:
+        assert again.actions.shape == (arr.shape[0], 2)  # the chunk's own horizon
     else:
         assert again.actions.shape == (4, 2)  # unusable horizon: the last valid chunk's
 
@@ -413,7 +425,7 @@ def test_dtype_rules(c2: Contract) -> None:
 def test_float32_output_never_rounds_past_a_bound() -> None:
     # 0.1 and 0.3 are not float32 values; the float32 nearest to 0.1 is above it.
     c = Contract(lower=[-0.1], upper=[0.1], max_delta=[0.3])
-    assert np.float32(0.1) > 0.1
+    assert float(np.float32(0.1)) > 0.1
     e = Enforcer(c, "clip")
     res = e.enforce(np.array([[0.5], [-0.5], [0.5]], dtype=np.float32), 0, 0)
     x = res.actions.astype(np.float64)
@@ -436,17 +448,21 @@ def test_jerk_is_detected_not_enforced() -> None:
 
 
 def test_acceleration_braking_before_a_bound() -> None:
-    c = Contract(lower=[-1.0], upper=[1.0], max_delta=[0.1], max_accel=[0.01])
-    e = Enforcer(c, "clip")
-    e.enforce(np.array([[0.0], [0.1]]), 0, 0)  # moving at full speed
-    raw = (0.1 + 0.1 * np.arange(1, 30))[:, None]  # keeps going, crosses the bound at index 9
-    res = e.enforce(raw, 1, 2)
-    x = np.concatenate([[[0.0], [0.1]], res.actions])[:, 0]
-    assert x.max() <= 1.0 and np.abs(np.diff(x)).max() <= 0.1
-    assert np.abs(np.diff(x, n=2)).max() <= 0.01  # braked in time: no hard stop at the bound
-    assert x[-1] == pytest.approx(1.0)
-    assert res.modified[:4].tolist() == [False, False, False, False]  # braking starts when needed
-    assert any(v.kind == "acceleration" for v in res.violations) is False  # raw itself never accelerates
+    # Binary fractions, so that the raw deltas are exactly at the velocity limit (compliant).
+    c = Contract(lower=[-2.0], upper=[2.0], max_delta=[0.125], max_accel=[1 / 64])
+    for mode in ("clip", "scale"):
+        e = Enforcer(c, mode)
+        e.enforce(np.array([[0.0], [0.125]]), 0, 0)  # moving at full speed
+        raw = (0.125 * np.arange(2, 40))[:, None]  # keeps going, crosses the bound at index 15
+        res = e.enforce(raw, 1, 2)
+        x = np.concatenate([[[0.0], [0.125]], res.actions])[:, 0]
+        assert x.max() <= 2.0 and np.abs(np.diff(x)).max() <= 0.125
+        assert np.abs(np.diff(x, n=2)).max() <= 1 / 64  # braked in time: no hard stop at the bound
+        assert x[-1] == pytest.approx(2.0, abs=1e-9)
+        # braking starts only when the envelope requires it (8 steps from full speed: ~0.5 units before)
+        first = int(np.flatnonzero(res.modified)[0])
+        assert 5 <= first <= 11 and not res.modified[:first].any()
+        assert {v.kind for v in res.violations} == {"bounds"}  # raw itself never accelerates
 
 
 def test_executed_steps_sets_the_carried_action(c2: Contract) -> None:
@@ -486,3 +502,15 @@ def test_out_of_bounds_predecessor_bounds_win(c2: Contract) -> None:
 def test_public_constants() -> None:
     assert MODES == ("monitor", "clip", "scale", "reject")
     assert KINDS == ("bounds", "velocity", "acceleration", "jerk", "non_finite", "shape", "dtype")
+
+
+@pytest.mark.parametrize("mode", ["clip", "scale"])
+@pytest.mark.parametrize("dim", [1, 5])  # clip: scalar per-joint path and per-step numpy path
+def test_step_exactly_at_the_limit_after_a_correction_is_kept(mode: str, dim: int) -> None:
+    c = Contract.box(-1.0, 1.0, 0.125, dim=dim)
+    e = Enforcer(c, mode)
+    e.reset(np.ones(dim))
+    res = e.enforce(np.array([[5.0] * dim, [0.875] * dim, [0.75] * dim]), 0, 0)
+    # step 0 is clipped to the bound; step 1 is exactly max_delta below the enforced step 0: kept as is
+    np.testing.assert_array_equal(res.actions, [[1.0] * dim, [0.875] * dim, [0.75] * dim])
+    assert res.modified.tolist() == [True, False, False]

@@ -239,3 +239,53 @@ def test_filters_are_not_poisoned_by_non_finite_input(filt: str) -> None:
     assert np.isfinite(traj[finite_in]).all()
     if filt == "stall":
         assert np.isfinite(traj).all()
+
+
+def test_make_policy_options_and_errors(tmp_path) -> None:
+    # `horizon` reaches constructors named action_horizon (the PushT expert).
+    assert make_policy("pusht-expert", horizon=4).metadata["action_horizon"] == 4
+    # `task` is context: dropped for task-agnostic policies; other unknown options are refused.
+    assert make_policy("sine", task="pusht").metadata["policy"] == "sine"
+    with pytest.raises(ValueError, match="does not take option 'bogus'"):
+        make_policy("sine", bogus=1)
+    with pytest.raises(ValueError, match="unknown policy"):
+        make_policy("no-such-policy")
+    with pytest.raises(ValueError, match="not available"):
+        make_policy("safecontract.clients.policies.no_such_module:Policy")
+    with pytest.raises(ValueError, match="did not build a ChunkPolicy"):
+        make_policy("collections:OrderedDict")
+    own = make_policy("safecontract.clients.policies.base:HoldPolicy", action_dim=2, horizon=3, value=1.0)
+    assert np.array_equal(own.infer({}), np.ones((3, 2)))
+    # The longest existing-path prefix is the base, so a folder named with '+' still parses.
+    from safecontract.clients.policies import split_policy_spec
+
+    folder = tmp_path / "ckpt+v2"
+    folder.mkdir()
+    assert split_policy_spec(f"{folder}+noise:sigma=2+stall") == (str(folder), "noise:sigma=2+stall")
+    assert split_policy_spec("sine+lag") == ("sine", "lag")
+
+
+def test_scripted_test_policies_and_helpers() -> None:
+    from safecontract.clients.policies.base import HoldPolicy, PolicyInputError, as_chunk, make_metadata
+
+    sine = SinePolicy(action_dim=2, horizon=30, period=30.0, amplitude=[1.0, 2.0], center=0.0)
+    sine.reset(4)
+    a = sine.infer({})
+    assert np.allclose(a[0], sine.infer({})[0])  # stride = H = one full period
+    assert np.allclose(np.abs(a).max(axis=0), [1.0, 2.0], atol=0.02)
+    sine.reset(4)
+    assert np.array_equal(sine.infer({}), a)
+    hold = HoldPolicy(action_dim=2, horizon=3, track_state=True)
+    assert np.array_equal(hold.infer({"observation.state": np.array([1.0, 2.0])}), [[1.0, 2.0]] * 3)
+    with pytest.raises(PolicyInputError, match="shape"):
+        hold.infer({"observation.state": np.zeros(3)})
+    with pytest.raises(PolicyInputError, match="lacks"):
+        hold.infer({})
+    with pytest.raises(ValueError, match="dtype"):
+        as_chunk(np.zeros((3, 2), np.int64), 3, 2)
+    with pytest.raises(ValueError, match="shape"):
+        as_chunk(np.zeros((2, 3)), 3, 2)
+    with pytest.raises(ValueError, match="action_low"):
+        make_metadata("x", 2, 3, action_low=[0.0])
+    meta = make_metadata("x", 2, 3, ["k"], action_low=np.zeros(2), extra=np.float32(1.5))
+    assert meta["action_low"] == [0.0, 0.0] and type(meta["extra"]) is float

@@ -113,16 +113,21 @@ def test_executed_steps_sets_the_carried_action_and_the_monitored_prefix(guard_c
     assert guard.summary()["steps"] == 6 * k
 
 
-def test_detector_alarms_on_a_sustained_shift_and_not_on_demo_like_data(demos, guard_contract):
-    contract, _ = guard_contract
+def iid_episodes(n: int, length: int, dim: int, seed: int) -> list[np.ndarray]:
+    """Exchangeable frames (i.i.d. around a fixed pose): the setting the computed ARL assumes."""
+    rng = np.random.default_rng(seed)
+    return [rng.normal(0.0, 1.0, size=(length, dim)) for _ in range(n)]
+
+
+def test_detector_is_quiet_on_exchangeable_data_and_alarms_on_a_sustained_shift():
+    contract, _ = calibrate_contract(iid_episodes(20, 200, 3, seed=5), alpha=0.05, seed=0)
     guard = SafetyGuard(contract, "monitor")
-    # In distribution: replay held-out-like demo data (fresh episodes from the same process).
-    fresh = demo_episodes(n=3, length=200, seed=99)
     alarms_in = 0
-    for ep in fresh:
+    for ep in iid_episodes(3, 200, 3, seed=6):
         guard.reset()
         for start in range(0, 200, 10):
             alarms_in += guard.step(ep[start:start + 10])[1].alarm
+    # ARL0 >= 10,000 steps by construction: 600 null steps alarm with probability ~6 %; this seed doesn't.
     assert alarms_in == 0
     guard.reset()
     shifted = np.tile(contract.upper + 0.5 * (contract.upper - contract.lower), (10, 1))
@@ -135,6 +140,22 @@ def test_detector_alarms_on_a_sustained_shift_and_not_on_demo_like_data(demos, g
             break
     assert fired_at is not None, "a stream of out-of-distribution actions must raise an alarm"
     assert report.detector["n_alarms"] >= 1 and report.detector["statistic"] is not None
+
+
+def test_correlated_demo_like_episodes_can_alarm_which_is_why_false_alarms_are_measured(demos, guard_contract):
+    # Frames within an episode are not exchangeable: an episode that sits in the tail of the
+    # demo distribution yields a run of p < alpha, and the CUSUM (whose ARL assumes i.i.d.
+    # exceedances) alarms. This documents the limit; experiments report the measured false-alarm
+    # rate on successful episodes instead of trusting the i.i.d. ARL.
+    contract, _ = guard_contract
+    guard = SafetyGuard(contract, "monitor")
+    exceed = []
+    for ep in demo_episodes(n=3, length=200, seed=99):
+        guard.reset()
+        for start in range(0, 200, 10):
+            exceed += [p < 0.05 for p in guard.step(ep[start:start + 10])[1].p_values]
+    runs = np.diff(np.flatnonzero(np.diff(np.r_[0, np.array(exceed, int), 0]))).max()
+    assert runs > 10  # long runs of exceedances: not Bernoulli(alpha)
 
 
 def test_reset_starts_a_new_episode(guard_contract):

@@ -288,3 +288,40 @@ def test_cli_serves_until_sigterm() -> None:
         proc.send_signal(signal.SIGTERM)
         rc = proc.wait(timeout=20)
     assert rc == 0
+
+
+# ------------------------------------------------------------------ per-connection policies, routes
+def test_a_factory_gives_every_connection_its_own_policy_and_routes_select_by_path():
+    from openpi_client.websocket_client_policy import WebsocketClientPolicy
+
+    from safecontract.clients.policies import make_policy
+    from safecontract.clients.policy_server import PolicyServerThread
+
+    made: list[object] = []
+
+    def sine_factory():
+        p = make_policy("sine", horizon=5, action_dim=2)
+        made.append(p)
+        return p
+
+    def hold_factory():
+        return make_policy("hold", horizon=5, action_dim=2)
+
+    with PolicyServerThread(sine_factory, routes={"/held": hold_factory}) as srv:
+        a = WebsocketClientPolicy(f"{srv.url}/")
+        b = WebsocketClientPolicy(f"{srv.url}/")
+        a.infer({"x": np.zeros(1)})
+        b.infer({"x": np.zeros(1)})
+        # one probe instance at start-up is handed to the first connection; the second gets a new one
+        assert len(made) == 2 and made[0] is not made[1]
+        h = WebsocketClientPolicy(f"{srv.url}/held")
+        assert h.get_server_metadata()["policy"] == "hold"
+        assert a.get_server_metadata()["policy"] == "sine"
+        from websockets.exceptions import ConnectionClosedError
+        from websockets.sync.client import connect
+
+        with connect(f"{srv.url}/nope") as ws:  # an unknown path: error text frame, then close 1011
+            assert "no policy at path '/nope'" in ws.recv(timeout=5)
+            with pytest.raises(ConnectionClosedError) as closed:
+                ws.recv(timeout=5)
+            assert closed.value.rcvd.code == 1011

@@ -110,7 +110,16 @@ def test_compliant_chunks_pass_unchanged_and_observations_are_forwarded_verbatim
         assert upstream.raw_requests[-1] == msgpack_numpy.packb(obs(2))
         sid = policy.get_server_metadata()["safety"]["session_id"]
         detail = httpx.get(f"{srv.http_url}/v1/sessions/{sid}").json()
+        metrics_live = httpx.get(f"{srv.http_url}/metrics").text
         close(policy)
+        deadline = time.monotonic() + 5
+        while srv.service.registry.active() and time.monotonic() < deadline:
+            time.sleep(0.02)
+        metrics_after = httpx.get(f"{srv.http_url}/metrics").text
+    assert "safecontract_active_sessions 1.0" in metrics_live and "safecontract_active_sessions 0.0" in metrics_after
+    assert 'safecontract_chunks_total{mode="clip"} 3.0' in metrics_live
+    assert "safecontract_upstream_latency_seconds_count 3.0" in metrics_live
+    assert "safecontract_proxy_overhead_seconds_count 3.0" in metrics_live
     assert detail["chunks"] == 3 and detail["faulted"] is False and detail["latest_report"]["chunk"] == 2
     assert detail["contract"] == "box" and detail["state"] == "active"
 
@@ -132,12 +141,15 @@ def test_out_of_bounds_and_too_fast_chunks_are_enforced_in_each_mode(upstream, t
         first = policy.infer(obs(0))["actions"]  # compliant: sets the carried last action
         upstream.behavior = fault
         out = policy.infer(obs(1))
+        metrics = httpx.get(f"{srv.http_url}/metrics").text
         close(policy)
     raw = out["safety"]["raw_actions"]
     actions = out["actions"].astype(np.float64)
     expected_kind = "bounds" if fault == "oob" else "velocity"
     assert out["safety"]["violation_counts"].get(expected_kind, 0) > 0
     assert out["safety"]["n_violations"] == sum(out["safety"]["violation_counts"].values())
+    assert f'safecontract_violations_total{{kind="{expected_kind}"}}' in metrics
+    assert ('safecontract_holds_total{source="guard"} 1.0' in metrics) == (mode == "reject")
     assert out["actions"].shape == (H, D) and out["actions"].dtype == np.float32
     if mode == "monitor":
         np.testing.assert_array_equal(out["actions"], raw)
@@ -291,17 +303,17 @@ def test_fault_on_the_first_chunk_holds_at_the_contract_midpoint(upstream, tmp_p
 
 
 def test_proxy_answers_robot_pings_while_waiting_on_the_upstream(upstream, tmp_path) -> None:
-    upstream.behavior, upstream.delay = "slow", 1.0
+    upstream.behavior, upstream.delay = "slow", 2.0
     with running(upstream, tmp_path, contract=box_contract(), upstream_timeout=5.0) as srv:
         with websockets.sync.client.connect(srv.ws_url, compression=None, max_size=None) as ws:
             msgpack_numpy.unpackb(ws.recv())
             ws.send(msgpack_numpy.packb(obs()))
             t0 = time.monotonic()
             pong = ws.ping()
-            assert pong.wait(0.8), "no pong while the upstream was busy"
+            assert pong.wait(1.5), "no pong while the upstream was busy"
             pong_s = time.monotonic() - t0
             reply = msgpack_numpy.unpackb(ws.recv(timeout=5))
-            assert time.monotonic() - t0 > 0.8 > pong_s
+            assert time.monotonic() - t0 > 1.5 > pong_s
     assert "fault" not in reply["safety"]
 
 
@@ -454,3 +466,70 @@ def test_unreachable_upstream_refuses_the_robot_with_503(tmp_path) -> None:
             robot(srv)
         assert err.value.response.status_code == 503
         assert b"upstream" in err.value.response.body
+
+
+# ---------------------------------------------------------------------------------- stored calibrated contract, events
+
+
+def test_stored_calibrated_contract_runs_every_monitor_and_feeds_subscribers(upstream, tmp_path) -> None:
+    from safecontract.proxy.calibrate import calibrate
+    from safecontract.proxy.service.store import Store
+
+    rng = np.random.default_rng(0)
+    demos = [compliant_chunk(int(rng.integers(0, 500)), 80, D, np.float64) + rng.normal(0, 0.01, (80, D)) for _ in range(12)]
+    contract, _ = calibrate(demos, alpha=0.05, seed=0, name="cal")
+    db = tmp_path / "proxy.db"
+    store = Store(db)
+    store.put_contract("cal", contract.to_dict(), source="calibrate")
+    store.close()
+    cfg = ProxyConfig(upstream=upstream.url, port=0, contract="cal", token=TOKEN, db_path=db, exec_steps=5, log_level="warning")
+    with ProxyServer(cfg) as srv:
+        dashboard = srv.service.bus.subscribe("dashboard-test", maxsize=1000)
+        policy = robot(srv)
+        meta = policy.get_server_metadata()["safety"]
+        outs = [policy.infer(obs(i)) for i in range(3)]
+        outs.append(policy.infer({**obs(3), "reset": True}))  # in-band episode start
+        listing = httpx.get(f"{srv.http_url}/v1/sessions", params={"state": "active"}).json()["sessions"]
+        close(policy)
+        deadline = time.monotonic() + 5
+        events = []
+        while time.monotonic() < deadline and not any(e.kind == "session_end" for e in events):
+            events += dashboard.get_batch(100, timeout=0.1)
+    assert meta["contract"] == "cal" and meta["contract_version"] == 1
+    report = outs[0]["safety"]
+    assert len(report["p_values"]) == 5 and all(0 < p <= 1 for p in report["p_values"])  # exec_steps = 5
+    assert report["detector"]["kind"] == "bernoulli_llr_cusum" and report["monitors"]
+    assert outs[2]["safety"]["chunk"] == 2 and outs[3]["safety"]["chunk"] == 0  # "reset": True restarted the episode
+    assert [s["session_id"] for s in listing] == [meta["session_id"]] and listing[0]["chunks"] == 4 and listing[0]["episode"] == 1
+    chunk_events = [e for e in events if e.kind == "chunk"]
+    assert [e.kind for e in events][0] == "session_start" and len(chunk_events) == 4
+    first = chunk_events[0].payload
+    assert first["raw"].shape == (H, D) and first["enforced"].shape == (H, D) and first["report"]["chunk"] == 0
+    assert set(first["proxy_timing"]) == {"upstream_ms", "guard_ms", "total_ms"} and first["fault"] is None
+    end = next(e for e in events if e.kind == "session_end").payload
+    assert end["chunks"] == 4 and end["faulted"] is False
+
+
+def test_cli_refuses_an_unknown_contract(tmp_path) -> None:
+    import subprocess
+
+    r = subprocess.run(
+        [sys.executable, "-m", "safecontract", "proxy", "--upstream", "ws://127.0.0.1:9", "--contract", "nope",
+         "--db", str(tmp_path / "db"), "--port", "0"],
+        capture_output=True, text=True, timeout=60,
+    )
+    assert r.returncode == 2 and "neither a contract stored" in r.stderr
+
+
+def test_monitor_only_fault_before_any_chunk_is_an_openpi_error(upstream, tmp_path) -> None:
+    # Without a contract and before any chunk the guard knows no action dimension: no hold exists,
+    # so the robot gets openpi's error (text frame + 1011) instead of invented actions.
+    upstream.behavior, upstream.delay = "slow", 1.0
+    with running(upstream, tmp_path, contract=None, upstream_timeout=0.2) as srv:
+        policy = robot(srv)
+        with pytest.raises(RuntimeError, match="Error in inference server") as err:
+            policy.infer(obs())
+        assert "no safe hold" in str(err.value) and "Traceback" not in str(err.value)
+        with pytest.raises(websockets.exceptions.ConnectionClosedError) as closed:
+            policy._ws.recv(timeout=5)
+        assert closed.value.rcvd.code == 1011

@@ -38,6 +38,9 @@ _HUB_ID_RE = re.compile(r"[\w.-]+/[\w.-]+")
 
 # Generic option names -> the constructor parameter names policies actually use.
 _ALIASES = {"horizon": ("horizon", "action_horizon"), "action_horizon": ("action_horizon", "horizon")}
+# Context options callers pass to every policy (the sim task's name): a policy that does not take
+# them is task-agnostic (sine, a LeRobot checkpoint), so they are dropped instead of refused.
+_SOFT_OPTIONS = frozenset({"task"})
 
 
 def policy_names() -> list[str]:
@@ -85,6 +88,8 @@ def _construct(factory: Any, name: str, kwargs: dict[str, Any]) -> Any:
         target = next((alt for alt in _ALIASES.get(key, (key,)) if alt in params), None)
         if target is None and accepts_any:
             target = key
+        if target is None and key in _SOFT_OPTIONS:
+            continue
         if target is None:
             accepted = [p for p in params if p != "self" and params[p].kind is not inspect.Parameter.VAR_POSITIONAL]
             raise ValueError(f"policy {name!r} does not take option {key!r} (it takes {accepted})")
@@ -102,7 +107,8 @@ def make_policy(spec: str, *, faults: str | Sequence[str] | None = None, seed: i
     executed_steps: K steps of each chunk the robot executes (fault state carries from step K-1).
     kwargs: constructor options of the base policy (None values are dropped), e.g. horizon,
         task, action_dim, device; `horizon` also reaches policies whose parameter is
-        `action_horizon`.
+        `action_horizon`. An option the policy does not take raises ValueError, except `task`,
+        which is dropped for policies that take none (they are task-agnostic).
     """
     base_spec, inline = split_policy_spec(spec)
     options = {k: v for k, v in kwargs.items() if v is not None}

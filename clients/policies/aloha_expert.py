@@ -39,7 +39,9 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["AlohaExpert", "ArmIK", "Keyframe", "TASK_XML", "joint_names"]
+from safecontract.clients.policies.base import PolicyInputError
+
+__all__ = ["ACTION_SPAN", "AlohaExpert", "ArmIK", "Keyframe", "TASK_XML", "joint_names"]
 
 TASK_XML: dict[str, str] = {
     "transfer-cube": "bimanual_viperx_transfer_cube.xml",
@@ -48,7 +50,6 @@ TASK_XML: dict[str, str] = {
 ARM_JOINTS = ("waist", "shoulder", "elbow", "forearm_roll", "wrist_angle", "wrist_rotate")
 SIDES = ("left", "right")
 ACTION_DIM = 14
-EPISODE_STEPS = 300  # gym TimeLimit; beyond the last keyframe the expert holds its final target
 
 # IK constants (recipe "IK"): damping lambda, orientation weight w, step cap (rad), tolerances.
 IK_DAMPING = 0.05
@@ -61,6 +62,38 @@ IK_MAX_ITERS = 100
 # Tool point in the gripper_link frame (m along the gripper x axis; fingertip at 0.1537).
 TCP_CUBE = 0.13
 TCP_INSERTION = 0.145
+
+# The range the expert's actions span per task, for metadata action_low / action_high (faults scale
+# their default magnitudes by it). Measured: per-joint min / max of the executed actions over seeds
+# 0-49 (H = K = 10), rounded outward to 0.01; each joint's span is at least 0.1 (rad or g units) so
+# that joints the schedule barely moves (the left waist in TransferCube) still get a usable scale.
+# These are NOT limits: the hard envelope is the MJCF robot profile.
+_SPAN_MEASURED: dict[str, tuple[list[float], list[float]]] = {
+    "transfer-cube": (
+        [-0.01, -0.97, 0.74, -0.01, -0.66, -0.01, 0.09, -0.45, -0.98, 0.24, -0.86, -0.65, -1.29, 0.0],
+        [0.04, -0.09, 1.17, 0.13, -0.29, 1.58, 1.0, 0.43, 0.32, 1.17, 0.91, 0.72, 1.21, 1.0],
+    ),
+    "insertion": (
+        [-0.45, -1.0, 0.35, -0.74, -0.31, -1.07, 0.0, -0.5, -1.0, 0.22, -0.87, -0.31, -1.3, 0.0],
+        [0.49, 0.03, 1.17, 0.71, 0.91, 1.13, 1.0, 0.49, 0.05, 1.18, 0.89, 1.0, 1.27, 1.0],
+    ),
+}
+
+
+def _widen(lo: list[float], hi: list[float], min_span: float = 0.1) -> tuple[list[float], list[float]]:
+    out_lo, out_hi = [], []
+    for a, b in zip(lo, hi):
+        pad = max(0.0, min_span - (b - a)) / 2.0
+        out_lo.append(round(a - pad, 4))
+        out_hi.append(round(b + pad, 4))
+    return out_lo, out_hi
+
+
+ACTION_SPAN: dict[str, tuple[list[float], list[float]]] = {k: _widen(*v) for k, v in _SPAN_MEASURED.items()}
+ACTION_SPAN["auto"] = (
+    [min(a, b) for a, b in zip(ACTION_SPAN["transfer-cube"][0], ACTION_SPAN["insertion"][0])],
+    [max(a, b) for a, b in zip(ACTION_SPAN["transfer-cube"][1], ACTION_SPAN["insertion"][1])],
+)
 
 # Rest heights of the object centres (objects spawn at z = 0.05 and drop within ~10 steps).
 CUBE_Z = 0.02
@@ -81,13 +114,16 @@ def joint_names() -> list[str]:
 
 
 def canonical_task(task: str) -> str:
-    """'transfer-cube' | 'insertion' (accepts 'aloha-' prefixes and underscores)."""
+    """'transfer-cube' | 'insertion' | 'auto' (accepts 'aloha-' prefixes and underscores)."""
     t = str(task).strip().lower().replace("_", "-")
     if t.startswith("aloha-"):
         t = t[len("aloha-"):]
-    if t not in TASK_XML:
-        raise ValueError(f"unknown ALOHA task {task!r}; choose 'transfer-cube' or 'insertion'")
+    if t not in TASK_XML and t != "auto":
+        raise ValueError(f"unknown ALOHA task {task!r}; choose 'transfer-cube', 'insertion' or 'auto'")
     return t
+
+
+N_OBJECTS: dict[str, int] = {"transfer-cube": 1, "insertion": 2}  # free-joint objects in sim_state
 
 
 # -------------------------------------------------------------------------------------------------
@@ -253,6 +289,7 @@ class ArmIK:
 class _Plan:
     """Per-episode plan: keyframes per arm, the tool points, cached joint solutions per step."""
 
+    task: str  # "transfer-cube" | "insertion"
     keys: dict[str, list[Keyframe]]
     tcp: dict[str, float]
     q_home: dict[str, np.ndarray]
@@ -266,11 +303,13 @@ class AlohaExpert:
     """ChunkPolicy: scripted joint-space expert for ALOHA TransferCube and Insertion.
 
     Args:
-        task: "transfer-cube" | "insertion" (or "aloha-..." names).
+        task: "transfer-cube" | "insertion" (or "aloha-..." names), or "auto": take the task of each
+            episode from the length of its first ``sim_state`` (8 -> TransferCube, 15 -> Insertion),
+            for a server that does not know which task its robot runs.
         action_horizon: H, steps per chunk.
     """
 
-    def __init__(self, task: str = "transfer-cube", action_horizon: int = 10) -> None:
+    def __init__(self, task: str = "auto", action_horizon: int = 10) -> None:
         import mujoco
         from gym_aloha.constants import ASSETS_DIR
 
@@ -278,7 +317,9 @@ class AlohaExpert:
             raise ValueError(f"action_horizon must be >= 1, got {action_horizon}")
         self.task = canonical_task(task)
         self.action_horizon = int(action_horizon)
-        self.xml_path = Path(ASSETS_DIR) / TASK_XML[self.task]
+        # Both MJCFs include the same two arm files (identical kinematics and joint ranges), so "auto"
+        # can run its IK on either; the objects in the model are never used by the IK.
+        self.xml_path = Path(ASSETS_DIR) / TASK_XML["transfer-cube" if self.task == "auto" else self.task]
         self.model = mujoco.MjModel.from_xml_path(str(self.xml_path))
         self.data = mujoco.MjData(self.model)
         self.arms = {side: ArmIK(self.model, self.data, side) for side in SIDES}
@@ -286,7 +327,6 @@ class AlohaExpert:
         self.base_y = float(self.model.body("vx300s_right").pos[1])
         if abs(float(self.model.body("vx300s_left").pos[1]) - self.base_y) > 1e-9:
             raise ValueError("the ALOHA expert assumes both arm bases at the same y")
-        self.n_objects = 1 if self.task == "transfer-cube" else 2
         self.metadata: dict[str, Any] = {
             "policy": "aloha-expert",
             "task": self.task,
@@ -295,8 +335,8 @@ class AlohaExpert:
             "obs_keys": ["observation.state", "sim_state"],
             "kind": "scripted",
             "joint_names": joint_names(),
-            "action_low": [*self.arms["left"].lower, 0.0, *self.arms["right"].lower, 0.0],
-            "action_high": [*self.arms["left"].upper, 1.0, *self.arms["right"].upper, 1.0],
+            "action_low": ACTION_SPAN[self.task][0],
+            "action_high": ACTION_SPAN[self.task][1],
             "dt": 0.02,
             "description": "scripted ALOHA expert (keyframes + damped-least-squares IK)",
         }
@@ -313,12 +353,12 @@ class AlohaExpert:
         """Next (H, 14) chunk of joint targets (rad) + grippers (0..1) for steps t..t+H-1."""
         if bool(obs.get("reset", False)):
             self.reset(obs.get("seed"))
-        state, step, objects = self.parse_observation(obs)
+        state, step, objects, task = self.parse_observation(obs)
         t = self._t if step is None else step
-        if self._plan is None or t == 0:
-            self._plan = self._make_plan(state, objects)
+        if self._plan is None or t == 0 or self._plan.task != task:
+            self._plan = self._make_plan(state, objects, task)
         steps = range(t, t + self.action_horizon)
-        if self.task == "insertion" and t + self.action_horizon > 150:
+        if task == "insertion" and t + self.action_horizon > 150:
             chunk = self._insertion_closed_loop(state, objects, t)
         else:
             chunk = np.stack([self._open_loop_action(k) for k in steps])
@@ -326,44 +366,50 @@ class AlohaExpert:
         return chunk
 
     # -- observation ----------------------------------------------------------------------------
-    def parse_observation(self, obs: dict) -> tuple[np.ndarray, int | None, np.ndarray]:
-        """(joint state (14,), step or None, object poses (n_objects, 7)) from a wire observation."""
+    def parse_observation(self, obs: dict) -> tuple[np.ndarray, int | None, np.ndarray, str]:
+        """(joint state (14,), step or None, object poses (n_objects, 7), task) from a wire observation."""
         if "observation.state" not in obs:
-            raise ValueError("ALOHA expert needs 'observation.state' (14 joint values)")
+            raise PolicyInputError("ALOHA expert needs 'observation.state' (14 joint values)")
         state = np.asarray(obs["observation.state"], dtype=np.float64).reshape(-1)
         if state.shape != (ACTION_DIM,):
-            raise ValueError(f"'observation.state' must have {ACTION_DIM} values, got shape {state.shape}")
+            raise PolicyInputError(f"'observation.state' must have {ACTION_DIM} values, got shape {state.shape}")
         if "sim_state" not in obs:
-            raise ValueError("ALOHA expert needs the privileged 'sim_state' (object poses)")
+            raise PolicyInputError("ALOHA expert needs the privileged 'sim_state' (object poses)")
         ss = np.asarray(obs["sim_state"], dtype=np.float64).reshape(-1)
-        n = 7 * self.n_objects
+        if self.task == "auto":
+            task = next((k for k, m in N_OBJECTS.items() if ss.size in (7 * m, 7 * m + 1)), None)
+            if task is None:
+                raise PolicyInputError(f"'sim_state' must have 8 (TransferCube) or 15 (Insertion) values, got {ss.size}")
+        else:
+            task = self.task
+        n = 7 * N_OBJECTS[task]
         if ss.size == n + 1:
             if not math.isfinite(ss[0]) or ss[0] < 0 or ss[0] != round(ss[0]):
-                raise ValueError("'sim_state'[0] must be the episode step (a non-negative integer)")
+                raise PolicyInputError("'sim_state'[0] must be the episode step (a non-negative integer)")
             step: int | None = int(ss[0])
             poses = ss[1:]
         elif ss.size == n:
             step, poses = None, ss
         else:
-            raise ValueError(f"'sim_state' for {self.task} must have {n + 1} values ([step, poses]), got {ss.size}")
+            raise PolicyInputError(f"'sim_state' for {task} must have {n + 1} values ([step, poses]), got {ss.size}")
         if not (np.all(np.isfinite(state)) and np.all(np.isfinite(poses))):
-            raise ValueError("ALOHA expert got a non-finite observation")
-        return state, step, poses.reshape(self.n_objects, 7)
+            raise PolicyInputError("ALOHA expert got a non-finite observation")
+        return state, step, poses.reshape(N_OBJECTS[task], 7), task
 
     # -- planning -------------------------------------------------------------------------------
-    def _make_plan(self, state: np.ndarray, objects: np.ndarray) -> _Plan:
-        tcp = TCP_CUBE if self.task == "transfer-cube" else TCP_INSERTION
+    def _make_plan(self, state: np.ndarray, objects: np.ndarray, task: str) -> _Plan:
+        tcp = TCP_CUBE if task == "transfer-cube" else TCP_INSERTION
         q_home = {"left": state[0:6].copy(), "right": state[7:13].copy()}
         g_home = {"left": float(state[6]), "right": float(state[13])}
         home: dict[str, Keyframe] = {}
         for side in SIDES:
             p, r = self.arms[side].fk(q_home[side], tcp)
             home[side] = Keyframe(0, p, r, g_home[side])
-        if self.task == "transfer-cube":
+        if task == "transfer-cube":
             keys = self._transfer_cube_keys(home, objects[0], self.base_y)
         else:
             keys = self._insertion_keys(home, objects[0], objects[1], self.base_y)
-        return _Plan(keys=keys, tcp={"left": tcp, "right": tcp}, q_home=q_home, solved={})
+        return _Plan(task=task, keys=keys, tcp={"left": tcp, "right": tcp}, q_home=q_home, solved={})
 
     @staticmethod
     def _transfer_cube_keys(home: dict[str, Keyframe], box: np.ndarray, base_y: float) -> dict[str, list[Keyframe]]:

@@ -8,8 +8,9 @@ Spec grammar (command line `--fault LIST`, or inline after a policy: `pusht-expe
 
     LIST   := FAULT (("+" | ",") FAULT)*
     FAULT  := NAME (":" KEY "=" VALUE)*         e.g. noise:sigma=25   stall:p=0.05:steps=30
-    a bare `KEY=VALUE` item after "," or ":" adds a parameter to the fault before it,
-    so `noise:sigma=25,p=0.1` is noise(sigma=25) with a parameter p as well.
+    a bare `KEY=VALUE` item after "," adds a parameter to the fault before it, so
+    `spike:p=0.02,mag=40,stall` is spike(p=0.02, mag=40) followed by stall (fault names never
+    contain "=", so the list is unambiguous).
 
 Faults apply left to right. Magnitudes are in env units (`sigma`, `mag`, `step`); when not given,
 they default to a fraction of the per-joint action range `scale = action_high - action_low` from the
@@ -81,7 +82,8 @@ class _Context:
         if self.scale is not None:
             return
         lo, hi = self.metadata.get("action_low"), self.metadata.get("action_high")
-        if lo is not None and hi is not None:
+        dim = chunk.shape[1]
+        if lo is not None and hi is not None and np.shape(lo) == (dim,) and np.shape(hi) == (dim,):
             self.low = np.asarray(lo, dtype=np.float64)
             scale = np.asarray(hi, dtype=np.float64) - self.low
             ref = 0.5 * (np.asarray(hi, dtype=np.float64) + self.low)

@@ -236,8 +236,9 @@ def make_tiny_lerobot_checkpoint(kind: str, path: str | os.PathLike, *, action_d
     PushT-like features by default: ACT and Diffusion read `observation.state` (state_dim) and
     `observation.environment_state` (env_dim); VQ-BeT (which needs exactly one image) reads
     `observation.state` and `observation.image` (image_shape, CHW). Normalisation stats put actions
-    and states in `action_range` (env units), so served chunks are in that scale. Sizes: ACT
-    ~0.2 M params, Diffusion ~0.3 M (4 DDIM-free DDPM steps), VQ-BeT ~11 M (random resnet18).
+    and states in `action_range` (env units), so served chunks are in that scale. Measured sizes:
+    ACT 0.17 M params / 0.7 MB, Diffusion 0.29 M / 1.2 MB (4 DDPM inference steps), VQ-BeT 11.3 M /
+    47 MB (a random resnet18 backbone: the only backbone family LeRobot offers).
     No download: `pretrained_backbone_weights=None`. `horizon` sets ACT's chunk (default 10),
     Diffusion's n_action_steps (default 8, horizon 16) and VQ-BeT's action_chunk_size (default 5).
     Returns the folder.

@@ -482,6 +482,9 @@ class PushTExpert:
             "obs_keys": ["observation.state", "observation.environment_state"],
             "task": "pusht",
             "kind": "scripted",
+            "action_low": [0.0, 0.0],
+            "action_high": [512.0, 512.0],
+            "joint_names": ["x", "y"],
         }
         self.stats = PlanStats()
         self._actions = np.zeros((0, 2))

@@ -37,7 +37,7 @@ import json
 import logging
 import math
 import re
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Callable, Sequence
 from contextlib import asynccontextmanager
 from typing import Annotated, Any
 
@@ -79,6 +79,7 @@ class ProxyService:
             self.store, self.bus, flush_interval=config.audit_flush_interval, queue_size=config.audit_queue_size
         )
         self.registry = SessionRegistry(keep=config.sessions_kept)
+        self.metrics.track_active_sessions(lambda: len(self.registry.active()))
         self.contracts = ContractSource(config.contract, self.store)
         self.relay = Relay(
             config,
@@ -118,18 +119,31 @@ def _warn_about_config(config: ProxyConfig, contracts: ContractSource) -> None:
         log.warning("listening on %s (not loopback): the robot and REST APIs are reachable from the network", config.host)
 
 
-def create_app(config: ProxyConfig) -> FastAPI:
-    """A new, independent proxy app for ``config``."""
+Plugin = Callable[["ProxyService"], Callable[[], None] | None]
+
+
+def create_app(config: ProxyConfig, *, plugins: Sequence[Plugin] = ()) -> FastAPI:
+    """A new, independent proxy app for ``config``.
+
+    plugins: called with the ProxyService at startup (e.g. the Rerun sink subscribing to
+    ``service.bus``); a plugin may return a callable that is called at shutdown.
+    """
     service = ProxyService(config)
     _warn_about_config(config, service.contracts)
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         service.start()
+        stops = [stop for stop in (plugin(service) for plugin in plugins) if stop is not None]
         try:
             yield
         finally:
             await service.relay.aclose()
+            for stop in reversed(stops):
+                try:
+                    stop()
+                except Exception:  # a broken plugin must not keep the store from closing
+                    log.exception("plugin shutdown failed")
             await run_in_threadpool(service.stop)
 
     app = FastAPI(
@@ -503,4 +517,4 @@ def _parse_calibration(body: dict[str, Any]) -> tuple[list[np.ndarray], dict[str
     return episodes, kwargs
 
 
-__all__ = ["Outcome", "ProxyService", "create_app"]
+__all__ = ["Outcome", "Plugin", "ProxyService", "create_app"]

@@ -21,7 +21,8 @@ Event payloads (``Event.payload``; every event also has ``seq``, ``kind``, ``ses
 ``chunk`` (one per answered request, holds included)
     ``{"chunk": int, "raw": ndarray (H, D) | None, "enforced": ndarray (H, D),
     "report": dict (ChunkReport.to_dict()), "proxy_timing": {"upstream_ms", "guard_ms", "total_ms"},
-    "fault": dict | None}``. ``raw`` is None when no upstream chunk existed (fault, latched).
+    "fault": dict | None, "mode": str}``. ``raw`` is None when no upstream chunk existed (fault,
+    latched); ``enforced`` is exactly what the robot received.
 ``violation`` (one per chunk that had violations, not one per violation)
     ``{"chunk": int, "step_start": int, "counts": {kind: n}, "total": int,
     "violations": [Violation.to_dict(), ...] (first 64), "truncated": bool}``
@@ -29,7 +30,8 @@ Event payloads (``Event.payload``; every event also has ``seq``, ``kind``, ``ses
     ``{"chunk": int, "reason": str, "source": "guard" | "fault" | "latched"}``
 ``fault`` (the watchdog tripped; the session is now latched)
     ``{"chunk": int, "kind": "timeout" | "disconnected" | "invalid_response" | "upstream_error" |
-    "connect_failed", "message": str, "upstream": str}``
+    "guard_error", "message": str, "upstream": str}`` (an upstream unreachable at connect time is
+    not a fault: the robot's upgrade is refused with HTTP 503 and no session exists)
 ``alarm``
     ``{"chunk": int, "source": "detector" | "fault", "detector": dict | None, "message": str}``
 ``reset`` (``POST /v1/sessions/{id}/reset``)
@@ -91,6 +93,7 @@ class Subscription:
         self.dropped = 0  # oldest events pushed out of a full queue
         self.taken = 0  # events handed to the consumer
         self.closed = False
+        self._waiters = 0  # consumers blocked in get_batch; notify only then (saves a syscall per event)
 
     def _offer(self, event: Event) -> None:
         if self.kinds is not None and event.kind not in self.kinds:
@@ -100,7 +103,8 @@ class Subscription:
                 self.dropped += 1  # deque(maxlen) discards the leftmost (oldest) on append
             self._queue.append(event)
             self.enqueued += 1
-            self._cond.notify()
+            if self._waiters:
+                self._cond.notify()
 
     def get(self, timeout: float | None = None) -> Event | None:
         """The next event, or None after ``timeout`` seconds (or when closed and empty)."""
@@ -115,7 +119,11 @@ class Subscription:
                 remaining = None if deadline is None else deadline - time.monotonic()
                 if remaining is not None and remaining <= 0:
                     return []
-                self._cond.wait(remaining)
+                self._waiters += 1
+                try:
+                    self._cond.wait(remaining)
+                finally:
+                    self._waiters -= 1
             out: list[Event] = []
             while self._queue and len(out) < max_items:
                 out.append(self._queue.popleft())

@@ -10,7 +10,7 @@ session events).
 from __future__ import annotations
 
 import threading
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, generate_latest
 from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily
@@ -60,6 +60,7 @@ class ProxyMetrics:
         self.alarms = Counter("safecontract_alarms", "Alarms raised", ["source"], registry=r)
         self.faults = Counter("safecontract_faults", "Upstream faults (watchdog trips)", ["kind"], registry=r)
         self.sessions = Counter("safecontract_sessions", "Robot sessions opened", registry=r)
+        # Read from the session registry at scrape time (exact even if an event was dropped).
         self.active_sessions = Gauge("safecontract_active_sessions", "Robot sessions currently connected", registry=r)
         self.outcomes = Counter("safecontract_outcomes", "Episode outcomes reported", ["success"], registry=r)
         self.resets = Counter("safecontract_resets", "Session resets", registry=r)
@@ -90,6 +91,10 @@ class ProxyMetrics:
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="safecontract-metrics", daemon=True)
 
+    def track_active_sessions(self, count: Callable[[], int]) -> None:
+        """Let the active-sessions gauge call ``count()`` at each scrape."""
+        self.active_sessions.set_function(count)
+
     def start(self) -> None:
         self._thread.start()
 
@@ -100,12 +105,10 @@ class ProxyMetrics:
             self._thread.join(2.0)
 
     def _run(self) -> None:
-        while not self._stop.is_set():
-            batch = self._sub.get_batch(1024, timeout=0.25)
-            if batch:
-                with self._lock:
-                    for ev in batch:
-                        self._apply(ev)
+        # Poll every 100 ms instead of waking per event: the relay publishes one event per chunk,
+        # and a thread woken for each would compete with the event loop for the GIL.
+        while not self._stop.wait(0.1):
+            self.drain()
 
     def drain(self) -> None:
         """Apply every queued event now (called before a scrape)."""
@@ -138,9 +141,6 @@ class ProxyMetrics:
             self.faults.labels(kind=str(p.get("kind", "unknown"))).inc()
         elif k == "session_start":
             self.sessions.inc()
-            self.active_sessions.inc()
-        elif k == "session_end":
-            self.active_sessions.dec()
         elif k == "outcome":
             self.outcomes.labels(success=str(bool(p.get("success"))).lower()).inc()
         elif k == "reset":

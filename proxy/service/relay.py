@@ -27,6 +27,10 @@ dropped (a late answer would break one-in/one-out), a ``fault`` and an ``alarm``
 and the fault **latches**: every later request is answered with a hold without contacting the
 upstream, even if it comes back, until ``POST /v1/sessions/{id}/reset`` reconnects and clears it.
 A chunk the guard itself holds (NaN/Inf, wrong shape, reject mode) is not a fault and does not latch.
+An observation carrying ``"reset": True`` (our sim robots send it at an episode start) starts a new
+guard episode on the same connection; it does not clear a latched fault.
+Without ``--require-robot-token`` a robot's ``Authorization`` header is passed on to the upstream
+(hosted policy endpoints use it); with it, the header is the proxy's token and is not passed on.
 The robot-facing socket is served by uvicorn, whose protocol layer answers robot pings while the
 relay awaits the upstream.
 """
@@ -191,7 +195,10 @@ class Relay:
 
     async def _deny(self, websocket: WebSocket, status: int, message: str, reason: str) -> None:
         self.metrics.rejected_connections.labels(reason=reason).inc()
-        await websocket.send_denial_response(PlainTextResponse(message + "\n", status_code=status))
+        try:
+            await websocket.send_denial_response(PlainTextResponse(message + "\n", status_code=status))
+        except RuntimeError:  # an ASGI server without the denial-response extension: plain refusal
+            await websocket.close(code=1008)
 
     async def handle(self, websocket: WebSocket) -> None:
         """Serve one robot connection until it closes."""
@@ -205,7 +212,8 @@ class Relay:
                 return
             header = None  # our token is not the upstream's business
         try:
-            contract, contract_name, contract_version = self.contracts.resolve()
+            # A SQLite read + contract parse (calibrated contracts carry ~100 kB of scores): off the loop.
+            contract, contract_name, contract_version = await asyncio.to_thread(self.contracts.resolve)
         except (LookupError, ValueError) as exc:
             log.error("refusing robot connection: %s", exc)
             await self._deny(websocket, 503, f"proxy contract unavailable: {exc}", "contract")

@@ -63,12 +63,12 @@ def _uvicorn_config(app: Any, config: ProxyConfig, *, log_config: Any, access_lo
     )
 
 
-def serve(config: ProxyConfig, *, ready_stream: IO[str] | None = None) -> None:
+def serve(config: ProxyConfig, *, ready_stream: IO[str] | None = None, plugins: Sequence[Any] = ()) -> None:
     """Run the proxy in the foreground until interrupted. Prints one ready line when serving."""
     from safecontract.proxy.service.app import create_app
 
     sock = bind_socket(config.host, config.port)
-    app = create_app(config)
+    app = create_app(config, plugins=plugins)
     server = uvicorn.Server(_uvicorn_config(app, config, log_config=uvicorn.config.LOGGING_CONFIG, access_log=True))
     port = sock.getsockname()[1]
 
@@ -96,13 +96,13 @@ def serve(config: ProxyConfig, *, ready_stream: IO[str] | None = None) -> None:
 class ProxyServer:
     """The proxy on a background thread (its own event loop). Use as a context manager."""
 
-    def __init__(self, config: ProxyConfig, *, access_log: bool = False) -> None:
+    def __init__(self, config: ProxyConfig, *, access_log: bool = False, plugins: Sequence[Any] = ()) -> None:
         from safecontract.proxy.service.app import create_app
 
         self.config = config
         self._sock = bind_socket(config.host, config.port)
         self.port: int = self._sock.getsockname()[1]
-        self.app = create_app(config)
+        self.app = create_app(config, plugins=plugins)
         # log_config=None: leave the host process's logging alone (pytest, the demo).
         self._server = uvicorn.Server(_uvicorn_config(self.app, config, log_config=None, access_log=access_log))
         self._thread: threading.Thread | None = None

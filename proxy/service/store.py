@@ -382,10 +382,7 @@ class AuditWriter:
         while True:
             batch = self.sub.get_batch(self.batch_size, timeout=self.flush_interval)
             if batch:
-                # Gather more for up to flush_interval so a burst becomes one transaction.
-                deadline = time.monotonic() + self.flush_interval
-                while len(batch) < self.batch_size and time.monotonic() < deadline and len(self.sub):
-                    batch.extend(self.sub.get_batch(self.batch_size - len(batch), timeout=0))
+                started = time.monotonic()
                 try:
                     self.written += self.store.write_events(batch)
                 except Exception:  # a bad payload or disk error must not kill the writer
@@ -394,6 +391,11 @@ class AuditWriter:
                 with self._cond:
                     self._done += len(batch)
                     self._cond.notify_all()
+                # At most one commit per flush_interval: events that trickle in (one per chunk)
+                # are batched instead of waking this thread (and taking the GIL) for each.
+                rest = self.flush_interval - (time.monotonic() - started)
+                if rest > 0 and not self._stop.is_set():
+                    self._stop.wait(rest)
             elif self._stop.is_set():
                 return
 
