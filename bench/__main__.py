@@ -1,7 +1,8 @@
-"""`python -m safecontract.bench [NAME ...]` (or `./dev bench NAME`): run benchmarks, print tables of medians.
+"""`python -m safecontract.bench NAME [ARGS...]` (or `./dev bench NAME [ARGS...]`): run a benchmark.
 
-Names: guard (the guard core), proxy (relay overhead), dashboard (Rerun sink on/off),
-pusht_expert, aloha_expert, all (guard + proxy + dashboard).
+NAME: guard (the guard core), proxy (relay overhead), dashboard (Rerun sink on/off),
+pusht_expert, aloha_expert, or all (guard + proxy + dashboard with their defaults).
+ARGS go to the benchmark (try `NAME --help`). Every benchmark prints a table of medians.
 """
 
 from __future__ import annotations
@@ -13,22 +14,20 @@ SUITES = ("guard", "proxy", "dashboard", "pusht_expert", "aloha_expert")
 
 
 def main(argv: list[str]) -> int:
-    names = argv or ["guard"]
-    if names == ["all"]:
-        names = ["guard", "proxy", "dashboard"]
-    for name in names:
-        if name in ("-h", "--help"):
-            print(__doc__)
-            return 0
-        if name not in SUITES:
-            print(f"unknown benchmark {name!r}; choose from {', '.join(SUITES)} or all", file=sys.stderr)
-            return 2
-    for name in names:
-        module = importlib.import_module(f"safecontract.bench.{name}")
-        rc = module.main([]) if len(names) > 1 else module.main(argv[1:] if argv else [])
-        if rc:
-            return rc
-    return 0
+    if not argv or argv[0] in ("-h", "--help"):
+        print(__doc__)
+        return 0 if argv else 2
+    name, rest = argv[0].replace("-", "_"), argv[1:]
+    if name == "all":
+        for suite in ("guard", "proxy", "dashboard"):
+            rc = importlib.import_module(f"safecontract.bench.{suite}").main(rest)
+            if rc:
+                return rc
+        return 0
+    if name not in SUITES:
+        print(f"unknown benchmark {argv[0]!r}; choose from {', '.join(SUITES)} or all", file=sys.stderr)
+        return 2
+    return int(importlib.import_module(f"safecontract.bench.{name}").main(rest) or 0)
 
 
 if __name__ == "__main__":

@@ -28,7 +28,7 @@ def check(url: str, timeout: float = TIMEOUT_S) -> tuple[bool, str]:
         return False, f"{url} answered HTTP {exc.code}"
     except (urllib.error.URLError, OSError, ValueError) as exc:
         return False, f"{url} unreachable: {exc}"
-    if status >= 500:
+    if status != 200:
         return False, f"{url} answered HTTP {status}"
     return True, f"{url} answered HTTP 200"
 

@@ -447,53 +447,43 @@ class Enforcer:
 
     def _detect(self, raw: np.ndarray, hist: np.ndarray, lim: _Limits, chunk_index: int,
                 step_start: int) -> list[Violation]:
-        """All violations of the raw chunk against the TRUE contract (with carried predecessors)."""
-        lo, hi, v, a, jk = lim.lo, lim.hi, lim.v, lim.a, self.contract.max_jerk
+        """All violations of the raw chunk against the TRUE contract (with carried predecessors),
+        sorted by (index, joint, kind)."""
+        lo, hi = lim.lo, lim.hi
         k = hist.shape[0]
         ext = np.concatenate([hist, raw]) if k else raw
-        d1 = np.diff(ext, axis=0)
-        below = raw < lo
-        above = raw > hi
-        vmask = np.abs(d1) > v
-        any_v = bool(below.any() or above.any() or vmask.any())
-        d2 = d3 = None
-        amask = jmask = None
-        if a is not None and len(d1) > 1:
-            d2 = np.diff(d1, axis=0)
-            amask = np.abs(d2) > a
-            any_v = any_v or bool(amask.any())
-        if jk is not None and len(d1) > 2:
-            d3 = np.diff(d2 if d2 is not None else np.diff(d1, axis=0), axis=0)
-            jmask = np.abs(d3) > jk
-            any_v = any_v or bool(jmask.any())
-        if not any_v:
-            return []
-
-        recs: list[tuple[int, int, int, float, float, float]] = []  # (index, joint, kind, value, limit, magnitude)
-        for mask, kcode, sign in ((below, 0, -1.0), (above, 0, 1.0)):
+        parts: list[tuple[np.ndarray, np.ndarray, int, np.ndarray, np.ndarray, np.ndarray]] = []
+        for mask, side in ((raw < lo, lo), (raw > hi, hi)):
             t_i, j_i = np.nonzero(mask)
             if t_i.size:
                 vals = raw[t_i, j_i]
-                lims = (lo if sign < 0 else hi)[j_i]
-                mags = (lims - vals) if sign < 0 else (vals - lims)
-                recs.extend(zip(t_i.tolist(), j_i.tolist(), [kcode] * t_i.size, vals.tolist(), lims.tolist(),
-                                mags.tolist()))
-        for order, mask, diffs, limit, kcode in ((1, vmask, d1, v, 1), (2, amask, d2, a, 2), (3, jmask, d3, jk, 3)):
-            if mask is None:
-                continue
-            r_i, j_i = np.nonzero(mask)
-            if not r_i.size:
+                lims = side[j_i]
+                parts.append((t_i, j_i, 0, vals, lims, np.abs(vals - lims)))
+        diffs = ext
+        for order, limit in ((1, lim.v), (2, lim.a), (3, self.contract.max_jerk)):
+            if len(diffs) < 2:
+                break
+            diffs = diffs[1:] - diffs[:-1]
+            if limit is None:
                 continue
             # Row r of the order-n difference of ext belongs to ext index r+n, i.e. chunk step r+n-k.
-            t_i = r_i + order - k
-            keep = t_i >= 0
-            r_i, j_i, t_i = r_i[keep], j_i[keep], t_i[keep]
-            vals = diffs[r_i, j_i]
-            lims = limit[j_i]
-            recs.extend(zip(t_i.tolist(), j_i.tolist(), [kcode] * t_i.size, vals.tolist(), lims.tolist(),
-                            (np.abs(vals) - lims).tolist()))
-        recs.sort(key=lambda r: (r[0], r[1], r[2]))
-        return [_violation(step_start + t, chunk_index, t, j, KINDS[kc], val, li, mg) for t, j, kc, val, li, mg in recs]
+            first = max(0, k - order)
+            r_i, j_i = np.nonzero(np.abs(diffs[first:]) > limit)
+            if r_i.size:
+                r_i = r_i + first
+                vals = diffs[r_i, j_i]
+                lims = limit[j_i]
+                parts.append((r_i + (order - k), j_i, order, vals, lims, np.abs(vals) - lims))
+        if not parts:
+            return []
+        t_a = np.concatenate([p[0] for p in parts])
+        j_a = np.concatenate([p[1] for p in parts])
+        k_a = np.concatenate([np.full(p[0].size, p[2]) for p in parts])
+        order_idx = np.lexsort((k_a, j_a, t_a))
+        cols = [t_a[order_idx].tolist(), j_a[order_idx].tolist(), k_a[order_idx].tolist()]
+        cols += [np.concatenate([p[i] for p in parts])[order_idx].tolist() for i in (3, 4, 5)]
+        return [_violation(step_start + t, chunk_index, t, j, KINDS[kc], val, li, mg)
+                for t, j, kc, val, li, mg in zip(*cols)]
 
     @staticmethod
     def _needs_work(raw: np.ndarray, hist: np.ndarray, lim: _Limits) -> np.ndarray:

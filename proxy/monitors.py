@@ -411,7 +411,7 @@ def episode_metrics(actions: Any, config: MonitorConfig | None = None) -> dict[s
         acc["tv"] = float(np.abs(d).sum())
         acc["vel"] = int((np.abs(d) > np.asarray(cfg.max_delta)).any(axis=1).sum())
         # Stall: the paper's run counter, literally (one pass over T−1 movements).
-        move = np.linalg.norm(d, axis=1)
+        move = np.sqrt(np.einsum("ij,ij->i", d, d))      # ‖Δa_t‖₂, the same rounding as the streaming path
         r = stalled = 0
         for m in move:
             r = r + 1 if m < cfg.stall_threshold else 0
@@ -449,9 +449,9 @@ def episode_metrics(actions: Any, config: MonitorConfig | None = None) -> dict[s
 
 
 class StreamingMonitors:
-    """All metrics of ``episode_metrics``, updated one chunk at a time in O(K·D) per chunk.
+    """All metrics of ``episode_metrics``, updated one chunk at a time in O(K·D) per chunk (W, w constant).
 
-    State: the last ``config.history`` actions (a ring of at most max(3, w, W−1) rows), additive
+    State: the last ``config.history`` actions (a tail of at most max(3, w, W−1) rows), additive
     accumulators, the stall run counter and the last non-zero delta sign per joint. Each update computes
     only the new steps' contributions from [remembered tail + new chunk]; the history is never recomputed.
     Values equal the offline ones on the concatenated stream (counts exactly, sums to rounding: additions

@@ -42,7 +42,7 @@ from safecontract.proxy.stats import BOOTSTRAP_SCHEMES, auroc, bootstrap_auroc_c
 MIN_PER_CLASS = 5
 TOP_GROUP_MARGIN = 0.05
 LENGTH_CONFOUND_MARGIN = 0.05
-MAX_RESAMPLES = 100_000
+MAX_RESAMPLES = 20_000   # bounds the work one request can ask for
 _BODY_KEYS = {"episodes", "config", "bootstrap", "alpha"}
 _EPISODE_KEYS = {"success", "actions", "metrics", "id", "seed", "steps"}
 

@@ -14,6 +14,7 @@ import numpy as np
 from scipy import stats as sst
 
 BOOTSTRAP_SCHEMES = ("stratified", "pooled")
+_BATCH_ELEMENTS = 2_000_000
 
 
 def _sample(x: Any, name: str) -> np.ndarray:
@@ -73,11 +74,13 @@ def bootstrap_auroc_ci(scores_fail: Sequence[float] | np.ndarray, scores_succ: S
     if scheme not in BOOTSTRAP_SCHEMES:
         raise ValueError(f"scheme must be one of {BOOTSTRAP_SCHEMES}, got {scheme!r}")
     rng = np.random.default_rng(seed)
+    # Resamples per vectorised batch: bounds memory to ~_BATCH_ELEMENTS floats per (B, n) matrix.
+    batch = max(1, _BATCH_ELEMENTS // (f.size + s.size))
     if np.ptp(np.concatenate((f, s))) == 0:
         return 0.5, 0.5  # every resample of a constant metric has AUROC 0.5
     if scheme == "stratified":
         res = sst.bootstrap((f, s), _auroc_rows, n_resamples=int(resamples), vectorized=True, paired=False,
-                            confidence_level=level, method="percentile", rng=rng)
+                            confidence_level=level, method="percentile", rng=rng, batch=batch)
         lo, hi = res.confidence_interval
         return float(lo), float(hi)
     # Pooled: draw episode indices; keep only resamples with both classes present, topping up until B are kept.
@@ -85,7 +88,7 @@ def bootstrap_auroc_ci(scores_fail: Sequence[float] | np.ndarray, scores_succ: S
     is_fail = np.r_[np.ones(f.size, bool), np.zeros(s.size, bool)]
     n, aucs, kept = x.size, [], 0
     while kept < resamples:
-        idx = rng.integers(0, n, size=(int(resamples) - kept, n))
+        idx = rng.integers(0, n, size=(min(int(resamples) - kept, batch), n))
         lab = is_fail[idx]
         nf_row = lab.sum(axis=1)
         ok = (nf_row > 0) & (nf_row < n)

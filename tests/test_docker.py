@@ -52,6 +52,7 @@ REPO = Path(__file__).resolve().parents[1]
 DOCKER = REPO / "docker"
 COMPOSE = DOCKER / "compose.yaml"
 COMPOSE_GPU = DOCKER / "compose.gpu.yaml"
+COMPOSE_LIVE = DOCKER / "compose.live.yaml"
 HADOLINT_CONFIG = REPO / ".hadolint.yaml"
 DOCKERIGNORE = REPO / ".dockerignore"
 LOCK = REPO / "requirements.lock"
@@ -65,7 +66,7 @@ DOCKERFILES = {
     "sim": DOCKER / "sim.Dockerfile",
 }
 SERVICE_ROLE = {"demos": "sim", "contract": "sim", "policy": "policy", "proxy": "proxy", "sim": "sim",
-                "viewer": "proxy"}
+                "viewer": "proxy", "live-viewer": "proxy"}
 BASE_IMAGE = re.compile(r"^python:(3\.\d+)\.\d+-slim-bookworm(@sha256:[0-9a-f]{64})?$")
 TOKEN_ENV = "SAFECONTRACT_TOKEN"
 TEST_TOKEN = "compose-test-token-0123456789"
@@ -727,7 +728,8 @@ def _compose_env(**extra: str) -> dict[str, str]:
     return env
 
 
-@pytest.mark.parametrize("files", [(COMPOSE,), (COMPOSE, COMPOSE_GPU)], ids=["base", "gpu-override"])
+@pytest.mark.parametrize("files", [(COMPOSE,), (COMPOSE, COMPOSE_GPU), (COMPOSE, COMPOSE_LIVE)],
+                         ids=["base", "gpu-override", "live-override"])
 def test_compose_file_validates_with_docker_compose(files: tuple[Path, ...]) -> None:
     cmd = [docker_compose()] + [a for f in files for a in ("-f", str(f))] + ["config"]
     env = {TOKEN_ENV: TEST_TOKEN, "SAFECONTRACT_POLICY": GPU_POLICY} if COMPOSE_GPU in files else None
@@ -834,6 +836,24 @@ def test_gpu_policy_command_is_accepted_by_the_cli() -> None:
     base = argv(services(load_compose())["policy"], "policy")
     # Same listening address and port as the base file: the proxy and the health check still fit.
     assert flag(args, "--port") == flag(base, "--port") and flag(args, "--host") == flag(base, "--host")
+
+
+def test_live_override_only_adds_a_stream_to_the_proxy() -> None:
+    base = services(load_compose())
+    live = services(load_compose(None, COMPOSE, COMPOSE_LIVE))
+    viewer_args = argv(live["live-viewer"], "proxy")
+    url = f"rerun+http://live-viewer:{flag(viewer_args, '--port')}/proxy"
+    assert live["proxy"]["command"] == base["proxy"]["command"] + ["--rerun", "connect", url], \
+        "compose.live.yaml's proxy command drifted from compose.yaml's"
+    assert live["proxy"]["depends_on"]["live-viewer"] == {"condition": "service_healthy"}
+    assert {k: v for k, v in live["proxy"]["depends_on"].items() if k != "live-viewer"} == base["proxy"]["depends_on"]
+    assert "--serve-web" in viewer_args and not viewer_args[-1].endswith(".rrd"), "live viewer serves the stream"
+    for key in ("init", "cap_drop", "security_opt"):
+        assert live["live-viewer"][key] == base["viewer"][key]
+    assert live["live-viewer"]["image"] == base["proxy"]["image"]
+    assert published(live["live-viewer"]) == published(base["viewer"])
+    for variant in ENV_VARIANTS.values():
+        parse_cli(argv(services(load_compose(variant, COMPOSE, COMPOSE_LIVE))["proxy"], "proxy"))
 
 
 def test_stack_shape_and_start_order() -> None:
@@ -985,8 +1005,12 @@ def rerun_cli() -> str:
     return _tool("rerun", "install the 'viz' extra (rerun-sdk); it is in requirements.lock")
 
 
-def test_viewer_flags_exist_in_the_rerun_cli(rerun_cli: str) -> None:
-    svc = services(load_compose())["viewer"]
+VIEWERS = {"viewer": (COMPOSE,), "live-viewer": (COMPOSE, COMPOSE_LIVE)}
+
+
+@pytest.mark.parametrize("name", sorted(VIEWERS))
+def test_viewer_flags_exist_in_the_rerun_cli(rerun_cli: str, name: str) -> None:
+    svc = services(load_compose(None, *VIEWERS[name]))[name]
     args = argv(svc, "proxy")
     assert args[0] == "rerun"
     help_text = run([rerun_cli, "--help"], timeout=60).stdout
@@ -1000,7 +1024,8 @@ def test_viewer_flags_exist_in_the_rerun_cli(rerun_cli: str) -> None:
     assert urlsplit(healthcheck_url(svc)).port == web_port
 
 
-def test_viewer_command_serves_a_recording_and_passes_its_health_check(rerun_cli: str, tmp_path: Path) -> None:
+@pytest.mark.parametrize("name", sorted(VIEWERS))
+def test_viewer_command_serves_and_passes_its_health_check(rerun_cli: str, tmp_path: Path, name: str) -> None:
     import rerun as rr
 
     recording = tmp_path / "pusht.rrd"
@@ -1013,12 +1038,15 @@ def test_viewer_command_serves_a_recording_and_passes_its_health_check(rerun_cli
     rec.disconnect()
     assert recording.stat().st_size > 0
 
-    svc = services(load_compose())["viewer"]
+    svc = services(load_compose(None, *VIEWERS[name]))[name]
     args = argv(svc, "proxy")
     web_port, grpc_port = _free_port(), _free_port()
-    swap = {flag(args, "--port"): str(grpc_port), flag(args, "--web-viewer-port"): str(web_port),
-            flag(args, "--bind"): "127.0.0.1", args[-1]: str(recording)}
-    local = [rerun_cli] + [swap.get(a, a) for a in args[1:]]
+    # Same argv, but on free loopback ports and with a local recording in place of the volume's.
+    local = [rerun_cli] + args[1:]
+    for option, value in (("--port", grpc_port), ("--web-viewer-port", web_port), ("--bind", "127.0.0.1")):
+        local[local.index(option) + 1] = str(value)
+    if local[-1].endswith(".rrd"):
+        local[-1] = str(recording)
     env = {**os.environ, "HOME": str(tmp_path), "RERUN_ANALYTICS": "0"}
     proc = subprocess.Popen(local, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=env,
                             start_new_session=True)  # own process group: the wrapper's child dies with it
@@ -1050,7 +1078,7 @@ def test_readme_section_documents_the_stack() -> None:
     text = (DOCKER / "README.md").read_text(encoding="utf-8")
     assert text.startswith("## Run with Docker")
     for needle in ("docker compose -f docker/compose.yaml up", TOKEN_ENV, "--profile viewer",
-                   "compose.gpu.yaml", "not been built", "127.0.0.1", "ws://", "/healthz"):
+                   "compose.gpu.yaml", "compose.live.yaml", "not been built", "127.0.0.1", "ws://", "/healthz"):
         assert needle in text, f"docker/README.md does not mention {needle!r}"
-    for name in services(load_compose()):
+    for name in services(load_compose(None, COMPOSE, COMPOSE_LIVE)):
         assert f"`{name}`" in text, f"docker/README.md does not describe the {name} service"

@@ -514,3 +514,41 @@ def test_step_exactly_at_the_limit_after_a_correction_is_kept(mode: str, dim: in
     # step 0 is clipped to the bound; step 1 is exactly max_delta below the enforced step 0: kept as is
     np.testing.assert_array_equal(res.actions, [[1.0] * dim, [0.875] * dim, [0.75] * dim])
     assert res.modified.tolist() == [True, False, False]
+
+
+@PROPS
+@given(seed=st.integers(0, 2**32 - 1))
+def test_violation_records_match_a_brute_force_scan(seed: int) -> None:
+    contract, chunks, K = random_case(seed, accel=True)
+    contract = Contract(lower=contract.lower, upper=contract.upper, max_delta=contract.max_delta,
+                        max_accel=contract.max_accel, max_jerk=contract.max_accel * 2)
+    _, results = run(contract, "monitor", chunks, K)
+    lims = {1: contract.max_delta, 2: contract.max_accel, 3: contract.max_jerk}
+    names = {1: "velocity", 2: "acceleration", 3: "jerk"}
+    step = 0
+    for ci, (raw, res, pred) in enumerate(zip(chunks, results, executed_stream(results, K))):
+        seq = [*pred, *raw]  # monitor mode: the carried history is the executed raw actions
+        k = len(pred)
+        expected = []
+        for t in range(len(raw)):
+            for j in range(contract.dim):
+                a = raw[t, j]
+                if a < contract.lower[j]:
+                    expected.append((t, j, "bounds", a, contract.lower[j], contract.lower[j] - a))
+                if a > contract.upper[j]:
+                    expected.append((t, j, "bounds", a, contract.upper[j], a - contract.upper[j]))
+                for n in (1, 2, 3):
+                    i = k + t
+                    if i - n < 0:
+                        continue
+                    w = [seq[i - m][j] for m in range(n + 1)]  # a_t, a_{t-1}, ...
+                    dn = (w[0] - w[1] if n == 1 else w[0] - 2 * w[1] + w[2] if n == 2
+                          else w[0] - 3 * w[1] + 3 * w[2] - w[3])
+                    if abs(dn) - lims[n][j] > 1e-9:
+                        expected.append((t, j, names[n], dn, lims[n][j], abs(dn) - lims[n][j]))
+        got = [(v.index, v.joint, v.kind, v.value, v.limit, v.magnitude) for v in res.violations
+               if not (v.kind != "bounds" and abs(v.magnitude) <= 1e-9)]  # borderline rounding cases
+        assert [g[:3] for g in got] == [e[:3] for e in expected]
+        np.testing.assert_allclose([g[3:] for g in got], [e[3:] for e in expected], rtol=1e-9, atol=1e-9)
+        assert all(v.step == step + v.index and v.chunk == ci for v in res.violations)
+        step += len(raw) if K is None else min(K, len(raw))

@@ -377,6 +377,9 @@ MALFORMED: dict[str, bytes | str] = {
     "buffer too long": {"state": _arr(b"\x00" * 20, "<f4", [4])},
     "bool bytes": {"state": _arr(b"\x02", "|b1", [1])},
     "bad unicode": {"state": _arr(b"\x00\xd8\x00\x00", "<U1", [1])},
+    "string dtype too wide": {"state": _arr(b"\x00" * 20000, "<U5000", [1])},
+    "container too long": _frame({"a": [0] * 70_000}),
+    "npgeneric extra key": {"x": {b"__npgeneric__": True, b"data": 1, b"dtype": "<i4", b"shape": []}},
     "npgeneric mismatch": {"x": {b"__npgeneric__": True, b"data": "str", b"dtype": "<i4"}},
     "npgeneric out of range": {"x": {b"__npgeneric__": True, b"data": 300, b"dtype": "|u1"}},
 }
@@ -533,3 +536,18 @@ def test_monitor_only_fault_before_any_chunk_is_an_openpi_error(upstream, tmp_pa
         with pytest.raises(websockets.exceptions.ConnectionClosedError) as closed:
             policy._ws.recv(timeout=5)
         assert closed.value.rcvd.code == 1011
+
+
+def test_plugins_attach_to_the_bus_and_are_stopped(upstream, tmp_path) -> None:
+    seen: dict = {}
+
+    def plugin(service):
+        seen["sub"] = service.bus.subscribe("plugin", kinds=["session_start", "session_end"])
+        return lambda: seen.setdefault("stopped", True)
+
+    cfg = ProxyConfig(upstream=upstream.url, port=0, db_path=tmp_path / "db", log_level="warning")
+    with ProxyServer(cfg, plugins=[plugin]) as srv:
+        close(robot(srv))
+        kinds = [e.kind for e in (seen["sub"].get(5.0), seen["sub"].get(5.0))]
+        assert "stopped" not in seen
+    assert kinds == ["session_start", "session_end"] and seen["stopped"] is True
