@@ -63,23 +63,34 @@ def _echo_server(port_queue: Any) -> None:
     asyncio.run(main())
 
 
+def _trajectory(t: int, rng: np.random.Generator) -> np.ndarray:
+    """A smooth, stationary (T, 14) trajectory: mean-reverting velocity and position (OU-like)."""
+    centre = np.linspace(-0.3, 0.3, D)  # the same task for demos and stream: in-distribution
+    x = centre + rng.normal(0.0, 0.05, size=D)
+    v = np.zeros(D)
+    out = np.empty((t, D))
+    noise = rng.normal(0.0, 0.002, size=(t, D))
+    for i in range(t):
+        v = 0.98 * v + noise[i] - 0.002 * (x - centre)
+        x = x + v
+        out[i] = x
+    return out
+
+
 def _demos(n: int, t: int, seed: int) -> list[np.ndarray]:
-    """Smooth random-walk episodes (T, 14), the distribution the benchmark chunks come from."""
+    """Demonstration episodes the contract is calibrated from."""
     rng = np.random.default_rng(seed)
-    eps = []
-    for _ in range(n):
-        vel = np.cumsum(rng.normal(0.0, 0.002, size=(t, D)), axis=0)
-        eps.append(np.cumsum(vel, axis=0) + rng.uniform(-0.5, 0.5, size=D))
-    return eps
+    return [_trajectory(t, rng) for _ in range(n)]
 
 
-def _requests(demos: list[np.ndarray], n: int, seed: int) -> list[dict[str, np.ndarray]]:
-    rng = np.random.default_rng(seed)
+def _requests(n: int, stride: int, seed: int) -> list[dict[str, np.ndarray]]:
+    """n observations along ONE trajectory of the demos' process: request i carries chunk
+    traj[i*stride : i*stride + 50], so consecutive chunks continue where the executed part of the
+    previous one ended (what a robot streaming to a policy sees)."""
+    traj = _trajectory(n * stride + H, np.random.default_rng(seed)).astype(np.float32)
     out = []
-    for _ in range(n):
-        ep = demos[int(rng.integers(len(demos)))]
-        start = int(rng.integers(ep.shape[0] - H))
-        chunk = ep[start : start + H].astype(np.float32)
+    for i in range(n):
+        chunk = traj[i * stride : i * stride + H]
         out.append({"state": chunk[0].copy(), "chunk": chunk})
     return out
 
@@ -97,10 +108,10 @@ def _connect(url: str) -> Any:
         return WebsocketClientPolicy(url)
 
 
-def sequential(direct_url: str, proxy_url: str, reqs: list[dict], warmup: int, block: int) -> dict[str, Any]:
+def sequential(direct_url: str, proxy_url: str, warm: list[dict], reqs: list[dict], block: int) -> dict[str, Any]:
     clients = {"direct": _connect(direct_url), "proxy": _connect(proxy_url)}
     for name, c in clients.items():
-        for r in reqs[:warmup]:
+        for r in warm:
             c.infer(r)
     times: dict[str, list[float]] = {"direct": [], "proxy": []}
     overhead: list[float] = []
@@ -147,7 +158,7 @@ def concurrent(url: str, reqs: list[dict], sessions: int, hz: float, duration: f
                 delay = next_t - time.perf_counter()
                 if delay > 0:
                     time.sleep(delay)
-                r = reqs[(i * 7919 + k) % len(reqs)]
+                r = reqs[(i * 7919 + k) % len(reqs)]  # each robot walks its own stretch of the stream
                 t0 = time.perf_counter()
                 c.infer(r)
                 results[i].append((time.perf_counter() - t0) * 1e3)
@@ -195,8 +206,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             log_path=str(tmp / "proxy.log"),
         )
         direct_url, proxy_url = f"ws://127.0.0.1:{echo_port}", proxy.ws_url
-        reqs = _requests(demos, args.requests + args.warmup, seed=args.seed + 1)
-        seq = sequential(direct_url, proxy_url, reqs[args.warmup:], args.warmup, args.block)
+        reqs = _requests(args.warmup + args.requests, args.exec_steps or H, seed=args.seed + 1)
+        seq = sequential(direct_url, proxy_url, reqs[: args.warmup], reqs[args.warmup :], args.block)
         conc_direct = concurrent(direct_url, reqs, args.sessions, args.hz, args.duration)
         conc_proxy = concurrent(proxy_url, reqs, args.sessions, args.hz, args.duration)
         return {
@@ -212,6 +223,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                 "added_p99_ms": conc_proxy["p99_ms"] - conc_direct["p99_ms"],
             },
             "cpus": os.cpu_count(),
+            # Other work on the machine inflates every tail number: record how busy it was.
+            "loadavg_after": list(os.getloadavg()),
         }
     finally:
         if proxy is not None:
@@ -227,7 +240,8 @@ def _print(res: dict[str, Any]) -> None:
     s, c = res["sequential"], res["concurrent"]
     c0 = res["contract"]
     print(f"SafeContract proxy benchmark: (50, 14) float32 chunks, calibrated contract, mode {c0['mode']}, "
-          f"exec_steps {c0['exec_steps'] or 'all'}, all monitors; {res['cpus']} CPUs")
+          f"exec_steps {c0['exec_steps'] or 'all'}, all monitors; {res['cpus']} CPUs, "
+          f"load average {res['loadavg_after'][0]:.2f} at the end")
     print("sequential (one robot, back to back):")
     print(row("direct", s["direct"]))
     print(row("through proxy", s["proxy"]))

@@ -55,7 +55,29 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--insecure-no-token", action="store_true", help="allow POST/PUT/DELETE without a token (local development only)")
     p.add_argument("--db", metavar="PATH", help=f"SQLite database (default {default_db_path()})")
     p.add_argument("--log-level", default="info", choices=["critical", "error", "warning", "info", "debug"])
+    from safecontract.dashboard.cli_args import add_rerun_arguments
+
+    add_rerun_arguments(p)  # --rerun web|spawn|connect|save: the live dashboard on the proxy's events
     p.set_defaults(func=run)
+
+
+def _dashboard_plugin(args: argparse.Namespace):  # -> Plugin
+    """Start the Rerun sink (if --rerun was given) on the service's EventBus at startup."""
+
+    def plugin(service):  # type: ignore[no-untyped-def]
+        from safecontract.dashboard.cli_args import start_sink_from_args
+        from safecontract.proxy.contract import Contract
+
+        def resolve(name: str | None, version: int | None) -> Contract | None:
+            if name is None:
+                return None
+            record = service.store.get_contract(name, version)
+            return Contract.from_dict(record.body) if record is not None else None
+
+        sink = start_sink_from_args(args, service.bus, app_id="safecontract-proxy", contract_resolver=resolve)
+        return sink.close if sink is not None else None
+
+    return plugin
 
 
 def run(args: argparse.Namespace) -> int:
@@ -85,7 +107,7 @@ def run(args: argparse.Namespace) -> int:
             db_path=args.db or default_db_path(),
             log_level=args.log_level,
         )
-        serve(config, ready_stream=sys.stdout)
+        serve(config, ready_stream=sys.stdout, plugins=[_dashboard_plugin(args)])
     except ValueError as exc:
         print(f"safecontract proxy: error: {exc}", file=sys.stderr)
         return 2

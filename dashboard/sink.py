@@ -21,6 +21,8 @@ from __future__ import annotations
 
 import logging
 import math
+import multiprocessing as mp
+import pickle
 import threading
 import time
 import uuid
@@ -90,6 +92,26 @@ class _Rows:
 
 
 @dataclass
+class _ChunkBuffer:
+    """A session's chunk data collected during one batch, kept columnar (flushed per entity)."""
+
+    steps: list[np.ndarray] = field(default_factory=list)  # executed global steps, per chunk
+    ks: list[int] = field(default_factory=list)
+    chunk_ids: list[int] = field(default_factory=list)
+    walls: list[float] = field(default_factory=list)
+    last_steps: list[int] = field(default_factory=list)
+    raw: list[np.ndarray] = field(default_factory=list)  # (k, D) per chunk
+    enforced: list[np.ndarray] = field(default_factory=list)
+    monitors: list[dict[str, Any]] = field(default_factory=list)
+    cusum: list[tuple[float, float]] = field(default_factory=list)
+    timing: list[tuple[float, float, float]] = field(default_factory=list)
+    pv_steps: list[np.ndarray] = field(default_factory=list)
+    pv_chunks: list[np.ndarray] = field(default_factory=list)
+    pv_walls: list[np.ndarray] = field(default_factory=list)
+    pv_values: list[np.ndarray] = field(default_factory=list)
+
+
+@dataclass
 class _Session:
     """Per-session bookkeeping of the worker (global step/chunk mapping across episode resets)."""
 
@@ -117,6 +139,7 @@ class _Session:
     monitors: list[str] = field(default_factory=list)
     has_camera: bool = False
     last_image_wall: float = -math.inf
+    buf: _ChunkBuffer = field(default_factory=_ChunkBuffer)
 
     def cursor(self) -> tuple[int, int]:
         """(step, chunk) for an event that belongs between chunks."""
@@ -138,6 +161,12 @@ class RerunSink:
     joint_names: fallback joint names (else from contract_bounds, the contract, or j0..).
     memory_limit: the web gRPC server's buffer for late viewers, and a spawned viewer's memory limit.
     web_port / grpc_port: fixed loopback ports for ``web`` (default: free ports).
+    batch_interval_s: the worker starts at most one batch per interval (the viewer's update rate);
+        larger batches cost less per event, and the pause leaves the GIL to the relay.
+    isolation: ``"process"`` (default): all Rerun work runs in a child process; in the proxy only a
+        forwarding thread pickles batches into a pipe (~20 µs per chunk event), so the SDK's CPU
+        work never holds the proxy's GIL (measured: bench/dashboard.py). ``"thread"``: the worker
+        thread runs in this process (cheaper to start; what the child process itself runs).
     worker_delay_s: **test hook**: the worker sleeps this long per event, simulating a slow viewer.
     """
 
@@ -158,8 +187,13 @@ class RerunSink:
         grpc_port: int | None = None,
         max_active_sessions: int = 64,
         startup_timeout_s: float = 20.0,
+        batch_interval_s: float = 0.1,
+        isolation: str = "process",
         worker_delay_s: float = 0.0,
     ) -> None:
+        if isolation not in ("process", "thread"):
+            raise ValueError(f"isolation must be 'process' or 'thread', got {isolation!r}")
+        self.isolation = isolation
         self.outputs = [o if isinstance(o, OutputSpec) else OutputSpec.parse(o) for o in outputs]
         if not self.outputs:
             raise ValueError("RerunSink needs at least one output (web, spawn, connect URL, save FILE.rrd)")
@@ -179,6 +213,7 @@ class RerunSink:
         self.max_active_sessions = max_active_sessions
         self.startup_timeout_s = startup_timeout_s
         self.worker_delay_s = worker_delay_s
+        self.batch_interval_s = batch_interval_s
         self._web_port = web_port
         self._grpc_port = grpc_port
 
@@ -186,8 +221,11 @@ class RerunSink:
         self.grpc_url: str | None = None  # the web output's gRPC server (a native viewer can connect too)
         self.files: list[Path] = [Path(o.arg) for o in self.outputs if o.kind == "save" and o.arg]
 
-        self._sub: Subscription | None = None
+        self._sub: Subscription | _PipeSource | None = None
         self._thread: threading.Thread | None = None
+        self._child: Any = None  # multiprocessing.Process (isolation="process")
+        self._conn: Any = None  # parent end of the pipe to the child
+        self._on_batch: Callable[[], None] | None = None  # child: report counters to the parent
         self._ready = threading.Event()
         self._stop = threading.Event()
         self._startup_error: BaseException | None = None
@@ -203,6 +241,7 @@ class RerunSink:
         self._views: OrderedDict[str, SessionView] = OrderedDict()
         self._blueprint_sig: tuple[Any, ...] | None = None
         self._rows: dict[str, _Rows] = {}
+        self._ended: list[_Session] = []
         self._styled: set[str] = set()
 
         # Counters (written by the worker, read anywhere).
@@ -229,10 +268,13 @@ class RerunSink:
             if any(o.kind == "web" for o in self.outputs):
                 self._grpc_port = self._grpc_port or free_port()
                 self.grpc_url = grpc_url(self._grpc_port)
-            self._thread = threading.Thread(target=self._run, name="rerun-sink", daemon=True)
-            self._thread.start()
-            if not self._ready.wait(self.startup_timeout_s):
-                raise RuntimeError(f"Rerun sink outputs did not start within {self.startup_timeout_s:g} s")
+            if self.isolation == "thread":
+                self._thread = threading.Thread(target=self._run, name="rerun-sink", daemon=True)
+                self._thread.start()
+                if not self._ready.wait(self.startup_timeout_s):
+                    raise RuntimeError(f"Rerun sink outputs did not start within {self.startup_timeout_s:g} s")
+            else:
+                self._start_child()
             if self._startup_error is not None:
                 raise RuntimeError(f"Rerun sink failed to start: {self._startup_error}") from self._startup_error
             if self.grpc_url is not None:
@@ -260,15 +302,18 @@ class RerunSink:
             self._sub.close()  # unsubscribe: the relay's later events no longer reach this queue
         self._stop_deadline = time.monotonic() + min(3.0, timeout_s / 4)
         self._stop.set()
+        deadline = time.monotonic() + timeout_s
         if self._thread is not None:
             self._thread.join(timeout_s)
             if self._thread.is_alive():
                 log.error("Rerun sink worker did not stop within %.1f s; abandoning it (outputs may be incomplete)", timeout_s)
+        if self._child is not None:
+            self._stop_child(deadline)
         for proc in self._procs:
             proc.stop()
 
     def __enter__(self) -> RerunSink:
-        return self.start() if self._thread is None else self
+        return self.start() if self._sub is None else self
 
     def __exit__(self, *exc: object) -> None:
         self.close()
@@ -297,22 +342,137 @@ class RerunSink:
             "sessions_skipped": self.sessions_skipped,
         }
 
+    # ------------------------------------------------------------------ process isolation
+    def _child_config(self) -> dict[str, Any]:
+        return {
+            "outputs": self.outputs, "app_id": self.app_id, "recording_id": self.recording_id,
+            "queue_size": self.queue_size, "max_batch": self.max_batch, "contract": self.contract,
+            "joint_names": self.joint_names, "memory_limit": self.memory_limit,
+            "max_active_sessions": self.max_active_sessions, "batch_interval_s": self.batch_interval_s,
+            "worker_delay_s": self.worker_delay_s, "grpc_port": self._grpc_port, "spawn_url": self._spawn_url,
+        }
+
+    def _start_child(self) -> None:
+        ctx = mp.get_context("spawn")  # never fork a process that runs threads and an event loop
+        self._conn, child_conn = ctx.Pipe(duplex=True)
+        self._child = ctx.Process(target=_child_main, args=(child_conn, self._child_config()), name="rerun-sink", daemon=True)
+        self._child.start()
+        child_conn.close()
+        if not self._conn.poll(self.startup_timeout_s):
+            raise RuntimeError(f"Rerun sink process did not start within {self.startup_timeout_s:g} s")
+        kind, error = self._conn.recv()
+        if kind != "ready" or error is not None:
+            self._startup_error = RuntimeError(str(error))
+            return
+        self._thread = threading.Thread(target=self._forward, name="rerun-sink-forward", daemon=True)
+        self._thread.start()
+
+    def _with_bounds(self, ev: Event) -> Event:
+        """session_start with ``contract_bounds`` from the resolver (runs here: it may use the store)."""
+        p = ev.payload
+        if ev.kind != "session_start" or self.contract_resolver is None or "contract_bounds" in p or p.get("monitor_only"):
+            return ev
+        try:
+            c = self.contract_resolver(p.get("contract"), p.get("contract_version"))
+        except Exception:
+            log.exception("Rerun sink: contract_resolver failed for %s", p.get("contract"))
+            return ev
+        if c is None:
+            return ev
+        bounds = {"lower": c.lower.tolist(), "upper": c.upper.tolist(),
+                  "joint_names": list(c.joint_names) if c.joint_names else None}
+        # A new payload dict: published payloads are shared and must never be mutated.
+        return Event(ev.seq, ev.kind, ev.session_id, ev.time, {**p, "contract_bounds": bounds})
+
+    def _forward(self) -> None:
+        """Parent side: bus subscription -> pickled batches -> pipe. Blocks only itself."""
+        sub = self._sub
+        assert sub is not None
+        while True:
+            batch = sub.get_batch(self.max_batch, timeout=0.1)
+            if batch:
+                batch = [self._with_bounds(ev) for ev in batch]
+                try:
+                    data = pickle.dumps(batch, protocol=pickle.HIGHEST_PROTOCOL)
+                except Exception:
+                    self.errors += len(batch)
+                    log.exception("Rerun sink: could not pickle a batch of %d events", len(batch))
+                    continue
+                try:
+                    self._conn.send_bytes(data)
+                except (OSError, EOFError, ValueError):
+                    log.error("Rerun sink process is gone; the dashboard stops (events are now dropped)")
+                    return
+            self._poll_child()
+            if self._stop.is_set():
+                if not batch and len(sub) == 0:
+                    break
+                if time.monotonic() > self._stop_deadline:
+                    self.discarded_on_close += len(sub.get_batch(self.queue_size, timeout=0))
+                    break
+            elif batch:
+                self._stop.wait(min(self.batch_interval_s, 0.05))  # fewer, larger pipe writes
+        try:
+            self._conn.send_bytes(b"")  # end of stream: the child drains, finalises, reports
+        except (OSError, EOFError, ValueError):
+            pass
+
+    def _poll_child(self) -> bool:
+        """Read the child's counter reports; True once its final report arrived."""
+        final = False
+        try:
+            while self._conn.poll(0):
+                kind, stats = self._conn.recv()
+                self.events_logged, self.batches = stats["events_logged"], stats["batches"]
+                self.errors = max(self.errors, stats["errors"])
+                self.sessions_skipped = stats["sessions_skipped"]
+                final = final or kind == "final"
+        except (OSError, EOFError):
+            return True
+        return final
+
+    def _stop_child(self, deadline: float) -> None:
+        done = False
+        while not done and time.monotonic() < deadline and self._child.is_alive():
+            done = self._poll_child()
+            if not done:
+                self._conn.poll(0.05)
+        self._poll_child()
+        self._child.join(max(0.0, deadline - time.monotonic()))
+        if self._child.is_alive():
+            log.error("Rerun sink process did not finish in time; killing it (outputs may be incomplete)")
+            self._child.kill()
+            self._child.join(5)
+        self._conn.close()
+
+    def _worker_stats(self) -> dict[str, int]:
+        return {"events_logged": self.events_logged, "batches": self.batches, "errors": self.errors,
+                "sessions_skipped": self.sessions_skipped}
+
     # ------------------------------------------------------------------ worker
-    def _run(self) -> None:
+    def _run(self, on_ready: Callable[[BaseException | None], None] | None = None) -> None:
         try:
             self._open_recording()
         except BaseException as exc:  # reported by start()
             self._startup_error = exc
             self._ready.set()
+            if on_ready is not None:
+                on_ready(exc)
             return
         self._ready.set()
+        if on_ready is not None:
+            on_ready(None)
         sub = self._sub
         assert sub is not None  # set by start() before the thread exists
         try:
             while True:
                 batch = sub.get_batch(self.max_batch, timeout=0.1)
                 if batch:
+                    t0 = time.monotonic()
                     self._process(batch)
+                    # Coalesce: let events pile up for a while so each entity gets one larger
+                    # send_columns per batch; the sleep also leaves the GIL to the relay.
+                    self._stop.wait(max(0.0, self.batch_interval_s - (time.monotonic() - t0)))
                 if self._stop.is_set():
                     if not batch and len(sub) == 0:
                         break
@@ -379,6 +539,8 @@ class RerunSink:
             if self.errors <= 5 or self.errors % 1000 == 0:
                 log.exception("Rerun sink: send failed")
         self.batches += 1
+        if self._on_batch is not None:
+            self._on_batch()
 
     # ------------------------------------------------------------------ row accumulation
     def _add(
@@ -412,6 +574,9 @@ class RerunSink:
         rows_by_entity, self._rows = self._rows, {}
         if rec is None:
             return
+        for st in list(self._sessions.values()) + self._ended:
+            self._send_chunks(st)
+        self._ended = []
         for entity, rows in rows_by_entity.items():
             indexes = [
                 rr.TimeColumn(L.TIMELINE_STEP, sequence=np.concatenate(rows.steps)),
@@ -419,18 +584,70 @@ class RerunSink:
                 rr.TimeColumn(L.TIMELINE_WALL, timestamp=np.concatenate(rows.walls)),
             ]
             if rows.kind == "text":
-                rec.send_columns(entity, indexes=indexes, columns=rr.TextLog.columns(text=rows.values, level=rows.levels))
+                self._send(entity, indexes, rr.TextLog.columns(text=rows.values, level=rows.levels))
                 continue
             values = np.concatenate(rows.values, axis=0)
             scalars = values[:, 0] if values.shape[1] == 1 else values
-            rec.send_columns(entity, indexes=indexes, columns=rr.Scalars.columns(scalars=scalars))
+            self._send(entity, indexes, rr.Scalars.columns(scalars=scalars))
 
-    def _style(self, entity: str, archetype: Any) -> None:
-        """Log an entity's static styling once (before its first rows reach the viewer)."""
+    def _send(self, entity: str, indexes: list[Any], columns: Any) -> None:
+        """send_columns, after yielding the GIL: the relay's event loop (same process) then waits
+        for at most one send (~0.3 ms) instead of CPython's 5 ms switch interval."""
+        time.sleep(0)
+        assert self._rec is not None
+        self._rec.send_columns(entity, indexes=indexes, columns=columns)
+
+    def _indexes(self, steps: np.ndarray, chunks: np.ndarray, walls: np.ndarray) -> list[Any]:
+        import rerun as rr
+
+
+        return [
+            rr.TimeColumn(L.TIMELINE_STEP, sequence=steps),
+            rr.TimeColumn(L.TIMELINE_CHUNK, sequence=chunks),
+            rr.TimeColumn(L.TIMELINE_WALL, timestamp=walls),
+        ]
+
+    def _send_chunks(self, st: _Session) -> None:
+        """One send_columns per entity for all chunks of the batch (actions, monitors, detector)."""
+        import rerun as rr
+
+        b, st.buf = st.buf, _ChunkBuffer()
+        rec = self._rec
+        if not b.ks or rec is None:
+            return
+        n = int(sum(b.ks))
+        if n > 0 and st.lower is not None and st.upper is not None:
+            idx = self._indexes(np.concatenate(b.steps), np.repeat(np.asarray(b.chunk_ids, dtype=np.int64), b.ks),
+                                np.repeat(np.asarray(b.walls), b.ks))
+            raw, enf = np.concatenate(b.raw), np.concatenate(b.enforced)
+            for group, label in zip(st.groups, st.labels, strict=True):
+                cols: list[np.ndarray] = []
+                for j in group:
+                    cols += [raw[:, j], enf[:, j], np.full(n, st.lower[j]), np.full(n, st.upper[j])]
+                self._send(st.paths.action(label), idx, rr.Scalars.columns(scalars=np.column_stack(cols)))
+        idx = self._indexes(np.asarray(b.last_steps, dtype=np.int64), np.asarray(b.chunk_ids, dtype=np.int64), np.asarray(b.walls))
+        for name in st.monitors:
+            values = np.array([_num(m.get(name)) for m in b.monitors])
+            if np.isnan(values).all() and not any(name in m for m in b.monitors):
+                continue
+            entity = st.paths.monitor(name)
+            self._style(entity, lambda name=name: rr.SeriesLines(names=[name]))
+            self._send(entity, idx, rr.Scalars.columns(scalars=values))
+        self._style(st.paths.cusum, lambda: rr.SeriesLines(names=list(L.CUSUM_SERIES), colors=[(31, 119, 180), (214, 39, 40)]))
+        self._send(st.paths.cusum, idx, rr.Scalars.columns(scalars=np.asarray(b.cusum, dtype=np.float64)))
+        self._style(st.paths.timing, lambda: rr.SeriesLines(names=list(L.TIMING_SERIES)))
+        self._send(st.paths.timing, idx, rr.Scalars.columns(scalars=np.asarray(b.timing, dtype=np.float64)))
+        if b.pv_values:
+            self._style(st.paths.p_value, lambda: rr.SeriesPoints(names=["p-value"], markers=["circle"], marker_sizes=[1.5]))
+            idx = self._indexes(np.concatenate(b.pv_steps), np.concatenate(b.pv_chunks), np.concatenate(b.pv_walls))
+            self._send(st.paths.p_value, idx, rr.Scalars.columns(scalars=np.concatenate(b.pv_values)))
+
+    def _style(self, entity: str, make: Callable[[], Any]) -> None:
+        """Log an entity's static styling once (``make`` builds the archetype only then)."""
         if entity in self._styled or self._rec is None:
             return
         self._styled.add(entity)
-        self._rec.log(entity, archetype, static=True)
+        self._rec.log(entity, make(), static=True)
 
     # ------------------------------------------------------------------ sessions
     def _session(self, ev: Event) -> _Session | None:
@@ -488,7 +705,8 @@ class RerunSink:
         for group, label in zip(st.groups, st.labels, strict=True):
             series = [f"{st.names[j]} {s}" if len(group) > 1 else s for j in group for s in L.ACTION_SERIES]
             colors = [_COLORS[s] for _ in group for s in L.ACTION_SERIES]
-            self._style(st.paths.action(label), rr.SeriesLines(names=series, colors=colors, widths=[1.0, 2.0, 1.0, 1.0] * len(group)))
+            widths = [1.0, 2.0, 1.0, 1.0] * len(group)
+            self._style(st.paths.action(label), lambda s=series, c=colors, w=widths: rr.SeriesLines(names=s, colors=c, widths=w))
 
     # ------------------------------------------------------------------ event handlers
     def _handle(self, ev: Event) -> None:
@@ -499,13 +717,13 @@ class RerunSink:
         if handler is not None:
             handler(st, ev, ev.payload)
         if ev.kind == "session_end":
-            self._sessions.pop(ev.session_id, None)
+            self._ended.append(self._sessions.pop(ev.session_id))  # its buffered rows go out with this batch
 
     def _lane(self, st: _Session, lane: str, step: int, chunk: int, wall: float) -> None:
         import rerun as rr
 
         entity = st.paths.event(lane)
-        self._style(entity, rr.SeriesPoints(names=[lane], colors=[_LANE_COLORS[lane]], markers=["diamond"], marker_sizes=[5.0]))
+        self._style(entity, lambda: rr.SeriesPoints(names=[lane], colors=[_LANE_COLORS[lane]], markers=["diamond"], marker_sizes=[5.0]))
         self._add(entity, step, chunk, wall, np.array([L.EVENT_LANES[lane]]))
 
     def _on_session_start(self, st: _Session, ev: Event, p: dict[str, Any]) -> None:
@@ -554,39 +772,30 @@ class RerunSink:
         last_step = g_start + max(k - 1, 0)
         wall = ev.time
 
-        if k > 0:
-            steps = g_start + np.arange(k)
-            enf = _finite_or_nan(enforced[:k])
-            raw = _raw_array(p.get("raw"), enforced.shape)[:k]
-            assert st.lower is not None and st.upper is not None
-            for group, label in zip(st.groups, st.labels, strict=True):
-                cols = []
-                for j in group:
-                    cols += [raw[:, j], enf[:, j], np.full(k, st.lower[j]), np.full(k, st.upper[j])]
-                self._add(st.paths.action(label), steps, g_chunk, wall, np.stack(cols, axis=1))
-
-        for name, value in (rep.get("monitors") or {}).items():
-            if name not in st.monitors:
-                if len(st.monitors) >= L.MAX_MONITOR_ENTITIES:
-                    continue
+        b = st.buf
+        b.steps.append(g_start + np.arange(k, dtype=np.int64))
+        b.ks.append(k)
+        b.chunk_ids.append(g_chunk)
+        b.walls.append(wall)
+        b.last_steps.append(last_step)
+        b.enforced.append(_finite_or_nan(enforced[:k]))
+        b.raw.append(_raw_array(p.get("raw"), enforced.shape)[:k])
+        monitors = rep.get("monitors") or {}
+        for name in monitors:
+            if name not in st.monitors and len(st.monitors) < L.MAX_MONITOR_ENTITIES:
                 st.monitors.append(name)
-            self._add(st.paths.monitor(name), last_step, g_chunk, wall, np.array([_num(value)]))
-
+        b.monitors.append(monitors)
+        det = rep.get("detector") or {}
+        b.cusum.append((_num(det.get("statistic")), _num(det.get("threshold"))))
+        timing = p.get("proxy_timing") or {}
+        b.timing.append(tuple(_num(timing.get(name)) for name in L.TIMING_SERIES))  # type: ignore[arg-type]
         p_values = rep.get("p_values") or []
         if p_values:
             n = min(len(p_values), max(k, 1))
-            self._style(st.paths.p_value, rr.SeriesPoints(names=["p-value"], markers=["circle"], marker_sizes=[1.5]))
-            self._add(st.paths.p_value, g_start + np.arange(n), g_chunk, wall, np.array([_num(x) for x in p_values[:n]]))
-
-        det = rep.get("detector") or {}
-        if det:
-            self._style(st.paths.cusum, rr.SeriesLines(names=list(L.CUSUM_SERIES), colors=[(31, 119, 180), (214, 39, 40)]))
-            self._add(st.paths.cusum, last_step, g_chunk, wall, np.array([_num(det.get("statistic")), _num(det.get("threshold"))]))
-
-        timing = p.get("proxy_timing") or {}
-        if timing:
-            self._style(st.paths.timing, rr.SeriesLines(names=list(L.TIMING_SERIES)))
-            self._add(st.paths.timing, last_step, g_chunk, wall, np.array([_num(timing.get(s)) for s in L.TIMING_SERIES]))
+            b.pv_steps.append(g_start + np.arange(n, dtype=np.int64))
+            b.pv_chunks.append(np.full(n, g_chunk, dtype=np.int64))
+            b.pv_walls.append(np.full(n, wall))
+            b.pv_values.append(np.array(p_values[:n], dtype=np.float64))  # None -> nan
 
         image = p.get("image")
         if isinstance(image, np.ndarray) and image.ndim in (2, 3) and wall - st.last_image_wall >= 1.0 / L.IMAGE_MAX_HZ:
@@ -612,7 +821,7 @@ class RerunSink:
             chunk = st.chunk_base + int(v.get("chunk", p.get("chunk", 0)))
             entity = st.paths.violation(kind)
             color = _KIND_COLORS[_KINDS.index(kind)] if kind in _KINDS else (127, 127, 127)
-            self._style(entity, rr.SeriesPoints(names=[kind], colors=[color], markers=["cross"], marker_sizes=[4.0]))
+            self._style(entity, lambda kind=kind, color=color: rr.SeriesPoints(names=[kind], colors=[color], markers=["cross"], marker_sizes=[4.0]))
             self._add(entity, step, chunk, ev.time, np.array([float(joint)]))
             name = st.names[joint] if 0 <= joint < len(st.names) else ("all" if joint < 0 else str(joint))
             index = int(v.get("index", 0))
@@ -662,7 +871,7 @@ class RerunSink:
         if det:
             statistic = _num(det.get("statistic"))
             detail = f" statistic={statistic:.4g} threshold={_num(det.get('threshold')):.4g} n_alarms={det.get('n_alarms')}"
-            self._style(st.paths.alarm_marker, rr.SeriesPoints(names=["alarm"], colors=[_LANE_COLORS["alarm"]], markers=["asterisk"], marker_sizes=[6.0]))
+            self._style(st.paths.alarm_marker, lambda: rr.SeriesPoints(names=["alarm"], colors=[_LANE_COLORS["alarm"]], markers=["asterisk"], marker_sizes=[6.0]))
             self._add(st.paths.alarm_marker, step, chunk, ev.time, np.array([statistic]))
         self._text(st, step, chunk, ev.time, _LEVEL_WARN, f"ALARM ({p.get('source')}): {p.get('message')}{detail}")
 
@@ -680,7 +889,7 @@ class RerunSink:
         step, chunk = max(st.next_step - 1, 0), max(st.last_g_chunk, 0)
         success = bool(p.get("success"))
         coverage = _num(p.get("coverage"))
-        self._style(st.paths.outcome, rr.SeriesPoints(names=list(L.OUTCOME_SERIES), markers=["square", "circle"], marker_sizes=[6.0, 6.0]))
+        self._style(st.paths.outcome, lambda: rr.SeriesPoints(names=list(L.OUTCOME_SERIES), markers=["square", "circle"], marker_sizes=[6.0, 6.0]))
         self._add(st.paths.outcome, step, chunk, ev.time, np.array([1.0 if success else 0.0, coverage]))
         self._text(
             st, step, chunk, ev.time, _LEVEL_INFO if success else _LEVEL_WARN,
@@ -736,3 +945,56 @@ def _raw_array(raw: Any, shape: tuple[int, ...]) -> np.ndarray:
     if a.shape != shape:
         return np.full(shape, np.nan)
     return _finite_or_nan(a)
+
+
+class _PipeSource:
+    """The child process's event source: pickled batches from the parent's forwarding thread."""
+
+    def __init__(self, conn: Any, sink: RerunSink) -> None:
+        self._conn = conn
+        self._sink = sink
+        self.dropped = 0  # the parent's subscription counts drops
+
+    def get_batch(self, max_items: int, timeout: float | None = None) -> list[Event]:
+        try:
+            if not self._conn.poll(timeout):
+                return []
+            data = self._conn.recv_bytes()
+        except (OSError, EOFError):  # the parent died: finish what we have
+            data = b""
+        if not data:
+            self._sink._stop_deadline = time.monotonic()
+            self._sink._stop.set()
+            return []
+        return pickle.loads(data)  # noqa: S301 (our own parent process, over a private pipe)
+
+    def __len__(self) -> int:
+        try:
+            return 1 if self._conn.poll(0) else 0
+        except (OSError, EOFError):
+            return 0
+
+    def stats(self) -> dict[str, int]:
+        return {"queued": len(self), "enqueued": 0, "dropped": 0, "taken": 0, "maxsize": 0}
+
+
+def _child_main(conn: Any, cfg: dict[str, Any]) -> None:
+    """Entry point of the sink's child process: the thread-mode worker, fed by the pipe."""
+    grpc_port, spawn_url = cfg.pop("grpc_port"), cfg.pop("spawn_url")
+    sink = RerunSink(EventBus(), cfg.pop("outputs"), isolation="thread", **cfg)
+    sink._grpc_port, sink._spawn_url = grpc_port, spawn_url
+    sink._sub = _PipeSource(conn, sink)
+    last = [0.0]
+
+    def report() -> None:
+        now = time.monotonic()
+        if now - last[0] >= 0.5:
+            last[0] = now
+            conn.send(("stats", sink._worker_stats()))
+
+    sink._on_batch = report
+    sink._run(on_ready=lambda exc: conn.send(("ready", None if exc is None else f"{type(exc).__name__}: {exc}")))
+    try:
+        conn.send(("final", sink._worker_stats()))
+    except (OSError, EOFError):
+        pass

@@ -16,6 +16,9 @@ Modes (``MODES``):
 ``scale``
     Clip the target to bounds, then shrink the whole delta vector by one factor
     ``min(1, min_j max_delta_j / |δ_j|)`` so the direction of motion is kept (MoveIt Servo style).
+    With an acceleration limit the factor is also limited to keep every joint within it; when no
+    common factor can (a joint must keep moving while another must stop) the step falls back to the
+    per-joint clamp of clip mode and the direction is not kept.
 ``reject``
     Any violation (of any kind) replaces the whole chunk by a hold at the last safe action.
 
@@ -32,11 +35,13 @@ arm can itself exceed an acceleration/jerk limit; holds are exempt from those tw
 Acceleration limits (``max_accel``) are detected in every mode and enforced in clip/scale: each
 joint's delta is also kept within ``[u - A, u + A]`` (u = previous delta) and within the *braking
 envelope*: the largest delta from which the joint can still stop before its bound while decelerating
-by at most A per step. With that look-ahead the clamp never paints itself into a corner: from a
-state it produced, a delta satisfying bounds, velocity and acceleration always exists. Steps that
-already comply are left untouched, so a compliant raw prefix can still reach a state that cannot
-brake in time; then bounds and velocity (hard) win over acceleration (best effort) and the residual
-is visible as an acceleration violation on the next chunk's raw record.
+by at most A per step. With that look-ahead the clamp never paints itself into a corner: from a state
+it produced, a delta satisfying bounds, velocity and acceleration always exists (proof sketch: braking
+by A per step from a state inside the envelope stays inside it). A chunk with no violation at all is
+returned untouched (idempotency) even if it ends fast and close to a bound; if the next chunk then
+cannot brake in time, bounds and velocity (hard) win over acceleration (best effort: the joint brakes
+as hard as A allows) and the raw record shows the acceleration violation. In a chunk that has a
+violation, compliant steps that leave the braking envelope are corrected too (braking starts early).
 
 Jerk limits (``max_jerk``) are **detected only**. Enforcing them soundly together with position
 bounds and acceleration limits needs a look-ahead over a third-order braking profile (a viability
@@ -48,6 +53,7 @@ Exactness: outputs are checked with plain floating-point comparisons (``|a_t - a
 in float64 of the returned values). Enforcement internally uses limits tightened by a few ulps of the
 output dtype (bounds rounded inward to values representable in it) so that rounding of the result —
 including the cast to a float32/float16 output — can never push an enforced action past the real limit.
+Steps that comply with the real limits (against their enforced predecessor) are kept bit-exact.
 """
 
 from __future__ import annotations
@@ -149,7 +155,14 @@ class EnforceResult:
 
 
 class _Limits:
-    """Contract limits as used internally for one output dtype (see module docstring, Exactness)."""
+    """Contract limits as used internally for one output dtype (see module docstring, Exactness).
+
+    ``lo/hi/v/a``: the true limits; ``*_l``: internal ones. Bounds are rounded inward to the output
+    dtype; rate limits are tightened by a few ulps of the largest |bound| of the joint (an upper bound
+    on any |action| the enforcer computes). So a joint whose |bound| / max_delta exceeds ~1e14
+    (float64) or ~1e5 (float32) has no room for rounding and its computed steps become holds (delta
+    0): such a limit is not representable at that magnitude anyway.
+    """
 
     __slots__ = ("lo", "hi", "v", "a", "lo_l", "hi_l", "v_l", "a_l", "out_dtype", "v_finite", "out_type")
 
@@ -236,7 +249,8 @@ def _soft_interval(p: float, u: float | None, lo: float, hi: float, a: float) ->
 
 
 class Enforcer:
-    """Stateful contract enforcement over successive (H, D) chunks of one session.
+    """Stateful contract enforcement over successive (H, D) chunks of one session (not thread-safe:
+    one instance per session).
 
     ``executed_steps`` K: how many leading steps of each chunk the robot executes (None = all). The
     carried state after a chunk is the enforced (or, in monitor mode, raw) action at index K-1 and
@@ -341,13 +355,10 @@ class Enforcer:
         out_dtype = arr.dtype if kind == "f" and arr.dtype.itemsize <= 8 else np.dtype(np.float64)
         lim = self._limits_for(out_dtype)
         raw = arr.astype(np.float64, copy=False)
-        if not np.isfinite(raw).all():
-            return self._non_finite(arr, raw, lim, chunk_index, step_start)
-
         H = raw.shape[0]
         self._last_horizon = H
         hist = self._hist
-        if self._quick_ok(raw, hist, lim):
+        if self._quick_ok(raw, hist, lim):  # False for NaN/Inf too, which are handled just below
             # Compliant (the common case): a bit-identical copy, no records, no per-step work.
             return self._finish(np.array(arr, dtype=out_dtype, copy=True, order="C"), raw, [], False, None,
                                 unchanged=True)

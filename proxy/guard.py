@@ -81,6 +81,7 @@ class ChunkReport:
     alarm: bool
     guard_us: float = 0.0
     fault: dict[str, Any] | None = None
+    unexecuted_violations: int = 0
 
     def to_dict(self) -> dict[str, Any]:
         shown = self.violations[:WIRE_VIOLATION_LIMIT]
@@ -99,6 +100,7 @@ class ChunkReport:
             "violation_counts": dict(self.violation_counts),
             "violations": [v.to_dict() for v in shown],
             "violations_truncated": max(0, len(self.violations) - len(shown)),
+            "unexecuted_violations": self.unexecuted_violations,
             "monitors": {k: _f(v) for k, v in self.monitors.items()},
             "p_values": [_f(p) for p in self.p_values],
             "detector": dict(self.detector),
@@ -240,7 +242,11 @@ class SafetyGuard:
         self._last_horizon = horizon
         self._step += k
 
-        counts = Counter(v.kind for v in result.violations)
+        # Violations of steps the robot will not execute (index >= K) are not violations of the
+        # robot's motion; they are counted apart. Whole-chunk records (shape, dtype) have index 0.
+        executed = [v for v in result.violations if v.index < k]
+        unexecuted = len(result.violations) - len(executed)
+        counts = Counter(v.kind for v in executed)
         if raw_ok:
             correction = np.abs(enforced - np.asarray(arr, dtype=np.float64))
             max_correction = float(correction.max()) if correction.size else 0.0
@@ -257,8 +263,9 @@ class SafetyGuard:
             hold_reason=result.hold_reason,
             modified_steps=int(np.count_nonzero(result.modified)),
             max_correction=max_correction,
-            violations=result.violations,
+            violations=executed,
             violation_counts=dict(counts),
+            unexecuted_violations=unexecuted,
             monitors=dict(self._last_monitors),
             p_values=p_values,
             detector=self._detector_state(),
@@ -370,7 +377,8 @@ class SafetyGuard:
             "statistic": _f(d.statistic),
             "threshold": _f(d.threshold),
             "n_alarms": int(d.n_alarms),
-            "alarm": bool(d.n_alarms > 0),
+            "arl0": _f(_llr_arl0(self.detector_config.alpha, self.detector_config.p1,
+                                 self.detector_config.target_arl0)),
             "paper_cusum": _f(self._paper_cusum.statistic),
             "paper_alarms": int(self._paper_cusum.n_alarms),
         }
@@ -380,6 +388,12 @@ class SafetyGuard:
 def _llr_alarm_units(p0: float, p1: float, target_arl0: float) -> int:
     # The threshold search solves a Markov chain per candidate: do it once per configuration.
     return int(BernoulliCUSUM.for_arl(p0, p1, target_arl0).lattice["alarm_units"])
+
+
+@functools.lru_cache(maxsize=32)
+def _llr_arl0(p0: float, p1: float, target_arl0: float) -> float:
+    """The computed in-control ARL (steps) of the detector `_llr_cusum` builds."""
+    return float(_llr_cusum(p0, p1, target_arl0).arl0)
 
 
 def _llr_cusum(p0: float, p1: float, target_arl0: float) -> BernoulliCUSUM:

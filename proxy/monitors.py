@@ -79,6 +79,7 @@ _SER_EPS = 1e-10
 _STILL_REL = 1e-9
 # ... and one whose mean-removed window energy is below this times (window variation)² carries no spectrum.
 _ENERGY_REL = 1e-18
+_MAX_WINDOW = 1024
 
 # ALOHA transfer-cube per-joint p99 velocity limits of the paper's conformal contract (algorithms.md §2.3), rad/step.
 _ALOHA_MAX_DELTA = (0.0015, 0.0169, 0.0123, 0.0092, 0.0169, 0.0138, 0.0734,
@@ -109,9 +110,9 @@ class MonitorConfig:
     jerk_limit           limit on |Δ³a| per step: scalar → the paper's test J_t > limit (J_t = L∞ over joints);
                          (D,) → any joint over its own limit. inf = none.
     max_delta            velocity limit per step for ``velocity_violations``: scalar or (D,); inf = none.
-    spectral_window      FFT window length (steps) for both spectral metrics (>= 4).
+    spectral_window      FFT window length (steps) for both spectral metrics, in [4, 1024].
     spectral_cutoff      fraction of the one-sided bins counted as "low" (paper 0.25 → bins 0..3 for W = 32).
-    momentum_window      w (>= 2): momentum = mean of the w−1 deltas before the current one.
+    momentum_window      w in [2, 1024]: momentum = mean of the w−1 deltas before the current one.
     reversal_deadband    |Δ| ≤ deadband counts as "no motion" for ``reversal_fraction`` (paper metric: exact 0).
 
     Defaults are the library defaults of the paper's code (τ = 1, jerk 100, no velocity limit); use
@@ -134,10 +135,12 @@ class MonitorConfig:
         object.__setattr__(self, "jerk_limit", _as_limit(self.jerk_limit, "jerk_limit"))
         if not (math.isfinite(self.stall_threshold) and self.stall_threshold >= 0):
             raise ValueError(f"stall_threshold must be finite and >= 0, got {self.stall_threshold}")
-        for nm, lo in (("stall_window", 1), ("spectral_window", 4), ("momentum_window", 2)):
+        # Upper bounds keep a config from a request or a stored contract from allocating absurd buffers.
+        for nm, lo, hi in (("stall_window", 1, 10**9), ("spectral_window", 4, _MAX_WINDOW),
+                           ("momentum_window", 2, _MAX_WINDOW)):
             v = getattr(self, nm)
-            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lo:
-                raise ValueError(f"{nm} must be an integer >= {lo}, got {v!r}")
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or not lo <= v <= hi:
+                raise ValueError(f"{nm} must be an integer in [{lo}, {hi}], got {v!r}")
             object.__setattr__(self, nm, int(v))
         if not (0.0 < self.spectral_cutoff < 1.0):
             raise ValueError(f"spectral_cutoff must be in (0, 1), got {self.spectral_cutoff}")

@@ -116,14 +116,20 @@ def _warn_once(key: str, msg: str) -> None:
         log.warning(msg)
 
 
-def post_outcome(api_base: str, session_id: str, outcome: dict[str, Any], timeout_s: float = 5.0) -> bool:
+def post_outcome(api_base: str, session_id: str, outcome: dict[str, Any], timeout_s: float = 5.0,
+                 token: str | None = None) -> bool:
     """POST ``outcome`` to ``{api_base}/v1/sessions/{session_id}/outcome``; True when accepted.
 
-    A 404 (endpoint or session unknown) and network errors are logged once and return False.
+    token: the proxy's API token (mutating endpoints need it); default ``$SAFECONTRACT_TOKEN``.
+    A 404 (endpoint or session unknown), a 401 and network errors are logged once and return False.
     """
     url = f"{api_base.rstrip('/')}/v1/sessions/{urllib.parse.quote(str(session_id), safe='')}/outcome"
     data = json.dumps(_json_safe(outcome)).encode()
-    req = urllib.request.Request(url, data=data, method="POST", headers={"Content-Type": "application/json"})
+    headers = {"Content-Type": "application/json"}
+    token = token or os.environ.get("SAFECONTRACT_TOKEN")
+    if token:
+        headers["Authorization"] = f"Bearer {token}"
+    req = urllib.request.Request(url, data=data, method="POST", headers=headers)
     try:
         with urllib.request.urlopen(req, timeout=timeout_s) as resp:
             return 200 <= resp.status < 300
@@ -291,7 +297,7 @@ def run_episode(task: SimTask, url: str, index: int, seed: int, *, exec_steps: i
             record["max_coverage"] = max(coverage)
         # Report the outcome while the session (= this connection) is still open on the proxy.
         if ended and session_id is not None and proxy_api:
-            record["outcome_posted"] = post_outcome(proxy_api, session_id, {
+            record["outcome_posted"] = post_outcome(proxy_api, session_id, token=api_key, outcome={
                 "success": record["success"], "steps": record["steps"], "coverage": record["coverage"]})
         if client is not None:
             ws = getattr(client, "_ws", None)  # openpi-client 0.1.2 has no close(); close the socket

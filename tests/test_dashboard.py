@@ -152,13 +152,13 @@ def _run_two_sessions(bus: EventBus) -> tuple[RelayLike, RelayLike]:
     return a, b
 
 
-@pytest.fixture(scope="module")
-def recorded(tmp_path_factory: pytest.TempPathFactory) -> tuple[dict, RelayLike, RelayLike, dict]:
+@pytest.fixture(scope="module", params=["process", "thread"])
+def recorded(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory) -> tuple[dict, RelayLike, RelayLike, dict]:
     path = tmp_path_factory.mktemp("rrd") / "run.rrd"
     bus = EventBus()
     # Session B's bounds come from the constructor (no contract_bounds in its events).
     contract_b = demo_guard(1).contract
-    sink = RerunSink(bus, [OutputSpec("save", str(path))], contract=contract_b, joint_names=JOINTS).start()
+    sink = RerunSink(bus, [OutputSpec("save", str(path))], contract=contract_b, joint_names=JOINTS, isolation=request.param).start()
     a, b = _run_two_sessions(bus)
     sink.close()
     stats = sink.stats()
@@ -345,11 +345,13 @@ def _publish_burst(bus: EventBus, n: int) -> np.ndarray:
     return times
 
 
-def test_slow_viewer_never_slows_publishing(tmp_path: Path) -> None:
+@pytest.mark.parametrize("isolation", ["process", "thread"])
+def test_slow_viewer_never_slows_publishing(tmp_path: Path, isolation: str) -> None:
     """A worker stalled 50 ms per event (test hook) with a 16-event queue: publish stays fast and
     the queue drops (and counts) the oldest events instead of growing or blocking."""
     bus = EventBus()
-    sink = RerunSink(bus, [OutputSpec("save", str(tmp_path / "slow.rrd"))], queue_size=16, worker_delay_s=0.05).start()
+    sink = RerunSink(bus, [OutputSpec("save", str(tmp_path / "slow.rrd"))], queue_size=16, worker_delay_s=0.05,
+                     isolation=isolation).start()
     try:
         bus.publish("session_start", "burst", {"contract": None, "monitor_only": True})
         baseline = _publish_burst(EventBus(), 2000)  # same payloads, no subscriber

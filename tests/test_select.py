@@ -8,6 +8,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from safecontract.proxy.select import format_ranking_table, select_monitors
 
@@ -177,3 +179,28 @@ def test_mixed_action_dims_rejected() -> None:
         select_monitors({"episodes": eps, "bootstrap": {"resamples": 100}})
     with pytest.raises(ValueError):
         select_monitors([])  # type: ignore[arg-type]
+
+
+_json = st.recursive(
+    st.none() | st.booleans() | st.integers(-10, 10) | st.floats(allow_nan=True) | st.text(max_size=4),
+    lambda inner: st.lists(inner, max_size=4) | st.dictionaries(
+        st.sampled_from(["success", "actions", "metrics", "config", "bootstrap", "resamples", "seed",
+                         "task", "max_delta", "stall_window", "alpha", "x"]), inner, max_size=4),
+    max_leaves=12)
+
+
+@settings(max_examples=200, deadline=None)
+@given(garbage=_json, where=st.sampled_from(["episodes", "config", "bootstrap", "alpha", "actions", "metrics",
+                                             "success"]))
+def test_arbitrary_json_only_ever_raises_value_error(garbage, where: str) -> None:
+    # Whatever a client posts, the REST layer must only ever see ValueError (-> 422), never a crash.
+    body = _metric_body()
+    if where in ("actions", "metrics", "success"):
+        body["episodes"][3][where] = garbage
+    else:
+        body[where] = garbage
+    try:
+        res = select_monitors(body)
+    except ValueError:
+        return
+    json.dumps(res, allow_nan=False)      # a body that is accepted still gives a JSON-safe answer

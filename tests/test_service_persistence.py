@@ -91,3 +91,23 @@ def test_contracts_and_audit_survive_sigkill(tmp_path) -> None:
             assert meta["contract"] == "arm" and meta["contract_version"] == 2
         finally:
             second.terminate()
+
+
+def test_cli_proxy_feeds_the_rerun_dashboard(tmp_path) -> None:
+    rrd = tmp_path / "proxy.rrd"
+    with UpstreamServer(horizon=8, dim=3, behavior="oob") as upstream:
+        contract = Contract.box(lower=-1.0, upper=1.0, max_delta=0.1, dim=3, name="box")
+        contract.to_json(tmp_path / "box.json")
+        proc = ProxyProcess.spawn(
+            ["--upstream", upstream.url, "--db", str(tmp_path / "db"), "--contract", str(tmp_path / "box.json"),
+             "--rerun", "save", str(rrd), "--log-level", "warning"],
+            log_path=str(tmp_path / "proxy.log"),
+        )
+        try:
+            policy = WebsocketClientPolicy(proc.ws_url)
+            for _ in range(5):
+                assert policy.infer({"state": np.zeros(3, np.float32)})["actions"].max() <= 1.0
+            policy._ws.close()
+        finally:
+            proc.terminate()  # graceful: the sink flushes the recording on shutdown
+    assert rrd.is_file() and rrd.stat().st_size > 1000

@@ -116,6 +116,9 @@ def test_compliant_chunks_pass_unchanged_and_observations_are_forwarded_verbatim
         while srv.service.registry.active() and time.monotonic() < deadline:
             time.sleep(0.02)
         metrics_after = httpx.get(f"{srv.http_url}/metrics").text
+        ended = httpx.post(f"{srv.http_url}/v1/sessions/{sid}/reset", headers=AUTH)
+        assert ended.status_code == 409 and "ended" in ended.json()["detail"]
+        assert httpx.get(f"{srv.http_url}/v1/sessions/{sid}").json()["state"] == "closed"
     assert "safecontract_active_sessions 1.0" in metrics_live and "safecontract_active_sessions 0.0" in metrics_after
     assert 'safecontract_chunks_total{mode="clip"} 3.0' in metrics_live
     assert "safecontract_upstream_latency_seconds_count 3.0" in metrics_live
@@ -506,6 +509,9 @@ def test_stored_calibrated_contract_runs_every_monitor_and_feeds_subscribers(ups
     assert [s["session_id"] for s in listing] == [meta["session_id"]] and listing[0]["chunks"] == 4 and listing[0]["episode"] == 1
     chunk_events = [e for e in events if e.kind == "chunk"]
     assert [e.kind for e in events][0] == "session_start" and len(chunk_events) == 4
+    bounds = events[0].payload["contract_bounds"]
+    np.testing.assert_array_equal(bounds["lower"], contract.lower)
+    np.testing.assert_array_equal(bounds["upper"], contract.upper)
     first = chunk_events[0].payload
     assert first["raw"].shape == (H, D) and first["enforced"].shape == (H, D) and first["report"]["chunk"] == 0
     assert set(first["proxy_timing"]) == {"upstream_ms", "guard_ms", "total_ms"} and first["fault"] is None

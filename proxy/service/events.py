@@ -17,7 +17,8 @@ Event payloads (``Event.payload``; every event also has ``seq``, ``kind``, ``ses
 
 ``session_start``
     ``{"contract": str|None, "contract_version": int|None, "mode": str, "exec_steps": int|None,
-    "upstream": str, "peer": str, "path": str, "monitor_only": bool, "upstream_metadata": dict}``
+    "upstream": str, "peer": str, "path": str, "monitor_only": bool, "upstream_metadata": dict,
+    "contract_bounds": {"lower": [..], "upper": [..], "joint_names": [..] | None} | None}``
 ``chunk`` (one per answered request, holds included)
     ``{"chunk": int, "raw": ndarray (H, D) | None, "enforced": ndarray (H, D),
     "report": dict (ChunkReport.to_dict()), "proxy_timing": {"upstream_ms", "guard_ms", "total_ms"},
@@ -25,7 +26,7 @@ Event payloads (``Event.payload``; every event also has ``seq``, ``kind``, ``ses
     latched); ``enforced`` is exactly what the robot received.
 ``violation`` (one per chunk that had violations, not one per violation)
     ``{"chunk": int, "step_start": int, "counts": {kind: n}, "total": int,
-    "violations": [Violation.to_dict(), ...] (first 64), "truncated": bool}``
+    "violations": [Violation.to_dict(), ...] (first 16), "truncated": bool}``
 ``hold``
     ``{"chunk": int, "reason": str, "source": "guard" | "fault" | "latched"}``
 ``fault`` (the watchdog tripped; the session is now latched)

@@ -67,7 +67,9 @@ MONITOR_ONLY_WARNING = (
     "NaN/Inf/wrongly shaped chunks and upstream faults are replaced by holds. Start the proxy with "
     "--contract NAME_OR_FILE to enforce a contract."
 )
-_EVENT_VIOLATION_LIMIT = 64
+# Violation records per audited event (counts are always complete): a calibrated contract flags ~alpha
+# of frames, so most chunks carry some; 16 keeps the audit log at a few hundred bytes per chunk.
+_EVENT_VIOLATION_LIMIT = 16
 
 
 class UpstreamError(Exception):
@@ -218,6 +220,8 @@ class Relay:
             log.error("refusing robot connection: %s", exc)
             await self._deny(websocket, 503, f"proxy contract unavailable: {exc}", "contract")
             return
+        mode = cfg.mode if contract is not None else "monitor"
+        guard = SafetyGuard(contract, mode, executed_steps=cfg.exec_steps)
         try:
             upstream, upstream_meta = await self.connect_upstream({"Authorization": header} if header else None)
         except UpstreamError as exc:
@@ -225,8 +229,6 @@ class Relay:
             await self._deny(websocket, 503, f"upstream policy server unavailable: {exc}", "upstream")
             return
 
-        mode = cfg.mode if contract is not None else "monitor"
-        guard = SafetyGuard(contract, mode, executed_steps=cfg.exec_steps)
         client = websocket.client
         session = Session(
             id=new_session_id(),
@@ -268,6 +270,14 @@ class Relay:
                 "path": session.path,
                 "monitor_only": contract is None,
                 "upstream_metadata": upstream_meta,
+                # For the dashboard's bound series (dashboard/sink.py reads this key).
+                "contract_bounds": None
+                if contract is None
+                else {
+                    "lower": contract.lower.tolist(),
+                    "upper": contract.upper.tolist(),
+                    "joint_names": list(contract.joint_names) if contract.joint_names else None,
+                },
             },
         )
         reason = "robot disconnected"
@@ -275,9 +285,14 @@ class Relay:
             await websocket.accept()
             await websocket.send_bytes(wire.packb({**upstream_meta, "safety": safety_meta}))
             reason = await self._serve(websocket, session)
-        except (WebSocketDisconnect, OSError, RuntimeError) as exc:
-            # RuntimeError: starlette's "WebSocket is not connected" after a vanished peer.
+        except (WebSocketDisconnect, OSError) as exc:
             reason = f"robot disconnected ({type(exc).__name__})"
+        except Exception:
+            # A bug, or starlette's RuntimeError for a peer that vanished mid-send: answer the
+            # openpi way if the socket still works, keep the traceback in our log only.
+            log.exception("session %s: relay failed", session.id)
+            reason = "internal proxy error"
+            await self._error_close(websocket, session, "internal proxy error")
         finally:
             await self._end(session, reason)
 

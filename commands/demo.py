@@ -1,0 +1,78 @@
+"""`safecontract demo`: the main job on embedded defaults (see sim_server/demo.py)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+_DESCRIPTION = """\
+The main job, end to end, with nothing to configure: records PushT demonstrations with the scripted
+expert (cached after the first run), starts a policy server and the safety proxy as local processes on
+free loopback ports, calibrates a contract through the proxy's REST API, runs seeded PushT episodes of
+several synthetic fault profiles through the proxy with the real openpi client, ranks the health
+monitors by how well they predict failure (POST /v1/monitors/select), prints a summary, and writes a
+run folder (episodes, contract, calibration report, Rerun recording). Every process is stopped at
+the end, also on Ctrl-C.
+
+The fault profiles are synthetic transformations of the expert's action chunks that imitate failure
+signatures (jitter, discrete jumps, stalls); they are not models of real policy architectures.
+"""
+
+_EPILOG = """\
+examples:
+  safecontract demo
+  safecontract demo --episodes 30 --rerun web            # watch it live in a browser
+  safecontract demo --profile pusht-expert+stall --profile pusht-expert+quantize:step=48
+  safecontract demo --policy-server ws://127.0.0.1:8000  # your own PushT policy server
+  safecontract demo --profile ./checkpoints/act_pusht    # your own LeRobot checkpoint
+"""
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    from safecontract.sim_server.demo import DEFAULT_PROFILES
+
+    p = sub.add_parser("demo", help="the main job: demos, calibration, proxy, episodes, monitor ranking",
+                       description=_DESCRIPTION, epilog=_EPILOG,
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--episodes", type=int, default=12, help="episodes per profile (default 12)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the first episode (episode i uses seed+i; default 0)")
+    p.add_argument("--profile", action="append", dest="profiles", metavar="SPEC",
+                   help="policy spec to run (repeatable): a fault profile of the expert, any policy "
+                   f"server spec, or a LeRobot checkpoint folder (default: {', '.join(DEFAULT_PROFILES)})")
+    p.add_argument("--policy-server", metavar="URL", default=None,
+                   help="use your running PushT policy server (ws://HOST:PORT) instead of starting one")
+    p.add_argument("--mode", default="clip", choices=("monitor", "clip", "scale", "reject"),
+                   help="the proxy's enforcement mode (default clip)")
+    p.add_argument("--demos", type=int, default=16, dest="demo_episodes",
+                   help="expert demonstrations to calibrate from (default 16; cached)")
+    p.add_argument("--workers", type=int, default=2, help="episodes run in parallel (default 2)")
+    p.add_argument("--out", type=Path, default=None, help="run folder (default runs/demo-TIMESTAMP)")
+    p.add_argument("--rerun", action="append", default=None, metavar="OUTPUT",
+                   help="Rerun outputs of the proxy: save (default: DIR/rerun.rrd), web (live viewer in "
+                   "the browser), spawn, connect=URL, save=FILE, or off; repeatable")
+    p.add_argument("--cache-dir", type=Path, default=None,
+                   help="where demonstrations are cached (default $XDG_CACHE_HOME/safecontract or ~/.cache/safecontract)")
+    p.add_argument("--quiet", action="store_true", help="no progress output")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    import sys
+
+    from safecontract.sim_server.demo import DEFAULT_PROFILES, DemoOptions, run_demo
+
+    if args.episodes < 1 or args.workers < 1 or args.demo_episodes < 2:
+        print("error: --episodes and --workers must be >= 1 and --demos >= 2", file=sys.stderr)
+        return 2
+    profiles = args.profiles or list(DEFAULT_PROFILES)
+    if args.policy_server:
+        profiles = [args.policy_server]
+    opts = DemoOptions(out=args.out, episodes=args.episodes, seed=args.seed, profiles=profiles,
+                       demo_episodes=args.demo_episodes, workers=args.workers, mode=args.mode,
+                       policy_server=args.policy_server, rerun=args.rerun or ["save"],
+                       cache_dir=args.cache_dir, quiet=args.quiet)
+    try:
+        return run_demo(opts)
+    except KeyboardInterrupt:
+        print("\ndemo interrupted: every process was stopped", file=sys.stderr)
+        return 130

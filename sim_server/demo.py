@@ -1,0 +1,214 @@
+"""`safecontract demo`: the main job, end to end, on embedded defaults.
+
+1. records PushT demonstrations with the scripted expert (cached after the first run);
+2. starts a policy server (serving every fault profile by URL path) and the safety proxy as local
+   processes on free loopback ports;
+3. calibrates a contract through the proxy's REST endpoint and prints the calibration report;
+4. runs seeded episodes of every profile through the proxy with the real openpi client (live
+   progress bar);
+5. posts the labelled episodes to `POST /v1/monitors/select` and prints, per profile, success,
+   violations by kind, holds, alarms and the monitor ranking;
+6. writes everything to a run folder and stops every process, also on Ctrl-C.
+
+The fault profiles are **synthetic** transformations of the expert's chunks (clients/policies/faults.py),
+chosen so the demo shows successes and failures of different kinds; none of them is a model of a real
+policy architecture.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+#: Default synthetic fault profiles of the demo (spec -> what it imitates).
+DEFAULT_PROFILES: dict[str, str] = {
+    "pusht-expert+noise:sigma=25": "jittery actions (i.i.d. noise)",
+    "pusht-expert+quantize:step=48": "jumps between a few discrete actions",
+}
+CONTRACT_NAME = "pusht-demo"
+
+
+@dataclass
+class DemoOptions:
+    out: Path | None = None
+    episodes: int = 12
+    seed: int = 0
+    profiles: list[str] = field(default_factory=lambda: list(DEFAULT_PROFILES))
+    demo_episodes: int = 16
+    demo_seed: int = 10_000
+    workers: int = 2
+    mode: str = "clip"
+    policy_server: str | None = None  # use a running policy server instead of starting one
+    rerun: list[str] = field(default_factory=lambda: ["save"])
+    cache_dir: Path | None = None
+    quiet: bool = False
+
+
+def cache_dir(opts: DemoOptions) -> Path:
+    if opts.cache_dir is not None:
+        return Path(opts.cache_dir)
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "safecontract"
+
+
+def demonstrations(opts: DemoOptions, say) -> tuple[list[np.ndarray], Path, bool]:
+    """Expert demos for calibration: loaded from the cache, or recorded (and cached) now."""
+    from safecontract.formats import load_episodes
+    from safecontract.sim_server.demos import record_demos
+
+    path = cache_dir(opts) / "demos" / f"pusht-expert-n{opts.demo_episodes}-seed{opts.demo_seed}.npz"
+    if path.exists():
+        return load_episodes(path), path, True
+    say(f"recording {opts.demo_episodes} PushT expert demonstrations (once; cached in {path.parent}) ...")
+    summary = record_demos("pusht", opts.demo_episodes, opts.demo_seed, path, workers=opts.workers,
+                           progress=not opts.quiet)
+    say(summary.format())
+    return load_episodes(path), path, False
+
+
+def _slug(spec: str) -> str:
+    return "".join(c if c.isalnum() or c in "-_." else "_" for c in spec)
+
+
+def run_demo(opts: DemoOptions) -> int:
+    from safecontract.clients.wire import packb
+    from safecontract.proxy.calibrate import CalibrationReport
+    from safecontract.proxy.select import format_ranking_table
+    from safecontract.sim_server.runfolder import select_body_from_run
+    from safecontract.sim_server.runner import RunConfig, run, summarize
+    from safecontract.sim_server.stack import LocalStack, ProxySpec
+
+    t_start = time.perf_counter()
+    out = Path(opts.out or Path("runs") / time.strftime("demo-%Y%m%d-%H%M%S")).resolve()
+    out.mkdir(parents=True, exist_ok=True)
+
+    def say(msg: str = "") -> None:
+        if not opts.quiet:
+            print(msg, flush=True)
+
+    say(f"SafeContract demo -> {out}")
+    say("profiles (synthetic fault profiles of the scripted PushT expert, not real architectures):")
+    for spec in opts.profiles:
+        say(f"  {spec:<34} {DEFAULT_PROFILES.get(spec, '')}")
+
+    # 1. demonstrations
+    episodes, demo_path, cached = demonstrations(opts, say)
+    say(f"demonstrations: {len(episodes)} episodes, {sum(len(e) for e in episodes):,} frames "
+        f"({'cached' if cached else 'recorded'}: {demo_path})")
+
+    # 2. services
+    extra: list[str] = []
+    for item in opts.rerun:
+        if item == "save":
+            extra += ["--rerun", f"save={out / 'rerun.rrd'}"]
+        elif item == "web":
+            extra += ["--rerun", "web"]
+        elif item != "off":
+            extra += ["--rerun", item]
+    proxies = {opts.mode: ProxySpec(mode=opts.mode, contract=CONTRACT_NAME, extra_args=tuple(extra))}
+    if opts.policy_server:
+        stack = LocalStack(out, upstream=opts.policy_server, proxies=proxies)
+    else:
+        stack = LocalStack(out, policies=opts.profiles, proxies=proxies)
+    results: dict[str, Any] = {"options": _jsonable(asdict(opts)), "profiles": {}}
+    with stack:
+        say(f"policy server: {stack.upstream}   proxy: {stack.api(opts.mode)} (mode {opts.mode})   logs: {stack.log_dir}")
+        web = _viewer_url(stack.log_dir / f"proxy-{opts.mode}.log")
+        if web:
+            say(f"live Rerun viewer: {web}")
+
+        # 3. calibrate through the proxy's REST endpoint (msgpack-numpy: no giant JSON)
+        body = packb({"episodes": episodes, "alpha": 0.05, "seed": 0,
+                      "envelope": {"lower": [0.0, 0.0], "upper": [512.0, 512.0]}})
+        answer = stack.request(opts.mode, "POST", f"/v1/contracts/{CONTRACT_NAME}/calibrate", body,
+                               content_type="application/msgpack")
+        report = CalibrationReport.from_dict(answer["report"])
+        (out / "contract.json").write_text(json.dumps(answer["contract"], indent=2))
+        (out / "calibration.json").write_text(json.dumps(answer["report"], indent=2))
+        say("\n== calibration (POST /v1/contracts/%s/calibrate) ==" % CONTRACT_NAME)
+        say(report.format_table())
+
+        # 4. episodes through the proxy
+        for spec in opts.profiles:
+            run_dir = out / "episodes" / _slug(spec)
+            say(f"\n== {spec}: {opts.episodes} episodes through the proxy ==")
+            cfg = RunConfig(task="pusht", server=stack.robot_url(spec, proxy=opts.mode), episodes=opts.episodes,
+                            seed=opts.seed, out=str(run_dir), proxy_api=stack.api(opts.mode), workers=opts.workers,
+                            api_key=stack.token)
+            records = run(cfg, progress=not opts.quiet)
+            summary = summarize(records)
+            entry: dict[str, Any] = {"run_dir": str(run_dir), "summary": summary}
+            # 5. monitor selection through the proxy's REST endpoint
+            try:
+                sel_body = select_body_from_run(run_dir)
+                entry["selection"] = stack.request(opts.mode, "POST", "/v1/monitors/select", sel_body)
+            except Exception as exc:  # too few successes/failures for AUROC: say so, keep going
+                entry["selection_error"] = str(exc)
+            results["profiles"][spec] = entry
+
+        sessions = stack.request(opts.mode, "GET", "/v1/sessions")
+        results["sessions"] = len(sessions.get("sessions", sessions)) if isinstance(sessions, dict) else len(sessions)
+
+    results["wall_s"] = time.perf_counter() - t_start
+    (out / "summary.json").write_text(json.dumps(_jsonable(results), indent=2))
+    say(format_demo_summary(results, format_ranking_table))
+    say(f"\nrun folder: {out}")
+    if (out / "rerun.rrd").exists():
+        say(f"recording:  {out / 'rerun.rrd'}   (open with: rerun {out / 'rerun.rrd'})")
+    say(f"demo finished in {results['wall_s']:.0f} s")
+    return 0
+
+
+def _viewer_url(log_path: Path) -> str | None:
+    try:
+        for line in log_path.read_text().splitlines():
+            if "web viewer" in line.lower() and "http://" in line:
+                return line[line.index("http://"):].split()[0]
+    except OSError:
+        pass
+    return None
+
+
+def format_demo_summary(results: dict[str, Any], format_ranking_table) -> str:
+    from safecontract.proxy.stats import wilson_ci
+
+    lines = ["", "== summary (synthetic fault profiles of the PushT expert) =="]
+    header = f"{'profile':<34} {'success':>9} {'95% CI':>13} {'steps':>6}  {'violations by kind':<34} {'holds':>5} {'alarms':>6}"
+    lines += [header, "-" * len(header)]
+    for spec, entry in results["profiles"].items():
+        s = entry["summary"]
+        n, k = int(s.get("episodes", 0)), int(s.get("successes", 0))
+        lo, hi = wilson_ci(k, n) if n else (float("nan"), float("nan"))
+        kinds = s.get("violations") or {}
+        viol = ", ".join(f"{kk} {vv:,}" for kk, vv in sorted(kinds.items())) or "none"
+        lines.append(f"{spec:<34} {k:>3}/{n:<5} [{lo:.2f}, {hi:.2f}] {(s.get('mean_steps') or float('nan')):>6.0f}  "
+                     f"{viol:<34} {int(s.get('holds', 0)):>5} {int(s.get('alarms', 0)):>6}")
+    for spec, entry in results["profiles"].items():
+        lines.append(f"\n-- monitor ranking for {spec} (AUROC for predicting failure, 95% bootstrap CI) --")
+        if "selection" in entry:
+            lines.append(format_ranking_table(entry["selection"]))
+        else:
+            lines.append(f"not available: {entry.get('selection_error')}")
+    return "\n".join(lines)
+
+
+def _jsonable(x: Any) -> Any:
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, Path):
+        return str(x)
+    if isinstance(x, np.generic):
+        return x.item()
+    return x
+
+
+__all__: Sequence[str] = ("DEFAULT_PROFILES", "DemoOptions", "run_demo")
