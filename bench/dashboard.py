@@ -211,7 +211,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         web_url = None
         for name, outs in (("off", []), ("on", outputs)):
             port_q = ctx.Queue()
-            p = ctx.Process(target=_proxy_child, daemon=True, args=(
+            # Not daemonic: the sink's own child process must be allowed (stopped via stop_evt / finally).
+            p = ctx.Process(target=_proxy_child, daemon=False, args=(
                 f"ws://127.0.0.1:{echo_port}", str(tmp / "bench.json"), str(tmp / f"{name}.db"), args.mode,
                 args.exec_steps, outs, args.isolation, port_q, stop_evt, stats_q))
             p.start()

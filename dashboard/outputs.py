@@ -25,6 +25,7 @@ import os
 import signal
 import socket
 import subprocess
+import tempfile
 import time
 import urllib.error
 import urllib.request
@@ -128,7 +129,12 @@ class ViewerProcess:
     def __init__(self, command: list[str], *, detach: bool = False, log_path: Path | None = None) -> None:
         self.command = command
         self.detach = detach
-        self._log = open(log_path, "wb") if log_path is not None else subprocess.DEVNULL  # noqa: SIM115
+        if log_path is None:
+            fd, name = tempfile.mkstemp(prefix="safecontract-rerun-", suffix=".log")
+            os.close(fd)
+            log_path = Path(name)
+        self.log_path = log_path
+        self._log = open(log_path, "wb")  # noqa: SIM115 (closed in stop())
         self.proc = subprocess.Popen(
             command,
             stdin=subprocess.DEVNULL,
@@ -163,8 +169,16 @@ class ViewerProcess:
                     pass
                 self.proc.wait(timeout=timeout_s)
         finally:
-            if self._log is not subprocess.DEVNULL:
-                self._log.close()  # type: ignore[union-attr]
+            self._log.close()
+            if not self.detach:
+                self.log_path.unlink(missing_ok=True)
+
+    def tail(self, n: int = 600) -> str:
+        """The end of the process's output (for error messages)."""
+        try:
+            return self.log_path.read_bytes()[-n:].decode(errors="replace").strip()
+        except OSError:
+            return ""
 
 
 def wait_http(url: str, proc: ViewerProcess, timeout_s: float) -> None:
@@ -173,7 +187,7 @@ def wait_http(url: str, proc: ViewerProcess, timeout_s: float) -> None:
     last: Any = None
     while time.monotonic() < deadline:
         if not proc.alive():
-            raise RuntimeError(f"rerun web viewer exited with code {proc.proc.returncode}: {' '.join(proc.command)}")
+            raise RuntimeError(f"rerun web viewer exited with code {proc.proc.returncode}: {' '.join(proc.command)}\n{proc.tail()}")
         try:
             with urllib.request.urlopen(url, timeout=1.0) as resp:  # noqa: S310 (loopback URL we built)
                 if resp.status == 200:
@@ -189,7 +203,7 @@ def wait_port(port: int, proc: ViewerProcess, timeout_s: float, host: str = LOOP
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         if not proc.alive():
-            raise RuntimeError(f"rerun viewer exited with code {proc.proc.returncode}: {' '.join(proc.command)}")
+            raise RuntimeError(f"rerun viewer exited with code {proc.proc.returncode}: {' '.join(proc.command)}\n{proc.tail()}")
         with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
             s.settimeout(0.5)
             if s.connect_ex((host, port)) == 0:

@@ -8,6 +8,14 @@ flush, disconnect) happens on the sink's own worker thread, on a dedicated ``rr.
 therefore only backs up this sink's queue, whose oldest events are dropped and counted
 (``RerunSink.dropped``).
 
+Isolation (``isolation=``): by default that worker runs in a **child process** (spawned), fed by a
+forwarding thread that pickles batches from the bus subscription into a pipe. Measured with
+bench/dashboard.py, the in-process worker's Python/SDK work (~20 ms per batch for an ALOHA-sized
+session) held the proxy's GIL long enough to add ~35-50 % to the median round trip; the child
+process removes that. A full pipe blocks only the forwarding thread, so the subscription still
+drops-oldest and counts. ``isolation="thread"`` keeps everything in-process (used inside the child,
+and automatically in daemonic processes, which multiprocessing forbids to have children).
+
 Batching (see ``layout.py`` for the entity tree and budget): the worker takes up to ``max_batch``
 events at a time and sends every entity's rows of the whole batch in **one** ``send_columns`` call.
 
@@ -268,6 +276,10 @@ class RerunSink:
             if any(o.kind == "web" for o in self.outputs):
                 self._grpc_port = self._grpc_port or free_port()
                 self.grpc_url = grpc_url(self._grpc_port)
+            if self.isolation == "process" and mp.current_process().daemon:
+                # multiprocessing forbids children of daemonic processes: run in-process instead.
+                log.warning("Rerun sink: running in a daemonic process; using isolation='thread'")
+                self.isolation = "thread"
             if self.isolation == "thread":
                 self._thread = threading.Thread(target=self._run, name="rerun-sink", daemon=True)
                 self._thread.start()

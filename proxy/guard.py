@@ -427,10 +427,10 @@ def _as_array(chunk: Any) -> np.ndarray | None:
 def _unbounded_contract(dim: int) -> Contract:
     """The contract of a monitor-only guard: no bounds, no velocity limit (validity checks only).
 
-    Contract bounds must be finite, so "no bound" is ±1e300: far beyond any actuator, while the
-    bound range (2e300) still has room in float64 for the enforcer's tolerance arithmetic.
+    Contract bounds must be finite, so "no bound" is ±1e30: far beyond any actuator, representable
+    in float32 (so float32 chunks keep their dtype), and with room for the enforcer's tolerances.
     """
-    big = np.full(dim, 1e300)
+    big = np.full(dim, 1e30)
     return Contract(lower=-big, upper=big, max_delta=np.full(dim, np.inf), name="none",
                     metadata={"monitor_only": True})
 

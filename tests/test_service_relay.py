@@ -519,15 +519,53 @@ def test_stored_calibrated_contract_runs_every_monitor_and_feeds_subscribers(ups
     assert end["chunks"] == 4 and end["faulted"] is False
 
 
-def test_cli_refuses_an_unknown_contract(tmp_path) -> None:
+def test_cli_refuses_a_missing_contract_file(tmp_path) -> None:
     import subprocess
 
     r = subprocess.run(
-        [sys.executable, "-m", "safecontract", "proxy", "--upstream", "ws://127.0.0.1:9", "--contract", "nope",
-         "--db", str(tmp_path / "db"), "--port", "0"],
+        [sys.executable, "-m", "safecontract", "proxy", "--upstream", "ws://127.0.0.1:9", "--contract",
+         str(tmp_path / "nope.json"), "--db", str(tmp_path / "db"), "--port", "0"],
         capture_output=True, text=True, timeout=60,
     )
-    assert r.returncode == 2 and "neither a contract stored" in r.stderr
+    assert r.returncode == 2 and "no such contract file" in r.stderr
+
+
+def test_a_contract_name_not_stored_yet_refuses_robots_until_it_is_stored(upstream, tmp_path) -> None:
+    import httpx
+
+    cfg = ProxyConfig(upstream=upstream.url, port=0, contract="later", token=TOKEN,
+                      db_path=tmp_path / "proxy.db", log_level="warning")
+    with ProxyServer(cfg) as srv:
+        with pytest.raises(websockets.exceptions.InvalidStatus) as refused:
+            robot(srv)
+        assert refused.value.response.status_code == 503  # never unbounded while the contract is missing
+        body = box_contract().to_dict()
+        r = httpx.put(f"{srv.http_url}/v1/contracts/later", json=body, headers=AUTH, timeout=10)
+        assert r.status_code in (200, 201), r.text
+        policy = robot(srv)
+        assert policy.get_server_metadata()["safety"]["contract"] == "later"
+        out = policy.infer(obs())
+        assert np.all(np.abs(out["actions"]) <= 1.0)
+        close(policy)
+
+
+def test_the_robot_path_is_forwarded_to_the_upstream(tmp_path) -> None:
+    from safecontract.clients.policies import make_policy
+    from safecontract.clients.policy_server import PolicyServerThread
+
+    def sine():
+        return make_policy("sine", horizon=H, action_dim=D)
+
+    def hold():
+        return make_policy("hold", horizon=H, action_dim=D)
+
+    with PolicyServerThread(sine, routes={"/held": hold, "/a+b:c=1": hold}) as ps:
+        cfg = ProxyConfig(upstream=ps.url, port=0, token=TOKEN, db_path=tmp_path / "proxy.db", log_level="warning")
+        with ProxyServer(cfg) as srv:
+            for path, name in (("", "sine"), ("/held", "hold"), ("/a+b:c=1", "hold")):
+                policy = WebsocketClientPolicy(srv.ws_url + path)
+                assert policy.get_server_metadata()["policy"] == name, path
+                close(policy)
 
 
 def test_monitor_only_fault_before_any_chunk_is_an_openpi_error(upstream, tmp_path) -> None:

@@ -38,6 +38,7 @@ relay awaits the upstream.
 from __future__ import annotations
 
 import asyncio
+import urllib.parse
 import logging
 import time
 from collections.abc import Callable
@@ -84,6 +85,7 @@ class ContractSource:
         self._store = store
         self._file_contract: Contract | None = None
         self.kind = "none"
+        self.pending = False  # a stored-contract name that did not exist at start-up
         if spec is None:
             return
         record = store.get_contract(spec)
@@ -98,9 +100,15 @@ class ContractSource:
             self._file_contract = Contract.load(path)
             self.kind = "file"
             return
-        raise ValueError(
-            f"--contract {spec!r} is neither a contract stored in the database nor a readable JSON file "
-            "(store one with PUT /v1/contracts/NAME or POST /v1/contracts/NAME/calibrate)"
+        if path.suffix == ".json" or "/" in spec or "\\" in spec:
+            raise ValueError(f"--contract {spec!r}: no such contract file")
+        # A name that is not stored yet: robots are refused (503) until someone stores it with
+        # PUT /v1/contracts/NAME or POST /v1/contracts/NAME/calibrate. Never unbounded meanwhile.
+        self.kind = "store"
+        self.pending = True
+        log.warning(
+            "contract %r is not in the store yet: robot connections are refused until it is stored "
+            "(PUT /v1/contracts/%s or POST /v1/contracts/%s/calibrate)", spec, spec, spec,
         )
 
     def resolve(self) -> tuple[Contract | None, str | None, int | None]:
@@ -112,6 +120,8 @@ class ContractSource:
             return self._file_contract, self._file_contract.name, None
         record = self._store.get_contract(self.spec)
         if record is None:
+            if self.pending:
+                raise LookupError(f"contract {self.spec!r} has not been stored yet (calibrate or PUT it first)")
             raise LookupError(f"contract {self.spec!r} is no longer in the store")
         return Contract.from_dict(record.body), record.name, record.version
 
@@ -141,13 +151,28 @@ class Relay:
 
     # ------------------------------------------------------------------ upstream
 
-    async def connect_upstream(self, headers: dict[str, str] | None = None) -> tuple[ClientConnection, dict[str, Any]]:
+    def upstream_url(self, path: str | None = None) -> str:
+        """The upstream URL for a robot that connected on ``path``.
+
+        The robot's path is appended to the upstream base URL, so one proxy can front a policy
+        server that serves several policies by path (`safecontract policy-server --policy A
+        --policy B`). A robot on "/" gets the upstream URL unchanged (openpi accepts any path).
+        """
+        base = self.config.upstream
+        if not path or path == "/":
+            return base
+        # Starlette hands us the decoded path: quote it again (spec characters like + : = , stay).
+        return base.rstrip("/") + "/" + urllib.parse.quote(path.lstrip("/"), safe="/:+=,@~!$&'()*;")
+
+    async def connect_upstream(self, headers: dict[str, str] | None = None,
+                               path: str | None = None) -> tuple[ClientConnection, dict[str, Any]]:
         """Open the upstream connection and read its metadata frame (bounded by the connect timeout)."""
         cfg = self.config
+        url = self.upstream_url(path)
         try:
             async with asyncio.timeout(cfg.upstream_connect_timeout):
                 conn = await connect(
-                    cfg.upstream,
+                    url,
                     compression=None,
                     max_size=cfg.max_frame_bytes,
                     ping_interval=None,  # see module docstring: a busy openpi server cannot pong
@@ -162,9 +187,9 @@ class Relay:
                     await conn.close()
                     raise
         except TimeoutError as exc:
-            raise UpstreamError(f"upstream {cfg.upstream} did not connect and send metadata within {cfg.upstream_connect_timeout:g} s") from exc
+            raise UpstreamError(f"upstream {url} did not connect and send metadata within {cfg.upstream_connect_timeout:g} s") from exc
         except (OSError, websockets.exceptions.WebSocketException) as exc:
-            raise UpstreamError(f"cannot connect to upstream {cfg.upstream}: {type(exc).__name__}") from exc
+            raise UpstreamError(f"cannot connect to upstream {url}: {type(exc).__name__}") from exc
         if isinstance(first, str):
             self._drop(conn)
             raise UpstreamError("upstream sent a text frame instead of its metadata")
@@ -223,7 +248,9 @@ class Relay:
         mode = cfg.mode if contract is not None else "monitor"
         guard = SafetyGuard(contract, mode, executed_steps=cfg.exec_steps)
         try:
-            upstream, upstream_meta = await self.connect_upstream({"Authorization": header} if header else None)
+            upstream, upstream_meta = await self.connect_upstream(
+                {"Authorization": header} if header else None, path=websocket.url.path
+            )
         except UpstreamError as exc:
             log.error("refusing robot connection: %s", exc)
             await self._deny(websocket, 503, f"upstream policy server unavailable: {exc}", "upstream")
@@ -234,7 +261,7 @@ class Relay:
             id=new_session_id(),
             peer=f"{client.host}:{client.port}" if client else "unknown",
             path=websocket.url.path,
-            upstream_url=cfg.upstream,
+            upstream_url=self.upstream_url(websocket.url.path),
             mode=mode,
             exec_steps=cfg.exec_steps,
             contract_name=contract_name,
@@ -265,7 +292,7 @@ class Relay:
                 "contract_version": contract_version,
                 "mode": mode,
                 "exec_steps": cfg.exec_steps,
-                "upstream": cfg.upstream,
+                "upstream": session.upstream_url,
                 "peer": session.peer,
                 "path": session.path,
                 "monitor_only": contract is None,
@@ -414,14 +441,14 @@ class Relay:
             "latched": True,
             "chunk": session.chunks,
             "time": time.time(),
-            "upstream": self.config.upstream,
+            "upstream": session.upstream_url,
         }
         session.fault = fault
         session.faults += 1
         self._drop(session.upstream)
         session.upstream = None
         log.error("session %s: upstream fault (%s): %s; holding until POST /v1/sessions/%s/reset", session.id, kind, message, session.id)
-        self.bus.publish("fault", session.id, {"chunk": session.chunks, "kind": kind, "message": message, "upstream": self.config.upstream})
+        self.bus.publish("fault", session.id, {"chunk": session.chunks, "kind": kind, "message": message, "upstream": session.upstream_url})
         self.bus.publish(
             "alarm", session.id, {"chunk": session.chunks, "source": "fault", "detector": None, "message": f"{kind}: {message}"}
         )
@@ -542,7 +569,7 @@ class Relay:
                 raise LookupError("the session has ended; the robot must reconnect")
             reconnected = False
             if session.upstream is None or session.upstream.state is not State.OPEN:
-                conn, meta = await self.connect_upstream()
+                conn, meta = await self.connect_upstream(path=session.path)
                 session.upstream, session.upstream_metadata = conn, meta
                 reconnected = True
             cleared = session.fault

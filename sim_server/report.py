@@ -1,0 +1,237 @@
+"""Tables and figures of an experiment's results.json (see sim_server/experiment.py).
+
+``render_table(results)`` is Markdown laid out like the founding paper's Table I: rows = monitor metrics,
+columns = policies, cells ``AUROC [CI low, CI high]``; then the success / safety block per (policy,
+condition), the length-controlled (fixed-prefix) AUROCs and the alarm lead times. ``write_figures``
+writes ``fig_auroc.png`` (AUROC per monitor per policy with bootstrap CIs, like the paper's Fig. 1) and
+``fig_violations.png`` (violations by kind per policy and condition, like Fig. 2), with matplotlib's Agg
+backend. Every policy is shown under its label, so fault profiles read "(synthetic fault profile)".
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+# Paper row names (data/paper_table1/README.md), then ours.
+ROW_NAMES: dict[str, str] = {
+    "reversal_rate": "Reversal rate",
+    "jerk_mean": "Jerk (mean)",
+    "momentum_coherence": "Momentum coherence",
+    "spectral_energy": "Spectral energy ratio",
+    "total_variation": "Total variation",
+    "velocity_violations": "Velocity violations",
+    "stall_rate": "Stall rate",
+    "jerk_violations": "Jerk violations",
+    "reversal_fraction": "Reversal fraction",
+    "spectral_energy_nodc": "Spectral energy (no DC)",
+    "total_variation_per_step": "Total variation / step",
+    "velocity_violation_rate": "Velocity violation rate",
+    "jerk_violation_rate": "Jerk violation rate",
+    "jerk_rms": "Jerk RMS",
+    "episode_length": "Episode length (baseline)",
+}
+
+
+def _p(x: float | None) -> str:
+    return "–" if x is None else f"{x:.2g}"
+
+
+def _ci(lo: float | None, hi: float | None) -> str:
+    if lo is None or hi is None:
+        return ""
+    return f"[{lo:.2f}, {hi:.2f}]"
+
+
+def _auroc_cell(sel: dict[str, Any], metric: str) -> str:
+    if "error" in sel:
+        return "n/a"
+    m = sel.get("monitors", {}).get(metric) or sel.get("baselines", {}).get(metric)
+    if m is None:
+        return "excl." if metric in sel.get("excluded", {}) else "–"
+    return f"{m['auroc']:.2f} {_ci(*m['ci95'])}"
+
+
+def _md(header: list[str], rows: list[list[str]]) -> list[str]:
+    out = ["| " + " | ".join(header) + " |", "| " + " | ".join("---" for _ in header) + " |"]
+    out += ["| " + " | ".join(r) + " |" for r in rows]
+    return out
+
+
+def render_table(results: dict[str, Any]) -> str:
+    """The Markdown report of results.json."""
+    exp = results["experiment"]
+    pols = results["policies"]
+    specs = list(pols)
+    labels = [pols[s]["label"] for s in specs]
+    metrics = results["metrics"]
+    lines = [f"# Experiment: {exp['task']}, {exp['episodes']} episodes per (policy, condition)", "",
+             f"Seeds {exp['seeds'][0]}–{exp['seeds'][1]} for every (policy, condition); contract "
+             f"`{exp['contract']['name']}` calibrated from {exp['n_demos']} expert demos (seeds from "
+             f"{exp['demo_seed']}). Conditions: "
+             + ", ".join(f"`{c}` = proxy mode {m}" for c, m in exp["condition_modes"].items()) + ".", "",
+             "Rows marked (synthetic fault profile) are seeded transformations of a scripted expert, for testing "
+             "monitors; they are not, and do not model, real policy architectures.", ""]
+
+    lines += ["## Table I: monitor AUROC for predicting failure (condition `none`, raw actions)", "",
+              "AUROC [percentile-bootstrap 95% CI]; failure = positive class; higher metric = more failure-like.", ""]
+    rows = []
+    for group, names in (("paper", metrics["paper"]), ("corrected", metrics["corrected"]),
+                         ("baseline", metrics["baseline"])):
+        for name in names:
+            suffix = "" if group == "baseline" else f" ({group})"
+            rows.append([ROW_NAMES.get(name, name) + suffix] + [_auroc_cell(pols[s]["selection"], name) for s in specs])
+    rec_rows = []
+    for role in ("primary", "secondary"):
+        cells = []
+        for s in specs:
+            sel = pols[s]["selection"]
+            cells.append("n/a" if "error" in sel else (", ".join(sel["recommended"][role]) or "none"))
+        rec_rows.append([f"Recommended ({role})"] + cells)
+    counts = []
+    for s in specs:
+        sel = pols[s]["selection"]
+        c = pols[s]["conditions"]["none"]
+        counts.append(f"{c['successes']}/{c['episodes']} success")
+    lines += _md(["Metric"] + labels, rows + rec_rows + [["Episodes (none)"] + counts])
+    notes = []
+    for s in specs:
+        sel = pols[s]["selection"]
+        if "error" in sel:
+            notes.append(f"- {pols[s]['label']}: no AUROCs: {sel['error']}")
+        else:
+            notes += [f"- {pols[s]['label']}: WARNING: {w}" for w in sel.get("warnings", []) if "LENGTH" in w]
+    if notes:
+        lines += [""] + notes
+
+    lines += ["", "## Success and safety per policy and condition", "",
+              "Success with Wilson 95% CI; Fisher's exact two-sided p against `none` (same seeds, independent "
+              "samples); violations are the proxy's counts against the contract (raw actions); jerk RMS and "
+              "stall steps are of the executed actions.", ""]
+    rows = []
+    for s in specs:
+        for cond, c in pols[s]["conditions"].items():
+            if not c["episodes"]:
+                rows.append([pols[s]["label"], f"`{cond}`", "0 episodes"] + [""] * 7)
+                continue
+            kinds = ", ".join(f"{k} {v}" for k, v in c["violations"].items()) or "none"
+            rows.append([pols[s]["label"], f"`{cond}`", f"{c['successes']}/{c['episodes']} ({100 * c['success_rate']:.0f} %)",
+                         _ci(*c["wilson_ci95"]), _p(c.get("fisher_p_vs_none")) if cond != "none" else "ref",
+                         f"{c['violations_total']} ({kinds})", str(c["holds"]), str(c["alarms"]),
+                         "–" if c["mean_jerk_rms"] is None else f"{c['mean_jerk_rms']:.3g}", str(c["total_stall_steps"])])
+            if c.get("errors") or c.get("missing"):
+                rows[-1][2] += f" ({c['errors']} errored, {c['missing']} missing)"
+    lines += _md(["Policy", "Condition", "Success", "95% CI", "Fisher p", "Violations (by kind)", "Holds",
+                  "Alarms", "Jerk RMS", "Stall steps"], rows)
+
+    lines += ["", "## Length confound: episode length and fixed-prefix AUROCs (condition `none`)", "",
+              "Every monitor on the first k steps only, over the episodes still running at step k (an early "
+              "warning that cannot see the episode's length).", ""]
+    header = ["Metric"]
+    cols: list[tuple[str, str]] = []
+    for s in specs:
+        for k in pols[s]["prefix_selection"]:
+            header.append(f"{pols[s]['label']}, k={k}")
+            cols.append((s, k))
+    rows = []
+    for name in list(metrics["paper"]) + list(metrics["corrected"]):
+        rows.append([ROW_NAMES.get(name, name)] + [_auroc_cell(pols[s]["prefix_selection"][k], name) for s, k in cols])
+    rows.append(["Episodes (success/failure)"] + [
+        (f"{ps['n_success']}/{ps['n_failure']}" if "error" not in ps else f"n/a ({ps['n_running']} running)")
+        for ps in (pols[s]["prefix_selection"][k] for s, k in cols)])
+    lines += _md(header, rows)
+    why = {pols[s]["prefix_selection"][k]["error"] for s, k in cols if "error" in pols[s]["prefix_selection"][k]}
+    if why:
+        lines += [""] + [f"- n/a: {w}" for w in sorted(why)]
+
+    lines += ["", "## Alarm lead time (LLR CUSUM on conformal p-value exceedances, exact replay)", "",
+              "Lead time = steps from the first alarm to the end of a failed episode.", ""]
+    rows = []
+    for s in specs:
+        for cond, a in pols[s]["alarms"].items():
+            d, f, lt = a["detection_on_failures"], a["false_alarms_on_successes"], a["lead_time_steps"]
+            lead = "–" if lt["median"] is None else f"{lt['median']:.0f} [{lt['q25']:.0f}, {lt['q75']:.0f}]"
+            rows.append([pols[s]["label"], f"`{cond}`", f"{d['k']}/{d['n']}" + (f" {_ci(*d['wilson_ci95'])}" if d['n'] else ""),
+                         lead, f"{f['k']}/{f['n']}" + (f" {_ci(*f['wilson_ci95'])}" if f['n'] else ""),
+                         str(a["replay_alarm_mismatches"])])
+    lines += _md(["Policy", "Condition", "Failures alarmed", "Lead time, median [IQR] steps",
+                  "False alarms (successes)", "Replay ≠ proxy"], rows)
+    return "\n".join(lines) + "\n"
+
+
+def write_figures(results: dict[str, Any], out: str | Path) -> list[Path]:
+    """fig_auroc.png and fig_violations.png under `out`; returns the paths written."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    out = Path(out)
+    pols = results["policies"]
+    specs = list(pols)
+    metrics = list(results["metrics"]["paper"]) + list(results["metrics"]["corrected"]) + list(results["metrics"]["baseline"])
+    paths = []
+
+    fig, ax = plt.subplots(figsize=(max(8.0, 0.7 * len(metrics) * max(1, len(specs)) / 1.5), 4.8))
+    width = 0.8 / max(1, len(specs))
+    x = np.arange(len(metrics))
+    drawn = False
+    for j, s in enumerate(specs):
+        sel = pols[s]["selection"]
+        vals, lo, hi = [], [], []
+        for m in metrics:
+            e = None if "error" in sel else (sel["monitors"].get(m) or sel["baselines"].get(m))
+            vals.append(np.nan if e is None else e["auroc"])
+            lo.append(0.0 if e is None else e["auroc"] - e["ci95"][0])
+            hi.append(0.0 if e is None else e["ci95"][1] - e["auroc"])
+        if not np.all(np.isnan(vals)):
+            drawn = True
+        ax.bar(x + (j - (len(specs) - 1) / 2) * width, vals, width, yerr=[lo, hi], capsize=2,
+               label=pols[s]["label"])
+    ax.axhline(0.5, color="grey", lw=1, ls="--")
+    ax.set_xticks(x, [ROW_NAMES.get(m, m) for m in metrics], rotation=45, ha="right", fontsize=8)
+    ax.set_ylim(0, 1.05)
+    ax.set_ylabel("AUROC (failure = positive), 95% CI")
+    title = "Monitor AUROC per policy (condition none, raw actions)"
+    if not drawn:
+        title += ": too few successes or failures for any AUROC"
+    ax.set_title(title, fontsize=10)
+    ax.legend(fontsize=7, loc="lower right")
+    fig.tight_layout()
+    p = out / "fig_auroc.png"
+    fig.savefig(p, dpi=120)
+    plt.close(fig)
+    paths.append(p)
+
+    conds = list(next(iter(pols.values()))["conditions"]) if pols else []
+    kinds = sorted({k for s in specs for c in pols[s]["conditions"].values() for k in c["violations"]})
+    fig, ax = plt.subplots(figsize=(max(6.0, 1.6 * len(specs) * max(1, len(conds)) / 2), 4.5))
+    width = 0.8 / max(1, len(conds))
+    x = np.arange(len(specs))
+    colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    hatches = ["", "//", "..", "xx", "\\\\", "oo"]
+    for ci, cond in enumerate(conds):
+        bottom = np.zeros(len(specs))
+        for ki, kind in enumerate(kinds):
+            v = np.array([pols[s]["conditions"][cond]["violations"].get(kind, 0) for s in specs], dtype=float)
+            ax.bar(x + (ci - (len(conds) - 1) / 2) * width, v, width, bottom=bottom, color=colors[ki % len(colors)],
+                   hatch=hatches[ci % len(hatches)], edgecolor="black", lw=0.5,
+                   label=f"{kind}" if ci == 0 else None)
+            bottom += v
+        for xi, b in zip(x, bottom):
+            ax.text(xi + (ci - (len(conds) - 1) / 2) * width, b, cond, ha="center", va="bottom", fontsize=7)
+    ax.set_xticks(x, [pols[s]["label"] for s in specs], rotation=15, ha="right", fontsize=7)
+    ax.set_ylabel("violations (proxy counts, all episodes)")
+    ax.set_title("Contract violations per policy and condition", fontsize=10)
+    if kinds:
+        ax.legend(fontsize=7, title="kind", title_fontsize=7)
+    fig.tight_layout()
+    p = out / "fig_violations.png"
+    fig.savefig(p, dpi=120)
+    plt.close(fig)
+    paths.append(p)
+    return paths
+
+
+__all__ = ["ROW_NAMES", "render_table", "write_figures"]

@@ -1,0 +1,262 @@
+"""`safecontract experiment` end to end, and its analysis against the per-episode records.
+
+The real stack runs here (policy server + one proxy per condition, loopback), with two synthetic fault
+profiles of the PushT expert chosen to give a mix of outcomes quickly: ``spike:p=0.01`` (rare jumps;
+the expert still succeeds in 2 of the first 3 seeds within 115 steps) and ``noise:sigma=25`` (fails,
+and drives the change detector to alarm). Episodes are capped at 115 steps via the task's
+``max_steps`` to keep the whole file within its time budget.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import math
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+from safecontract.proxy.guard import calibrate_contract
+from safecontract.proxy.select import select_monitors
+from safecontract.proxy.stats import fisher_exact_p
+from safecontract.sim_server.experiment import (
+    ExperimentConfig,
+    ExperimentError,
+    analyze_experiment,
+    monitor_config_for,
+    policy_label,
+    policy_slugs,
+    replay_alarms,
+    run_experiment,
+)
+from safecontract.sim_server.report import render_table
+from safecontract.sim_server.runfolder import select_body_from_run
+from safecontract.sim_server.runner import read_index
+
+POLICIES = ["pusht-expert+spike:p=0.01", "pusht-expert+noise:sigma=25"]
+
+
+def _cfg(out: Path, **kw: Any) -> ExperimentConfig:
+    base = dict(task="pusht", policies=list(POLICIES), episodes=3, out=str(out), seed=0, conditions=["none", "clip"],
+                demos=3, task_kwargs={"max_steps": 115}, resamples=200, progress=False)
+    base.update(kw)
+    return ExperimentConfig(**base)
+
+
+def _without_timings(results: dict[str, Any]) -> dict[str, Any]:
+    r = copy.deepcopy(results)
+    r.pop("timings", None)
+    return r
+
+
+def _wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    # Independent of proxy.stats: the formula of algorithms.md §5.
+    p = k / n
+    c = (p + z * z / (2 * n)) / (1 + z * z / n)
+    h = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return max(0.0, c - h), min(1.0, c + h)
+
+
+@pytest.fixture(scope="module")
+def run_a(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str, Any]]:
+    out = tmp_path_factory.mktemp("exp") / "a"
+    return out, run_experiment(_cfg(out))
+
+
+def test_table_matches_episode_records(run_a: tuple[Path, dict[str, Any]]) -> None:
+    out, results = run_a
+    on_disk = json.loads((out / "results.json").read_text())
+    assert on_disk == json.loads(json.dumps(results))
+    folders = json.loads((out / "experiment.json").read_text())["folders"]
+    table = (out / "table.md").read_text()
+    outcomes = set()
+    for spec in POLICIES:
+        pol = results["policies"][spec]
+        assert pol["label"] == f"{spec} (synthetic fault profile)"
+        assert pol["label"] in table
+        for cond in ("none", "clip"):
+            run_dir = out / folders[spec] / cond
+            recs = read_index(run_dir)
+            assert sorted(recs) == [0, 1, 2]
+            assert [recs[i]["seed"] for i in range(3)] == [0, 1, 2]  # the SAME seeds in every cell
+            assert all(r.get("server_policy") == spec for r in recs.values())
+            k = sum(1 for r in recs.values() if r["success"])
+            outcomes.update(r["success"] for r in recs.values())
+            c = pol["conditions"][cond]
+            assert (c["episodes"], c["successes"]) == (3, k)
+            lo, hi = _wilson(k, 3)
+            assert c["wilson_ci95"] == pytest.approx([lo, hi], abs=1e-6)
+            viol: dict[str, int] = {}
+            for r in recs.values():
+                for kind, v in r["safety"]["violations"].items():
+                    viol[kind] = viol.get(kind, 0) + v
+            assert c["violations"] == viol
+            assert c["violations_total"] == sum(viol.values())
+            assert c["holds"] == sum(r["safety"]["holds"] for r in recs.values())
+            assert c["alarms"] == sum(r["safety"]["alarms"] for r in recs.values())
+            row = f"| {pol['label']} | `{cond}` | {k}/3 ({100 * k / 3:.0f} %) | [{lo:.2f}, {hi:.2f}] |"
+            assert row in table
+            # The replay of the recorded raw chunks reproduces the proxy's own alarm flags exactly.
+            assert pol["alarms"][cond]["replay_alarm_mismatches"] == 0
+            # A run folder the select command / dashboard can reopen.
+            body = select_body_from_run(run_dir)
+            assert len(body["episodes"]) == 3
+        ref = pol["conditions"]["none"]
+        clip = pol["conditions"]["clip"]
+        assert clip["fisher_p_vs_none"] == pytest.approx(
+            fisher_exact_p(clip["successes"], 3, ref["successes"], 3), abs=1e-6)
+        # 3 episodes are too few for an AUROC: the refusal is recorded and shown, not papered over.
+        assert "need at least 5" in pol["selection"]["error"]
+    assert outcomes == {True, False}
+    # Monitor-only (none) never changes an action; clip does.
+    none_mod = sum(results["policies"][s]["conditions"]["none"]["modified_steps"] for s in POLICIES)
+    clip_mod = sum(results["policies"][s]["conditions"]["clip"]["modified_steps"] for s in POLICIES)
+    assert none_mod == 0 and clip_mod > 0
+    assert results["policies"][POLICIES[1]]["conditions"]["none"]["alarms"] > 0
+    for fig in ("fig_auroc.png", "fig_violations.png"):
+        assert (out / fig).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_same_command_same_table(run_a: tuple[Path, dict[str, Any]], tmp_path: Path) -> None:
+    out_a, results_a = run_a
+    results_b = run_experiment(_cfg(tmp_path / "b"))
+    assert _without_timings(results_b) == _without_timings(results_a)
+    assert (tmp_path / "b" / "table.md").read_text() == (out_a / "table.md").read_text()
+
+
+def test_resume_after_lost_records_and_config_check(run_a: tuple[Path, dict[str, Any]]) -> None:
+    out, results = run_a
+    folders = json.loads((out / "experiment.json").read_text())["folders"]
+    index = out / folders[POLICIES[1]] / "clip" / "episodes.jsonl"
+    lines = index.read_text().splitlines()
+    kept = [ln for ln in lines if json.loads(ln)["index"] == 0]
+    index.write_text("\n".join(kept) + "\n")
+    (out / "results.json").unlink()
+    again = run_experiment(_cfg(out))
+    assert _without_timings(again) == _without_timings(results)
+    assert sorted(read_index(index.parent)) == [0, 1, 2]
+    assert len(index.read_text().splitlines()) == 3  # only the two lost episodes ran again
+    with pytest.raises(ExperimentError, match="episodes: folder has 3, asked 4"):
+        run_experiment(_cfg(out, episodes=4))
+    with pytest.raises(ExperimentError, match="must include 'none'"):
+        run_experiment(_cfg(out, conditions=["clip"]))
+
+
+def test_ray_backend_matches_local(run_a: tuple[Path, dict[str, Any]], tmp_path: Path) -> None:
+    ray = pytest.importorskip("ray")
+    out_a, _ = run_a
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    try:
+        res = run_experiment(_cfg(tmp_path / "ray", policies=[POLICIES[0]], conditions=["none"], episodes=2,
+                                  ray="local"))
+        assert ray.is_initialized()  # an instance the caller started is left to the caller
+    finally:
+        ray.shutdown()
+    folders = json.loads((out_a / "experiment.json").read_text())["folders"]
+    local = read_index(out_a / folders[POLICIES[0]] / "none")
+    remote = read_index(tmp_path / "ray" / folders[POLICIES[0]] / "none")
+    assert sorted(remote) == [0, 1]
+    for i in (0, 1):
+        assert (remote[i]["success"], remote[i]["steps"]) == (local[i]["success"], local[i]["steps"])
+        a = np.load(out_a / folders[POLICIES[0]] / "none" / "episodes" / f"{i:05d}.npz")["raw_actions"]
+        b = np.load(tmp_path / "ray" / folders[POLICIES[0]] / "none" / "episodes" / f"{i:05d}.npz")["raw_actions"]
+        np.testing.assert_array_equal(a, b)
+    run_json = json.loads((tmp_path / "ray" / folders[POLICIES[0]] / "none" / "run.json").read_text())
+    assert run_json["backend"] == "ray"
+    assert res["policies"][POLICIES[0]]["conditions"]["none"]["episodes"] == 2
+
+
+# ---------------------------------------------------------------------------------------------
+# The analysis on a synthetic experiment folder (no services): enough episodes for every statistic.
+# ---------------------------------------------------------------------------------------------
+def _write_run(run_dir: Path, episodes: list[tuple[bool, np.ndarray]], k: int) -> None:
+    (run_dir / "episodes").mkdir(parents=True)
+    with (run_dir / "episodes.jsonl").open("w") as f:
+        for i, (ok, acts) in enumerate(episodes):
+            starts = np.zeros(len(acts), bool)
+            starts[::k] = True
+            np.savez(run_dir / "episodes" / f"{i:05d}.npz", raw_actions=acts, executed_actions=acts,
+                     chunk_start=starts)
+            f.write(json.dumps({"index": i, "seed": i, "success": ok, "steps": len(acts), "exec_steps": k,
+                                "safety": {"violations": {"velocity": i}, "holds": 0, "alarms": None,
+                                           "modified_steps": 0}}) + "\n")
+
+
+def test_analysis_statistics_on_synthetic_folder(tmp_path: Path) -> None:
+    rng = np.random.default_rng(7)
+    demos = [np.cumsum(rng.normal(0, 2.0, (120, 2)), axis=0) + 256 for _ in range(6)]
+    contract, _ = calibrate_contract(demos, envelope=(np.zeros(2), np.full(2, 512.0)), seed=0)
+    episodes: list[tuple[bool, np.ndarray]] = []
+    for i in range(16):
+        ok = i % 2 == 0
+        n = 90 + i if ok else 200
+        scale = 2.0 if ok else 2.0 + 0.6 * i  # failures get jumpier, and they are time-outs (length confound)
+        episodes.append((ok, np.cumsum(rng.normal(0, scale, (n, 2)), axis=0) + 256))
+    cfg = ExperimentConfig(task="pusht", policies=["pusht-expert+quantize"], episodes=16, out=str(tmp_path),
+                           conditions=["none"], demos=6, resamples=200, prefixes=[25, 100, 150], progress=False)
+    folders = policy_slugs(cfg.policies)
+    _write_run(tmp_path / folders[cfg.policies[0]] / "none", episodes, k=8)
+    cdict = contract.to_dict()
+    results = analyze_experiment(tmp_path, cfg, folders, cdict, demos)
+    pol = results["policies"][cfg.policies[0]]
+    config = monitor_config_for(cdict, demos)
+
+    direct = select_monitors({"episodes": [{"success": ok, "actions": a.tolist()} for ok, a in episodes],
+                              "config": config.to_dict(), "bootstrap": {"resamples": 200, "seed": 0}})
+    sel = pol["selection"]
+    for name, m in direct["monitors"].items():
+        assert sel["monitors"][name]["auroc"] == pytest.approx(m["auroc"], abs=1e-6)
+        assert sel["monitors"][name]["p_holm"] == pytest.approx(m["p_holm"], abs=1e-6)
+        assert sel["monitors"][name]["ci95"] == pytest.approx(m["ci95"], abs=1e-6)
+    assert sel["baselines"]["episode_length"]["auroc"] == 1.0
+    assert sel["recommended"] == direct["recommended"]
+    assert any("LENGTH CONFOUND" in w for w in sel["warnings"])
+
+    # Fixed prefix: every episode runs >= 90 steps, so k=25 and k=100 differ only in who is still running.
+    p25, p100, p150 = (pol["prefix_selection"][k] for k in ("25", "100", "150"))
+    assert (p25["n_success"], p25["n_failure"], p25["n_running"]) == (8, 8, 16)
+    n_succ_100 = sum(1 for ok, a in episodes if ok and len(a) >= 100)
+    assert (p100["n_success"], p100["n_failure"]) == (n_succ_100, 8)
+    assert p150["n_running"] == 8 and "need at least 5" in p150["error"]
+    pre = select_monitors({"episodes": [{"success": ok, "actions": a[:25].tolist()} for ok, a in episodes],
+                           "config": config.to_dict(), "bootstrap": {"resamples": 200, "seed": 0}})
+    assert p25["monitors"]["jerk_rms"]["auroc"] == pytest.approx(pre["monitors"]["jerk_rms"]["auroc"], abs=1e-6)
+    assert p25["baselines"]["episode_length"]["constant"] is True  # a prefix cannot see the length
+
+    # Lead times: recompute the first alarm chunk independently of replay_alarms' bookkeeping.
+    from safecontract.proxy.guard import SafetyGuard
+
+    guard = SafetyGuard(contract, "monitor", executed_steps=8)
+    leads, false_alarms = [], 0
+    for ok, a in episodes:
+        guard.reset()
+        first = next((s for s in range(0, len(a), 8) if guard.step(a[s:s + 8])[1].alarm), None)
+        if first is not None and not ok:
+            leads.append(len(a) - first)
+        false_alarms += int(ok and first is not None)
+    al = pol["alarms"]["none"]
+    assert al["lead_time_steps"]["values"] == sorted(leads)
+    assert al["detection_on_failures"]["k"] == len(leads) > 0
+    assert al["false_alarms_on_successes"]["k"] == false_alarms
+    assert al["replay_alarm_mismatches"] == 0  # records without a proxy alarm count are not compared
+
+    table = render_table(results)
+    assert "pusht-expert+quantize (synthetic fault profile)" in table
+    auroc_row = next(ln for ln in table.splitlines() if ln.startswith("| Jerk RMS (corrected) |"))
+    m = sel["monitors"]["jerk_rms"]
+    assert f"{m['auroc']:.2f} [{m['ci95'][0]:.2f}, {m['ci95'][1]:.2f}]" in auroc_row
+    assert replay_alarms([], cdict, 8)["detection_on_failures"]["n"] == 0
+
+
+def test_labels_and_slugs() -> None:
+    assert policy_label("pusht-expert") == "pusht-expert (scripted)"
+    assert policy_label("pusht-expert+quantize") == "pusht-expert+quantize (synthetic fault profile)"
+    assert policy_label("ws://127.0.0.1:8000") == "ws://127.0.0.1:8000 (external policy server)"
+    slugs = policy_slugs(["a:b=1", "a_b=1", "ws://h:1/x"])
+    assert len(set(slugs.values())) == 3
+    assert all("/" not in s and ":" not in s for s in slugs.values())
