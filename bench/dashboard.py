@@ -16,7 +16,8 @@ One process tree, one run:
 
 Part 1 (sequential, back to back: the highest chunk rate, where the sink must drop): ``--requests``
 per proxy in alternating blocks (off, on, off, ...), so machine drift hits both alike.
-Part 2 (paced): ``--sessions`` robots at ``--hz`` each for ``--duration`` s, off then on.
+Part 2 (paced): ``--sessions`` robots at ``--hz`` each for ``--duration`` s per proxy, in
+``--rounds`` alternating off/on rounds.
 Printed: median and p99 per proxy and the relative difference (target: within 5 %), plus the
 sink's counters (events logged, dropped).
 """
@@ -98,7 +99,7 @@ def _connect(url: str) -> Any:
         return WebsocketClientPolicy(url)
 
 
-def _paced(url: str, reqs: list[dict], sessions: int, hz: float, duration: float) -> dict[str, float]:
+def _paced(url: str, reqs: list[dict], sessions: int, hz: float, duration: float) -> list[float]:
     """``sessions`` robots, each sending one request per 1/hz s (phases spread), for ``duration`` s."""
     period = 1.0 / hz
     results: list[list[float]] = [[] for _ in range(sessions)]
@@ -135,7 +136,7 @@ def _paced(url: str, reqs: list[dict], sessions: int, hz: float, duration: float
         c._ws.close()
     if errors:
         raise RuntimeError(f"{len(errors)} robot sessions failed: {errors[0]!r}")
-    return _stats([x for r in results for x in r])
+    return [x for r in results for x in r]
 
 
 def _proxy_child(upstream: str, contract_path: str, db: str, mode: str, exec_steps: int | None,
@@ -222,7 +223,12 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             web_url = web_url or url
         reqs = _requests(args.requests + args.warmup, args.exec_steps or H, seed=args.seed + 1)
         seq = _alternating(urls, reqs, args.warmup, args.block)
-        paced = {name: _paced(urls[name], reqs, args.sessions, args.hz, args.duration) for name in ("off", "on")}
+        # Alternating rounds (off, on, off, on, ...) so load from the rest of the machine hits both alike.
+        paced_ms: dict[str, list[float]] = {"off": [], "on": []}
+        for _ in range(args.rounds):
+            for name in ("off", "on"):
+                paced_ms[name] += _paced(urls[name], reqs, args.sessions, args.hz, args.duration / args.rounds)
+        paced = {name: _stats(ms) for name, ms in paced_ms.items()}
         stop_evt.set()
         sink_stats = {}
         for _ in procs:
@@ -284,6 +290,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--sessions", type=int, default=8)
     p.add_argument("--hz", type=float, default=10.0)
     p.add_argument("--duration", type=float, default=10.0, help="seconds per proxy (paced part)")
+    p.add_argument("--rounds", type=int, default=4, help="alternating off/on rounds the paced duration is split into")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--mode", choices=["monitor", "clip", "scale", "reject"], default="clip")
     p.add_argument("--exec-steps", type=int, default=None, help="proxy --exec-steps (default: all 50)")

@@ -43,8 +43,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="use your running PushT policy server (ws://HOST:PORT) instead of starting one")
     p.add_argument("--mode", default="clip", choices=("monitor", "clip", "scale", "reject"),
                    help="the proxy's enforcement mode (default clip)")
-    p.add_argument("--demos", type=int, default=16, dest="demo_episodes",
-                   help="expert demonstrations to calibrate from (default 16; cached)")
+    p.add_argument("--demos", type=int, default=20, dest="demo_episodes",
+                   help="expert demonstrations to calibrate from (default 20; cached)")
     p.add_argument("--workers", type=int, default=2, help="episodes run in parallel (default 2)")
     p.add_argument("--out", type=Path, default=None, help="run folder (default runs/demo-TIMESTAMP)")
     p.add_argument("--rerun", action="append", default=None, metavar="OUTPUT",

@@ -170,7 +170,7 @@ class ViewerProcess:
                 self.proc.wait(timeout=timeout_s)
         finally:
             self._log.close()
-            if not self.detach:
+            if not self.detach or self.proc.poll() is not None:  # a live detached viewer keeps its log
                 self.log_path.unlink(missing_ok=True)
 
     def tail(self, n: int = 600) -> str:

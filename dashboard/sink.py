@@ -30,6 +30,7 @@ from __future__ import annotations
 import logging
 import math
 import multiprocessing as mp
+import os
 import pickle
 import threading
 import time
@@ -169,8 +170,9 @@ class RerunSink:
     joint_names: fallback joint names (else from contract_bounds, the contract, or j0..).
     memory_limit: the web gRPC server's buffer for late viewers, and a spawned viewer's memory limit.
     web_port / grpc_port: fixed loopback ports for ``web`` (default: free ports).
-    batch_interval_s: the worker starts at most one batch per interval (the viewer's update rate);
-        larger batches cost less per event, and the pause leaves the GIL to the relay.
+    batch_interval_s: the worker starts at most one batch per interval (the viewer's update rate),
+        stretched so that it works at most a third of the time; larger batches cost less per event.
+        The child process runs at ``nice`` +10, so on a saturated machine the proxy wins the CPU.
     isolation: ``"process"`` (default): all Rerun work runs in a child process; in the proxy only a
         forwarding thread pickles batches into a pipe (~20 µs per chunk event), so the SDK's CPU
         work never holds the proxy's GIL (measured: bench/dashboard.py). ``"thread"``: the worker
@@ -195,7 +197,7 @@ class RerunSink:
         grpc_port: int | None = None,
         max_active_sessions: int = 64,
         startup_timeout_s: float = 20.0,
-        batch_interval_s: float = 0.1,
+        batch_interval_s: float = 0.2,
         isolation: str = "process",
         worker_delay_s: float = 0.0,
     ) -> None:
@@ -483,8 +485,11 @@ class RerunSink:
                     t0 = time.monotonic()
                     self._process(batch)
                     # Coalesce: let events pile up for a while so each entity gets one larger
-                    # send_columns per batch; the sleep also leaves the GIL to the relay.
-                    self._stop.wait(max(0.0, self.batch_interval_s - (time.monotonic() - t0)))
+                    # send_columns per batch; the sleep also leaves the GIL/CPU to the relay. Most
+                    # of a batch's cost is per entity, not per event, so a busy sink (many
+                    # sessions) stretches its interval: at most a third of the time is spent working.
+                    busy = time.monotonic() - t0
+                    self._stop.wait(max(self.batch_interval_s - busy, 2.0 * busy))
                 if self._stop.is_set():
                     if not batch and len(sub) == 0:
                         break
@@ -768,6 +773,8 @@ class RerunSink:
             st.bounds_payload = p["contract_bounds"]
             st.dim = None
         if st.dim != dim:
+            if st.buf.ks:
+                self._send_chunks(st)  # rows of the old width must not be stacked with the new
             self._resolve_bounds(st, dim)
         idx = int(rep.get("chunk", p.get("chunk", 0)))
         if st.last_chunk is not None and idx <= st.last_chunk:
@@ -992,6 +999,10 @@ class _PipeSource:
 
 def _child_main(conn: Any, cfg: dict[str, Any]) -> None:
     """Entry point of the sink's child process: the thread-mode worker, fed by the pipe."""
+    try:
+        os.nice(10)  # on a busy machine the proxy must win the CPU; the dashboard may fall behind
+    except (AttributeError, OSError):
+        pass
     grpc_port, spawn_url = cfg.pop("grpc_port"), cfg.pop("spawn_url")
     sink = RerunSink(EventBus(), cfg.pop("outputs"), isolation="thread", **cfg)
     sink._grpc_port, sink._spawn_url = grpc_port, spawn_url

@@ -82,6 +82,8 @@ class ChunkReport:
     guard_us: float = 0.0
     fault: dict[str, Any] | None = None
     unexecuted_violations: int = 0
+    observed_through_chunk: int = -1  # monitors/detector/p-values reflect chunks up to this one
+    observe_us: float = 0.0
 
     def to_dict(self) -> dict[str, Any]:
         shown = self.violations[:WIRE_VIOLATION_LIMIT]
@@ -106,6 +108,8 @@ class ChunkReport:
             "detector": dict(self.detector),
             "alarm": self.alarm,
             "guard_us": _f(self.guard_us),
+            "observe_us": _f(self.observe_us),
+            "observed_through_chunk": self.observed_through_chunk,
             **({"fault": dict(self.fault)} if self.fault else {}),
         }
 
@@ -200,10 +204,30 @@ class SafetyGuard:
 
     # ------------------------------------------------------------------ the hot path
     def step(self, chunk: Any) -> tuple[np.ndarray, ChunkReport]:
-        """Validate, enforce and monitor one chunk. chunk: (H, D) numeric, env units."""
+        """Validate, enforce and monitor one chunk. chunk: (H, D) numeric, env units.
+
+        Same as `enforce_chunk` followed by `observe`: the report is complete (this chunk's
+        monitors, p-values and alarm).
+        """
+        enforced, report = self.enforce_chunk(chunk)
+        self.observe(report)
+        self._alarms_unreported = 0  # delivered in this very report
+        return enforced, report
+
+    def enforce_chunk(self, chunk: Any) -> tuple[np.ndarray, ChunkReport]:
+        """The latency-critical half of `step`: validate and enforce; monitors are not updated yet.
+
+        The report's monitors and detector show the state observed through the previous chunk
+        (`observed_through_chunk`), its p-values are empty, and `alarm` is True when an alarm raised
+        while observing an earlier chunk has not been reported yet. Call `observe(report)` before
+        the next chunk (the proxy does it after the response went out, so monitoring never delays
+        the robot).
+        """
         import time
 
         t0 = time.perf_counter()
+        if self._pending is not None:
+            self._observe_pending()  # the caller skipped observe(): never lose a chunk's monitoring
         self._chunk_index += 1
         arr = _as_array(chunk)
         if self._dim is None and arr is not None and arr.ndim == 2 and arr.shape[1] >= 1:
@@ -225,20 +249,9 @@ class SafetyGuard:
         horizon = enforced.shape[0]
         k = horizon if self.executed_steps is None else min(self.executed_steps, horizon)
 
-        p_values: list[float] = []
-        alarm = False
         # Monitors see what the policy asked for whenever that is a usable array (also when the
         # chunk was rejected); an invalid chunk (NaN, shape, dtype) updates nothing.
         raw_ok = _is_valid_raw(arr, self._dim) and arr.shape == enforced.shape
-        if raw_ok:
-            raw_exec = np.asarray(arr[:k], dtype=np.float64)
-            self._last_monitors = self._monitors.update(raw_exec) if self._monitors else {}
-            if self.scorer is not None:
-                p = self.scorer.p_values(raw_exec)
-                p_values = p.tolist()
-                exceed = p < self.detector_config.alpha
-                alarm = bool(self._detector.update(exceed))
-                self._paper_cusum.update(exceed)
         self._last_horizon = horizon
         self._step += k
 
@@ -267,16 +280,54 @@ class SafetyGuard:
             violation_counts=dict(counts),
             unexecuted_violations=unexecuted,
             monitors=dict(self._last_monitors),
-            p_values=p_values,
+            p_values=[],
             detector=self._detector_state(),
-            alarm=alarm,
+            alarm=self._alarms_unreported > 0,
+            observed_through_chunk=self._observed_chunk,
         )
+        self._alarms_unreported = 0
+        self._pending = (report, np.asarray(arr[:k], dtype=np.float64) if raw_ok else None)
         self._totals.update(counts)
         self._n_chunks += 1
         self._n_holds += int(result.held)
-        self._n_alarms += int(alarm)
         report.guard_us = (time.perf_counter() - t0) * 1e6
         return enforced, report
+
+    def observe(self, report: ChunkReport) -> ChunkReport:
+        """The monitoring half of `step`: streaming monitors, p-values and change detection for the
+        raw executed steps of the chunk `enforce_chunk` returned `report` for. Completes `report`
+        in place (its `alarm` then means: an alarm fired on this chunk) and returns it.
+        Idempotent; a report of an older chunk, or after `reset()`, is returned unchanged.
+        """
+        if self._pending is not None and self._pending[0] is report:
+            self._observe_pending()
+        return report
+
+    def _observe_pending(self) -> None:
+        import time
+
+        t0 = time.perf_counter()
+        report, raw_exec = self._pending  # type: ignore[misc]
+        self._pending = None
+        alarm = False
+        p_values: list[float] = []
+        if raw_exec is not None:
+            self._last_monitors = self._monitors.update(raw_exec) if self._monitors else {}
+            if self.scorer is not None:
+                p = self.scorer.p_values(raw_exec)
+                p_values = p.tolist()
+                exceed = p < self.detector_config.alpha
+                alarm = bool(self._detector.update(exceed))
+                self._paper_cusum.update(exceed)
+        self._observed_chunk = report.chunk
+        report.monitors = dict(self._last_monitors)
+        report.p_values = p_values
+        report.detector = self._detector_state()
+        report.alarm = alarm
+        report.observed_through_chunk = report.chunk
+        report.observe_us = (time.perf_counter() - t0) * 1e6
+        self._n_alarms += int(alarm)
+        self._alarms_unreported += int(alarm)
 
     def hold(self, horizon: int | None = None, reason: str = "fault", fault: dict[str, Any] | None = None) -> tuple[np.ndarray, ChunkReport]:
         """A hold chunk at the last safe action (watchdog path: upstream slow, dead or invalid).
@@ -284,6 +335,8 @@ class SafetyGuard:
         horizon: rows of the hold chunk (default: the last chunk's horizon). Monitors are not
         updated: no policy output was seen.
         """
+        if self._pending is not None:
+            self._observe_pending()
         enforcer = self._ensure_enforcer()
         if enforcer is None or (self.contract is None and enforcer.last_action is None):
             raise NoSafeActionError("cannot hold: a monitor-only guard that has executed no action knows no safe pose")
@@ -310,9 +363,11 @@ class SafetyGuard:
             monitors=dict(self._last_monitors),
             p_values=[],
             detector=self._detector_state(),
-            alarm=False,
+            alarm=self._alarms_unreported > 0,
             fault=fault,
+            observed_through_chunk=self._observed_chunk,
         )
+        self._alarms_unreported = 0
         return chunk, report
 
     # ------------------------------------------------------------------ episode bookkeeping
@@ -325,6 +380,9 @@ class SafetyGuard:
         self._n_alarms = 0
         self._totals: Counter[str] = Counter()
         self._last_monitors = {}
+        self._pending: tuple[ChunkReport, np.ndarray | None] | None = None
+        self._alarms_unreported = 0
+        self._observed_chunk = -1
         self._detector.reset()
         self._paper_cusum.reset()
         if self._enforcer is not None:
@@ -334,9 +392,13 @@ class SafetyGuard:
 
     def episode_metrics(self) -> dict[str, float]:
         """Per-episode monitor values so far (same numbers as the offline `episode_metrics`)."""
+        if self._pending is not None:
+            self._observe_pending()
         return dict(self._monitors.values()) if self._monitors is not None else {}
 
     def summary(self) -> dict[str, Any]:
+        if self._pending is not None:
+            self._observe_pending()
         return {
             "steps": self._step,
             "chunks": self._n_chunks,

@@ -29,8 +29,8 @@ import numpy as np
 
 #: Default synthetic fault profiles of the demo (spec -> what it imitates).
 DEFAULT_PROFILES: dict[str, str] = {
-    "pusht-expert+noise:sigma=25": "jittery actions (i.i.d. noise)",
-    "pusht-expert+quantize:step=48": "jumps between a few discrete actions",
+    "pusht-expert+noise:sigma=4": "jittery actions (i.i.d. Gaussian noise, 4 px)",
+    "pusht-expert+stall": "smooth but stuck (random freezes)",
 }
 CONTRACT_NAME = "pusht-demo"
 
@@ -41,7 +41,7 @@ class DemoOptions:
     episodes: int = 12
     seed: int = 0
     profiles: list[str] = field(default_factory=lambda: list(DEFAULT_PROFILES))
-    demo_episodes: int = 16
+    demo_episodes: int = 20
     demo_seed: int = 10_000
     workers: int = 2
     mode: str = "clip"
@@ -106,12 +106,17 @@ def run_demo(opts: DemoOptions) -> int:
     # 2. services
     extra: list[str] = []
     for item in opts.rerun:
-        if item == "save":
-            extra += ["--rerun", f"save={out / 'rerun.rrd'}"]
-        elif item == "web":
-            extra += ["--rerun", "web"]
-        elif item != "off":
-            extra += ["--rerun", item]
+        kind, _, arg = item.partition("=")
+        if kind == "off":
+            continue
+        if kind == "save":
+            extra += ["--rerun", "save", arg or str(out / "rerun.rrd")]
+        elif kind in ("web", "spawn"):
+            extra += ["--rerun", kind]
+        elif kind == "connect":
+            extra += ["--rerun", "connect", *([arg] if arg else [])]
+        else:
+            raise ValueError(f"unknown --rerun output {item!r} (save[=FILE], web, spawn, connect[=URL], off)")
     proxies = {opts.mode: ProxySpec(mode=opts.mode, contract=CONTRACT_NAME, extra_args=tuple(extra))}
     if opts.policy_server:
         stack = LocalStack(out, upstream=opts.policy_server, proxies=proxies)
@@ -120,9 +125,9 @@ def run_demo(opts: DemoOptions) -> int:
     results: dict[str, Any] = {"options": _jsonable(asdict(opts)), "profiles": {}}
     with stack:
         say(f"policy server: {stack.upstream}   proxy: {stack.api(opts.mode)} (mode {opts.mode})   logs: {stack.log_dir}")
-        web = _viewer_url(stack.log_dir / f"proxy-{opts.mode}.log")
-        if web:
-            say(f"live Rerun viewer: {web}")
+        if any(r.partition("=")[0] == "web" for r in opts.rerun):
+            web = _viewer_url(stack.log_dir / f"proxy-{opts.mode}.log")
+            say(f"live Rerun viewer: {web or 'see ' + str(stack.log_dir / f'proxy-{opts.mode}.log')}")
 
         # 3. calibrate through the proxy's REST endpoint (msgpack-numpy: no giant JSON)
         body = packb({"episodes": episodes, "alpha": 0.05, "seed": 0,
@@ -153,6 +158,20 @@ def run_demo(opts: DemoOptions) -> int:
                 entry["selection_error"] = str(exc)
             results["profiles"][spec] = entry
 
+        # All profiles pooled: more episodes of both classes than any single profile has.
+        pooled: list[dict[str, Any]] = []
+        for entry in results["profiles"].values():
+            try:
+                pooled += select_body_from_run(entry["run_dir"])["episodes"]
+            except ValueError:
+                pass
+        try:
+            results["pooled_selection"] = stack.request(
+                opts.mode, "POST", "/v1/monitors/select",
+                {"episodes": pooled, "bootstrap": {"resamples": 2000, "seed": 0}})
+        except Exception as exc:
+            results["pooled_selection_error"] = str(exc)
+
         sessions = stack.request(opts.mode, "GET", "/v1/sessions")
         results["sessions"] = len(sessions.get("sessions", sessions)) if isinstance(sessions, dict) else len(sessions)
 
@@ -166,13 +185,17 @@ def run_demo(opts: DemoOptions) -> int:
     return 0
 
 
-def _viewer_url(log_path: Path) -> str | None:
-    try:
-        for line in log_path.read_text().splitlines():
-            if "web viewer" in line.lower() and "http://" in line:
-                return line[line.index("http://"):].split()[0]
-    except OSError:
-        pass
+def _viewer_url(log_path: Path, wait_s: float = 10.0) -> str | None:
+    """The web viewer URL the proxy printed at start-up ("Rerun web viewer: http://...")."""
+    deadline = time.monotonic() + wait_s
+    while time.monotonic() < deadline:
+        try:
+            for line in log_path.read_text().splitlines():
+                if line.startswith("Rerun web viewer: http://"):
+                    return line.split(": ", 1)[1].strip()
+        except OSError:
+            pass
+        time.sleep(0.1)
     return None
 
 
@@ -195,8 +218,25 @@ def format_demo_summary(results: dict[str, Any], format_ranking_table) -> str:
         if "selection" in entry:
             lines.append(format_ranking_table(entry["selection"]))
         else:
-            lines.append(f"not available: {entry.get('selection_error')}")
+            lines.append(f"not available: {_short_error(entry.get('selection_error'))}")
+    lines.append("\n-- monitor ranking, all profiles pooled --")
+    if "pooled_selection" in results:
+        lines.append(format_ranking_table(results["pooled_selection"]))
+    else:
+        lines.append(f"not available: {_short_error(results.get('pooled_selection_error'))}")
     return "\n".join(lines)
+
+
+def _short_error(err: str | None) -> str:
+    """The human part of a REST error ("HTTP 422: {"detail": "..."}" -> the detail)."""
+    if not err:
+        return "unknown error"
+    if "{" in err:
+        try:
+            return str(json.loads(err[err.index("{"):]).get("detail", err))
+        except (ValueError, AttributeError):
+            pass
+    return err
 
 
 def _jsonable(x: Any) -> Any:

@@ -331,7 +331,8 @@ def _proxies(cfg: ExperimentConfig) -> dict[str, Any]:
 
 
 def _start_stack(cfg: ExperimentConfig, group: list[str], out: Path, db: Path, token: str, n: int) -> Any:
-    """A started LocalStack for `group`; checks that each proxy path reaches its own policy."""
+    """A started LocalStack for `group`: its own policy server (or a running one for a URL spec) and one
+    proxy per condition, all on the experiment's contract database and token."""
     from safecontract.sim_server.stack import LocalStack
 
     run_dir = out / "stack" / f"group{n}"
@@ -349,21 +350,58 @@ def _policy_args(cfg: ExperimentConfig) -> tuple[str, ...]:
     return ("--executed-steps", str(cfg.exec_steps)) if cfg.exec_steps else ()
 
 
-def _check_routing(stack: Any, group: list[str], conditions: Sequence[str]) -> list[str]:
-    """Specs whose proxy URL reaches another policy (the proxy does not forward the URL path)."""
+def _expected_names(stack: Any, group: list[str]) -> dict[str, str | None]:
+    """The metadata ``policy`` name each spec's own route serves (asked directly, no proxy session).
+
+    A LeRobot folder is named by its checkpoint, not by the spec text, so the name is asked, not guessed.
+    """
+    return {spec: _served_policy(stack.direct_url(None if is_url(spec) else spec)) for spec in group}
+
+
+def _misrouted(stack: Any, group: list[str], condition: str, expected: dict[str, str | None]) -> list[str]:
+    """Specs whose proxy URL reaches another policy (a proxy that does not forward the URL path).
+
+    When two routes serve the same metadata name the check cannot tell them
+    apart, and every spec is reported so that the caller falls back to one policy server per spec.
+    """
     if len(group) < 2:
         return []
+    names = list(expected.values())
+    if None in names or len(set(names)) != len(names):
+        return [f"{spec}: routes not distinguishable by metadata name {expected[spec]!r}" for spec in group]
     wrong = []
     for spec in group:
-        served = _served_policy(stack.robot_url(spec, proxy=conditions[0]))
-        if served != spec:
+        served = _served_policy(stack.robot_url(spec, proxy=condition))
+        if served != expected[spec]:
             wrong.append(f"{spec} -> {served}")
     return wrong
 
 
+def _post_missing_outcomes(stack: Any, cond: str, records: list[dict[str, Any]]) -> None:
+    """Record the episodes' outcomes in the proxy's audit store (POST /v1/sessions/{id}/outcome).
+
+    The stack's proxies require its bearer token for that POST. The runner would send it only as its
+    ``api_key``, which also goes into every robot's WebSocket handshake (and on to the upstream), so
+    the runner gets no proxy API and the driver posts after each run; the proxy accepts an outcome
+    for a closed session. ``records``: only the episodes this invocation ran (no duplicates on resume).
+    """
+    from safecontract.sim_server.stack import StackError
+
+    for rec in records:
+        if rec.get("outcome_posted") or not rec.get("session_id") or rec.get("error"):
+            continue
+        try:
+            stack.request(cond, "POST", f"/v1/sessions/{rec['session_id']}/outcome",
+                          {"success": bool(rec["success"]), "steps": int(rec["steps"]), "coverage": rec.get("coverage")},
+                          timeout_s=10.0)
+        except (StackError, OSError) as exc:
+            log.warning("could not record outcomes in the proxy store: %s", exc)
+            return
+
+
 def run_all(cfg: ExperimentConfig, out: Path, folders: dict[str, str], db: Path, token: str) -> dict[str, float]:
     """Run every (policy, condition); returns wall seconds per run folder (relative path)."""
-    from safecontract.sim_server.runner import RunConfig, run as run_local
+    from safecontract.sim_server.runner import RunConfig, read_index, run as run_local
 
     groups = _plan_groups(cfg)
     walls: dict[str, float] = {}
@@ -375,7 +413,8 @@ def run_all(cfg: ExperimentConfig, out: Path, folders: dict[str, str], db: Path,
         stack = _start_stack(cfg, group, out, db, token, gi)
         gi += 1
         try:
-            wrong = _check_routing(stack, group, cfg.conditions)
+            expected = _expected_names(stack, group)
+            wrong = _misrouted(stack, group, cfg.conditions[0], expected)
             if wrong:
                 if cfg.layout == "shared":
                     raise ExperimentError("the proxy does not forward the URL path to the policy server ("
@@ -393,8 +432,9 @@ def run_all(cfg: ExperimentConfig, out: Path, folders: dict[str, str], db: Path,
                         print(f"[{done}/{total}] {policy_label(spec)} / {cond}", file=sys.stderr, flush=True)
                     rc = RunConfig(task=cfg.task, server=stack.robot_url(None if is_url(spec) else spec, proxy=cond),
                                    episodes=cfg.episodes, seed=cfg.seed, out=str(out / rel),
-                                   exec_steps=cfg.exec_steps, proxy_api=stack.api(cond), workers=cfg.workers,
+                                   exec_steps=cfg.exec_steps, proxy_api=None, workers=cfg.workers,
                                    task_kwargs=dict(cfg.task_kwargs))
+                    before = {i for i, r in read_index(out / rel).items() if not r.get("error")}
                     t0 = time.perf_counter()
                     if cfg.ray:
                         from safecontract.sim_server.ray_backend import run_ray
@@ -403,11 +443,11 @@ def run_all(cfg: ExperimentConfig, out: Path, folders: dict[str, str], db: Path,
                     else:
                         records = run_local(rc, progress=cfg.progress)
                     walls[rel] = round(time.perf_counter() - t0, 3)
-                    if not is_url(spec):
-                        served = {r.get("server_policy") for r in records if not r.get("error")}
-                        if served - {spec}:
-                            raise ExperimentError(f"{rel}: episodes were served by {sorted(map(str, served))}, "
-                                                  f"not {spec!r}")
+                    _post_missing_outcomes(stack, cond, [r for r in records if r["index"] not in before])
+                    served = {r.get("server_policy") for r in records if not r.get("error")}
+                    if served - {expected[spec]}:
+                        raise ExperimentError(f"{rel}: episodes were served by {sorted(map(str, served))}, "
+                                              f"not by {spec!r} ({expected[spec]!r})")
         finally:
             stack.stop()
     return walls
@@ -673,7 +713,8 @@ def analyze_experiment(out: Path, cfg: ExperimentConfig, folders: dict[str, str]
                 cond: _selection(_body_episodes(per_cond_eps[cond]), config, cfg.resamples, cfg.seed, cfg.alpha)
                 for cond in cfg.conditions if cond != "none"}
         policies[spec] = entry
-    return {
+    # Rounded (6 d.p.) and with non-finite values as None: strict JSON, stable across platforms.
+    return _round_tree({
         "experiment": {**cfg.identity(), "seeds": [cfg.seed, cfg.seed + cfg.episodes - 1],
                        "demo_seed": cfg.seed + DEMO_SEED_OFFSET, "n_demos": len(demos),
                        "contract": {"name": contract.get("name"), "lower": contract.get("lower"),
@@ -683,7 +724,7 @@ def analyze_experiment(out: Path, cfg: ExperimentConfig, folders: dict[str, str]
         "metrics": {"paper": list(PAPER_METRICS), "corrected": list(CORRECTED_METRICS),
                     "baseline": list(BASELINE_METRICS)},
         "policies": policies,
-    }
+    })
 
 
 def analyze_folder(out: str | Path) -> dict[str, Any]:
@@ -696,6 +737,14 @@ def analyze_folder(out: str | Path) -> dict[str, Any]:
     cfg = ExperimentConfig(out=str(out), **{k: ident[k] for k in _IDENTITY_KEYS})
     contract = json.loads((out / "contract.json").read_text())
     results = analyze_experiment(out, cfg, meta["folders"], contract, load_demos(out / "demos" / "demos.npz"))
+    prev = out / RESULTS_FILE
+    if prev.exists():  # keep the timings of the run that produced the episodes
+        try:
+            timings = json.loads(prev.read_text()).get("timings")
+        except json.JSONDecodeError:
+            timings = None
+        if timings is not None:
+            results["timings"] = timings
     write_outputs(out, results)
     return results
 

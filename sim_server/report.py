@@ -58,6 +58,17 @@ def _md(header: list[str], rows: list[list[str]]) -> list[str]:
     return out
 
 
+def _thresholds(cfg: dict[str, Any]) -> str:
+    def fmt(v: Any) -> str:
+        if isinstance(v, list):
+            return "[" + ", ".join(f"{x:.3g}" for x in v) + "]"
+        return f"{v:.3g}" if isinstance(v, (int, float)) else str(v)
+
+    keys = ("stall_threshold", "stall_window", "jerk_limit", "max_delta")
+    return "Monitor thresholds (from the demos and the contract): " + ", ".join(
+        f"{k} {fmt(cfg[k])}" for k in keys if k in cfg) + "."
+
+
 def render_table(results: dict[str, Any]) -> str:
     """The Markdown report of results.json."""
     exp = results["experiment"]
@@ -70,6 +81,7 @@ def render_table(results: dict[str, Any]) -> str:
              f"`{exp['contract']['name']}` calibrated from {exp['n_demos']} expert demos (seeds from "
              f"{exp['demo_seed']}). Conditions: "
              + ", ".join(f"`{c}` = proxy mode {m}" for c, m in exp["condition_modes"].items()) + ".", "",
+             _thresholds(exp.get("monitor_config") or {}), "",
              "Rows marked (synthetic fault profile) are seeded transformations of a scripted expert, for testing "
              "monitors; they are not, and do not model, real policy architectures.", ""]
 
@@ -106,8 +118,9 @@ def render_table(results: dict[str, Any]) -> str:
 
     lines += ["", "## Success and safety per policy and condition", "",
               "Success with Wilson 95% CI; Fisher's exact two-sided p against `none` (same seeds, independent "
-              "samples); violations are the proxy's counts against the contract (raw actions); jerk RMS and "
-              "stall steps are of the executed actions.", ""]
+              "samples); violations are the proxy's counts of the raw actions against the contract (under "
+              "clip/scale a raw step's velocity is measured from the ENFORCED previous action, so counts are "
+              "not comparable one-to-one with `none`); jerk RMS and stall steps are of the executed actions.", ""]
     rows = []
     for s in specs:
         for cond, c in pols[s]["conditions"].items():

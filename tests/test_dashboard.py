@@ -257,7 +257,7 @@ def test_joint_groups_bound_the_entity_count() -> None:
     assert L.path_part("left arm/waist joint") == "left_arm_waist_joint"
 
 
-def test_many_joints_are_packed_and_readable(tmp_path: Path) -> None:
+def test_many_joints_are_packed_and_camera_frames_logged(tmp_path: Path) -> None:
     bus = EventBus()
     path = tmp_path / "wide.rrd"
     dim = 70
@@ -268,9 +268,12 @@ def test_many_joints_are_packed_and_readable(tmp_path: Path) -> None:
     raw = np.full((H, dim), 0.5)
     raw[0, 69] = 2.0
     enforced, report = guard.step(raw)
-    bus.publish("chunk", "wide", {"chunk": 0, "raw": raw, "enforced": enforced, "report": report.to_dict(), "proxy_timing": {}, "fault": None})
+    image = np.random.default_rng(0).integers(0, 255, (24, 32, 3), dtype=np.uint8)
+    bus.publish("chunk", "wide", {"chunk": 0, "raw": raw, "enforced": enforced, "report": report.to_dict(), "proxy_timing": {},
+                                  "fault": None, "image": image})
     sink.close()
     rec = read_recording(path)
+    assert len(rec["/sessions/wide/camera"]) == 1  # a simulated robot's camera frame
     actions = sorted(e for e in rec if e.startswith("/sessions/wide/actions/"))
     assert len(actions) == len(L.joint_groups(dim)) <= L.MAX_ACTION_ENTITIES
     (last,) = [e for e in actions if e.endswith(("/j69", "..j69"))]

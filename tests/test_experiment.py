@@ -28,6 +28,7 @@ from safecontract.sim_server.experiment import (
     ExperimentConfig,
     ExperimentError,
     analyze_experiment,
+    analyze_folder,
     monitor_config_for,
     policy_label,
     policy_slugs,
@@ -141,6 +142,10 @@ def test_resume_after_lost_records_and_config_check(run_a: tuple[Path, dict[str,
     assert _without_timings(again) == _without_timings(results)
     assert sorted(read_index(index.parent)) == [0, 1, 2]
     assert len(index.read_text().splitlines()) == 3  # only the two lost episodes ran again
+    # Re-analysing the folder alone (no services) gives the same numbers and keeps the run's timings.
+    reanalysed = analyze_folder(out)
+    assert _without_timings(reanalysed) == _without_timings(results)
+    assert reanalysed["timings"] == again["timings"]
     with pytest.raises(ExperimentError, match="episodes: folder has 3, asked 4"):
         run_experiment(_cfg(out, episodes=4))
     with pytest.raises(ExperimentError, match="must include 'none'"):
@@ -198,7 +203,7 @@ def test_analysis_statistics_on_synthetic_folder(tmp_path: Path) -> None:
         scale = 2.0 if ok else 2.0 + 0.6 * i  # failures get jumpier, and they are time-outs (length confound)
         episodes.append((ok, np.cumsum(rng.normal(0, scale, (n, 2)), axis=0) + 256))
     cfg = ExperimentConfig(task="pusht", policies=["pusht-expert+quantize"], episodes=16, out=str(tmp_path),
-                           conditions=["none"], demos=6, resamples=200, prefixes=[25, 100, 150], progress=False)
+                           conditions=["none"], demos=6, resamples=200, prefixes=[25, 95, 150], progress=False)
     folders = policy_slugs(cfg.policies)
     _write_run(tmp_path / folders[cfg.policies[0]] / "none", episodes, k=8)
     cdict = contract.to_dict()
@@ -217,11 +222,11 @@ def test_analysis_statistics_on_synthetic_folder(tmp_path: Path) -> None:
     assert sel["recommended"] == direct["recommended"]
     assert any("LENGTH CONFOUND" in w for w in sel["warnings"])
 
-    # Fixed prefix: every episode runs >= 90 steps, so k=25 and k=100 differ only in who is still running.
-    p25, p100, p150 = (pol["prefix_selection"][k] for k in ("25", "100", "150"))
+    # Fixed prefix: every episode runs >= 90 steps, so k=25 and k=95 differ only in who is still running.
+    p25, p95, p150 = (pol["prefix_selection"][k] for k in ("25", "95", "150"))
     assert (p25["n_success"], p25["n_failure"], p25["n_running"]) == (8, 8, 16)
-    n_succ_100 = sum(1 for ok, a in episodes if ok and len(a) >= 100)
-    assert (p100["n_success"], p100["n_failure"]) == (n_succ_100, 8)
+    n_succ_95 = sum(1 for ok, a in episodes if ok and len(a) >= 95)
+    assert (p95["n_success"], p95["n_failure"]) == (n_succ_95, 8) == (5, 8)
     assert p150["n_running"] == 8 and "need at least 5" in p150["error"]
     pre = select_monitors({"episodes": [{"success": ok, "actions": a[:25].tolist()} for ok, a in episodes],
                            "config": config.to_dict(), "bootstrap": {"resamples": 200, "seed": 0}})
@@ -260,3 +265,13 @@ def test_labels_and_slugs() -> None:
     slugs = policy_slugs(["a:b=1", "a_b=1", "ws://h:1/x"])
     assert len(set(slugs.values())) == 3
     assert all("/" not in s and ":" not in s for s in slugs.values())
+
+
+def test_cli_refuses_bad_options_before_starting_anything(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from safecontract.cli import main as cli_main
+
+    rc = cli_main(["experiment", "--task", "pusht", "--policy", "pusht-expert", "--episodes", "2",
+                   "--conditions", "clip,scale", "--out", str(tmp_path / "x"), "--no-progress"])
+    assert rc == 2
+    assert "must include 'none'" in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()

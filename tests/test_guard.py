@@ -222,3 +222,42 @@ def test_from_demos_reports_calibration(demos):
     assert guard.calibration_report.alpha == 0.1
     with pytest.raises(ValueError):
         SafetyGuard.from_demos(demos, mode="teleport")
+
+
+def test_deferred_observation_gives_the_same_monitoring_and_reports_alarms_one_chunk_late():
+    contract, _ = calibrate_contract(iid_episodes(20, 200, 3, seed=5), alpha=0.05, seed=0)
+    shifted = np.tile(contract.upper + 0.5 * (contract.upper - contract.lower), (10, 1))
+    normal = iid_episodes(1, 40, 3, seed=8)[0]
+    stream = [normal[:10], normal[10:20]] + [shifted] * 12 + [normal[20:30]]
+
+    sync = SafetyGuard(contract, "clip")
+    sync_out = [sync.step(c) for c in stream]
+    sync_reports = [r for _, r in sync_out]
+
+    deferred = SafetyGuard(contract, "clip")
+    sent, observed = [], []
+    for c, (sync_enforced, _) in zip(stream, sync_out, strict=True):
+        enforced, report = deferred.enforce_chunk(c)
+        sent.append(report.to_dict())  # what goes to the robot, before observation
+        assert report.p_values == [] and report.observed_through_chunk == report.chunk - 1
+        observed.append(deferred.observe(report))
+        np.testing.assert_array_equal(enforced, sync_enforced)  # the same enforcement, not delayed
+    for a, b in zip(sync_reports, observed, strict=True):
+        assert a.monitors == b.monitors and a.p_values == b.p_values and a.alarm == b.alarm
+        assert a.violation_counts == b.violation_counts and a.held == b.held
+    assert deferred.summary()["alarms"] == sync.summary()["alarms"] >= 1
+    fired = [i for i, r in enumerate(observed) if r.alarm]
+    # Every alarm reaches the robot exactly once, in the response to the chunk after it fired.
+    assert [i for i, d in enumerate(sent) if d["alarm"]] == [i + 1 for i in fired if i + 1 < len(stream)]
+    assert deferred.episode_metrics() == sync.episode_metrics()
+
+
+def test_skipping_observe_never_loses_a_chunk():
+    contract, _ = calibrate_contract(iid_episodes(10, 100, 2, seed=1), alpha=0.05, seed=0)
+    chunks = iid_episodes(1, 50, 2, seed=2)[0].reshape(5, 10, 2)
+    a, b = SafetyGuard(contract, "clip"), SafetyGuard(contract, "clip")
+    for c in chunks:
+        a.step(c)
+        b.enforce_chunk(c)  # observe() never called: the next call (or summary) catches up
+    assert a.episode_metrics() == b.episode_metrics()
+    assert a.summary() == b.summary()

@@ -93,7 +93,8 @@ def test_expert_metadata_and_chunks(task: PushTTask) -> None:
     pol = PushTExpert(action_horizon=10)
     assert pol.metadata == {"policy": "pusht-expert", "action_dim": 2, "action_horizon": 10,
                             "obs_keys": ["observation.state", "observation.environment_state"],
-                            "task": "pusht", "kind": "scripted"}
+                            "task": "pusht", "kind": "scripted", "action_low": [0.0, 0.0],
+                            "action_high": [512.0, 512.0], "joint_names": ["x", "y"]}
     obs = task.reset(4)
     chunk = pol.infer({**obs, "reset": True, "seed": 4})
     assert chunk.shape == (10, 2) and chunk.dtype == np.float64

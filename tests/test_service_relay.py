@@ -502,9 +502,13 @@ def test_stored_calibrated_contract_runs_every_monitor_and_feeds_subscribers(ups
         while time.monotonic() < deadline and not any(e.kind == "session_end" for e in events):
             events += dashboard.get_batch(100, timeout=0.1)
     assert meta["contract"] == "cal" and meta["contract_version"] == 1
+    # The robot's response carries enforcement for this chunk and monitoring through the previous
+    # one (monitoring runs after the send); the events carry the complete report.
     report = outs[0]["safety"]
-    assert len(report["p_values"]) == 5 and all(0 < p <= 1 for p in report["p_values"])  # exec_steps = 5
-    assert report["detector"]["kind"] == "bernoulli_llr_cusum" and report["monitors"]
+    assert report["p_values"] == [] and report["observed_through_chunk"] == -1 and report["monitors"] == {}
+    second = outs[1]["safety"]
+    assert second["observed_through_chunk"] == 0 and second["monitors"]
+    assert second["detector"]["kind"] == "bernoulli_llr_cusum"
     assert outs[2]["safety"]["chunk"] == 2 and outs[3]["safety"]["chunk"] == 0  # "reset": True restarted the episode
     assert [s["session_id"] for s in listing] == [meta["session_id"]] and listing[0]["chunks"] == 4 and listing[0]["episode"] == 1
     chunk_events = [e for e in events if e.kind == "chunk"]
@@ -514,7 +518,9 @@ def test_stored_calibrated_contract_runs_every_monitor_and_feeds_subscribers(ups
     np.testing.assert_array_equal(bounds["upper"], contract.upper)
     first = chunk_events[0].payload
     assert first["raw"].shape == (H, D) and first["enforced"].shape == (H, D) and first["report"]["chunk"] == 0
-    assert set(first["proxy_timing"]) == {"upstream_ms", "guard_ms", "total_ms"} and first["fault"] is None
+    assert len(first["report"]["p_values"]) == 5 and all(0 < p <= 1 for p in first["report"]["p_values"])  # K = 5
+    assert first["report"]["monitors"] and first["report"]["observed_through_chunk"] == 0
+    assert set(first["proxy_timing"]) == {"upstream_ms", "guard_ms", "total_ms", "observe_ms"} and first["fault"] is None
     end = next(e for e in events if e.kind == "session_end").payload
     assert end["chunks"] == 4 and end["faulted"] is False
 

@@ -352,6 +352,7 @@ class Relay:
                 await self._error_close(websocket, session, str(exc))
                 return "no safe hold available"
             await websocket.send_bytes(payload)
+            self._observe(session, event)
             self._publish_chunk(session, event)
 
     async def _answer(self, session: Session, data: bytes, obs: dict[str, Any], t0: float) -> tuple[bytes, dict[str, Any]]:
@@ -394,9 +395,11 @@ class Relay:
         raw: np.ndarray = response["actions"]
         t_guard = self.clock()
         try:
-            enforced, report = session.guard.step(raw)
+            # Enforcement only: monitors and change detection run after the response is sent
+            # (_observe), so they never add to the robot's latency.
+            enforced, report = session.guard.enforce_chunk(raw)
         except Exception:
-            log.exception("session %s: SafetyGuard.step failed", session.id)
+            log.exception("session %s: SafetyGuard.enforce_chunk failed", session.id)
             return self._fault(session, t0, "guard_error", "the safety guard failed on this chunk")
         t_guarded = self.clock()
         if raw.dtype.kind == "f" and enforced.dtype != raw.dtype:
@@ -426,10 +429,35 @@ class Relay:
             "fault": None,
             "mode": session.mode,
             "violations": report.violations,
-            "alarm": report.alarm,
+            "alarm": False,  # decided by _observe
             "hold_source": "guard" if report.held else None,
+            "guard_report": report,
         }
         return payload, event
+
+    def _observe(self, session: Session, event: dict[str, Any]) -> None:
+        """Monitors, p-values and the detector for the chunk just answered (after the send).
+
+        The event (audit, metrics, dashboard) carries the complete report; the robot's response
+        carried the enforcement and the monitors as observed through the previous chunk, and
+        learns about an alarm in the response after the chunk that raised it.
+        """
+        report = event.pop("guard_report", None)
+        if report is None:
+            return
+        t0 = self.clock()
+        try:
+            session.guard.observe(report)
+        except Exception:  # monitoring must never take the relay down
+            log.exception("session %s: SafetyGuard.observe failed", session.id)
+            return
+        report_dict = report.to_dict()
+        event["report"] = report_dict
+        event["proxy_timing"] = {**event["proxy_timing"], "observe_ms": (self.clock() - t0) * 1e3}
+        event["alarm"] = report.alarm
+        session.last_report = report_dict
+        if report.alarm:
+            session.alarms += 1
 
     # ------------------------------------------------------------------ faults and holds
 
@@ -496,8 +524,6 @@ class Relay:
             session.holds += 1
         if violations:
             session.violations.update(report_dict["violation_counts"])
-        if report_dict.get("alarm"):
-            session.alarms += 1
 
     def _publish_chunk(self, session: Session, event: dict[str, Any]) -> None:
         """Events after the response went out: the robot never waits for them."""
