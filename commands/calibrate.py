@@ -41,7 +41,7 @@ def run(args: argparse.Namespace) -> int:
     import numpy as np
 
     from safecontract.formats import load_episodes
-    from safecontract.proxy import calibrate
+    from safecontract.proxy.guard import calibrate_contract as calibrate  # + monitor thresholds
 
     try:
         episodes = load_episodes(args.demos)

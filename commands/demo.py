@@ -22,6 +22,7 @@ _EPILOG = """\
 examples:
   safecontract demo
   safecontract demo --episodes 30 --rerun web            # watch it live in a browser
+  safecontract demo --task aloha-transfer-cube           # 14-DOF bimanual ALOHA, MJCF joint limits
   safecontract demo --profile pusht-expert+stall --profile pusht-expert+quantize:step=48
   safecontract demo --policy-server ws://127.0.0.1:8000  # your own PushT policy server
   safecontract demo --profile ./checkpoints/act_pusht    # your own LeRobot checkpoint
@@ -34,6 +35,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("demo", help="the main job: demos, calibration, proxy, episodes, monitor ranking",
                        description=_DESCRIPTION, epilog=_EPILOG,
                        formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--task", default="pusht", choices=("pusht", "aloha-transfer-cube", "aloha-insertion"),
+                   help="simulated task (default pusht). ALOHA calibrates a 14-D contract inside the MJCF "
+                   "joint limits from scripted-expert demonstrations")
     p.add_argument("--episodes", type=int, default=12, help="episodes per profile (default 12)")
     p.add_argument("--seed", type=int, default=0, help="seed of the first episode (episode i uses seed+i; default 0)")
     p.add_argument("--profile", action="append", dest="profiles", metavar="SPEC",
@@ -59,15 +63,15 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     import sys
 
-    from safecontract.sim_server.demo import DEFAULT_PROFILES, DemoOptions, run_demo
+    from safecontract.sim_server.demo import TASK_PROFILES, DemoOptions, run_demo
 
     if args.episodes < 1 or args.workers < 1 or args.demo_episodes < 2:
         print("error: --episodes and --workers must be >= 1 and --demos >= 2", file=sys.stderr)
         return 2
-    profiles = args.profiles or list(DEFAULT_PROFILES)
+    profiles = args.profiles or list(TASK_PROFILES[args.task])
     if args.policy_server:
         profiles = [args.policy_server]
-    opts = DemoOptions(out=args.out, episodes=args.episodes, seed=args.seed, profiles=profiles,
+    opts = DemoOptions(out=args.out, task=args.task, episodes=args.episodes, seed=args.seed, profiles=profiles,
                        demo_episodes=args.demo_episodes, workers=args.workers, mode=args.mode,
                        policy_server=args.policy_server, rerun=args.rerun or ["save"],
                        cache_dir=args.cache_dir, quiet=args.quiet)

@@ -34,7 +34,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", required=True, metavar="DIR", help="experiment folder")
     p.add_argument("--workers", type=int, default=1, help="episodes in parallel local processes (default 1)")
     p.add_argument("--ray", default=None, metavar="ADDRESS",
-                   help="run episodes as Ray tasks: 'local' (start one here), 'auto' or a cluster address")
+                   help="run episodes as Ray tasks: 'local' (start an instance here with --workers CPUs), 'auto' or a "
+                   "cluster address (workers must reach the loopback proxies: one machine)")
     p.add_argument("--demos", type=int, default=20, help="expert demos for calibration (default 20)")
     p.add_argument("--exec-steps", type=int, default=None, metavar="K",
                    help="actions executed per chunk (default: the policy's action_horizon)")

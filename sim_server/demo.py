@@ -27,17 +27,39 @@ from typing import Any
 
 import numpy as np
 
-#: Default synthetic fault profiles of the demo (spec -> what it imitates).
-DEFAULT_PROFILES: dict[str, str] = {
-    "pusht-expert+noise:sigma=4": "jittery actions (i.i.d. Gaussian noise, 4 px)",
-    "pusht-expert+stall": "smooth but stuck (random freezes)",
+#: Default synthetic fault profiles of the demo per task (spec -> what it imitates).
+TASK_PROFILES: dict[str, dict[str, str]] = {
+    "pusht": {
+        "pusht-expert+noise:sigma=4": "jittery actions (i.i.d. Gaussian noise, 4 px)",
+        "pusht-expert+stall": "smooth but stuck (random freezes)",
+    },
+    "aloha-transfer-cube": {
+        "aloha-expert": "the scripted expert, unchanged",
+        "aloha-expert+noise:sigma=0.03": "jittery joint targets (0.03 rad noise)",
+    },
+    "aloha-insertion": {
+        "aloha-expert": "the scripted expert, unchanged",
+        "aloha-expert+noise:sigma=0.03": "jittery joint targets (0.03 rad noise)",
+    },
 }
+DEFAULT_PROFILES = TASK_PROFILES["pusht"]
 CONTRACT_NAME = "pusht-demo"
+
+
+def task_envelope(task: str) -> dict[str, Any]:
+    """The hard envelope calibration may never exceed: PushT's workspace, ALOHA's MJCF joint limits."""
+    if task == "pusht":
+        return {"lower": [0.0, 0.0], "upper": [512.0, 512.0], "joint_names": ["x", "y"], "source": "env"}
+    from safecontract.sim_server.robot_profile import aloha_robot_profile
+
+    prof = aloha_robot_profile(task.removeprefix("aloha-"))
+    return {"lower": prof["lower"], "upper": prof["upper"], "joint_names": prof["joint_names"], "source": prof["source"]}
 
 
 @dataclass
 class DemoOptions:
     out: Path | None = None
+    task: str = "pusht"
     episodes: int = 12
     seed: int = 0
     profiles: list[str] = field(default_factory=lambda: list(DEFAULT_PROFILES))
@@ -63,11 +85,11 @@ def demonstrations(opts: DemoOptions, say) -> tuple[list[np.ndarray], Path, bool
     from safecontract.formats import load_episodes
     from safecontract.sim_server.demos import record_demos
 
-    path = cache_dir(opts) / "demos" / f"pusht-expert-n{opts.demo_episodes}-seed{opts.demo_seed}.npz"
+    path = cache_dir(opts) / "demos" / f"{opts.task}-expert-n{opts.demo_episodes}-seed{opts.demo_seed}.npz"
     if path.exists():
         return load_episodes(path), path, True
-    say(f"recording {opts.demo_episodes} PushT expert demonstrations (once; cached in {path.parent}) ...")
-    summary = record_demos("pusht", opts.demo_episodes, opts.demo_seed, path, workers=opts.workers,
+    say(f"recording {opts.demo_episodes} {opts.task} expert demonstrations (once; cached in {path.parent}) ...")
+    summary = record_demos(opts.task, opts.demo_episodes, opts.demo_seed, path, workers=opts.workers,
                            progress=not opts.quiet)
     say(summary.format())
     return load_episodes(path), path, False
@@ -93,10 +115,12 @@ def run_demo(opts: DemoOptions) -> int:
         if not opts.quiet:
             print(msg, flush=True)
 
-    say(f"SafeContract demo -> {out}")
-    say("profiles (synthetic fault profiles of the scripted PushT expert, not real architectures):")
+    contract_name = f"{opts.task}-demo"
+    known = TASK_PROFILES.get(opts.task, {})
+    say(f"SafeContract demo ({opts.task}) -> {out}")
+    say("profiles (synthetic fault profiles of the scripted expert, not real architectures):")
     for spec in opts.profiles:
-        say(f"  {spec:<34} {DEFAULT_PROFILES.get(spec, '')}")
+        say(f"  {spec:<34} {known.get(spec, '')}")
 
     # 1. demonstrations
     episodes, demo_path, cached = demonstrations(opts, say)
@@ -117,7 +141,7 @@ def run_demo(opts: DemoOptions) -> int:
             extra += ["--rerun", "connect", *([arg] if arg else [])]
         else:
             raise ValueError(f"unknown --rerun output {item!r} (save[=FILE], web, spawn, connect[=URL], off)")
-    proxies = {opts.mode: ProxySpec(mode=opts.mode, contract=CONTRACT_NAME, extra_args=tuple(extra))}
+    proxies = {opts.mode: ProxySpec(mode=opts.mode, contract=contract_name, extra_args=tuple(extra))}
     if opts.policy_server:
         stack = LocalStack(out, upstream=opts.policy_server, proxies=proxies)
     else:
@@ -130,21 +154,23 @@ def run_demo(opts: DemoOptions) -> int:
             say(f"live Rerun viewer: {web or 'see ' + str(stack.log_dir / f'proxy-{opts.mode}.log')}")
 
         # 3. calibrate through the proxy's REST endpoint (msgpack-numpy: no giant JSON)
+        envelope = task_envelope(opts.task)
         body = packb({"episodes": episodes, "alpha": 0.05, "seed": 0,
-                      "envelope": {"lower": [0.0, 0.0], "upper": [512.0, 512.0]}})
-        answer = stack.request(opts.mode, "POST", f"/v1/contracts/{CONTRACT_NAME}/calibrate", body,
+                      "envelope": {"lower": envelope["lower"], "upper": envelope["upper"]},
+                      "joint_names": envelope["joint_names"]})
+        answer = stack.request(opts.mode, "POST", f"/v1/contracts/{contract_name}/calibrate", body,
                                content_type="application/msgpack")
         report = CalibrationReport.from_dict(answer["report"])
         (out / "contract.json").write_text(json.dumps(answer["contract"], indent=2))
         (out / "calibration.json").write_text(json.dumps(answer["report"], indent=2))
-        say("\n== calibration (POST /v1/contracts/%s/calibrate) ==" % CONTRACT_NAME)
+        say(f"\n== calibration (POST /v1/contracts/{contract_name}/calibrate; envelope: {envelope['source']}) ==")
         say(report.format_table())
 
         # 4. episodes through the proxy
         for spec in opts.profiles:
             run_dir = out / "episodes" / _slug(spec)
             say(f"\n== {spec}: {opts.episodes} episodes through the proxy ==")
-            cfg = RunConfig(task="pusht", server=stack.robot_url(spec, proxy=opts.mode), episodes=opts.episodes,
+            cfg = RunConfig(task=opts.task, server=stack.robot_url(spec, proxy=opts.mode), episodes=opts.episodes,
                             seed=opts.seed, out=str(run_dir), proxy_api=stack.api(opts.mode), workers=opts.workers,
                             api_key=stack.token)
             records = run(cfg, progress=not opts.quiet)
@@ -202,7 +228,7 @@ def _viewer_url(log_path: Path, wait_s: float = 10.0) -> str | None:
 def format_demo_summary(results: dict[str, Any], format_ranking_table) -> str:
     from safecontract.proxy.stats import wilson_ci
 
-    lines = ["", "== summary (synthetic fault profiles of the PushT expert) =="]
+    lines = ["", "== summary (synthetic fault profiles of the scripted expert) =="]
     header = f"{'profile':<34} {'success':>9} {'95% CI':>13} {'steps':>6}  {'violations by kind':<34} {'holds':>5} {'alarms':>6}"
     lines += [header, "-" * len(header)]
     for spec, entry in results["profiles"].items():
@@ -251,4 +277,4 @@ def _jsonable(x: Any) -> Any:
     return x
 
 
-__all__: Sequence[str] = ("DEFAULT_PROFILES", "DemoOptions", "run_demo")
+__all__: Sequence[str] = ("DEFAULT_PROFILES", "TASK_PROFILES", "DemoOptions", "run_demo", "task_envelope")

@@ -468,7 +468,7 @@ def run_experiment(cfg: ExperimentConfig) -> dict[str, Any]:
     if cfg.ray:
         from safecontract.sim_server.ray_backend import connect
 
-        ray_started = connect(cfg.ray)
+        ray_started = connect(cfg.ray, num_cpus=cfg.workers)  # --workers bounds a local Ray instance too
     try:
         t_demo = time.perf_counter()
         demos = ensure_demos(cfg, out)

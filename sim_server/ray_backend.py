@@ -39,8 +39,10 @@ log = logging.getLogger(__name__)
 _TASKS: dict[str, Any] = {}
 
 
-def connect(address: str | None) -> bool:
+def connect(address: str | None, *, num_cpus: int | None = None) -> bool:
     """Initialise Ray for `address` ("local" = a new local instance, else ray.init(address=...)).
+
+    num_cpus: CPUs of a new local instance (bounds how many episodes run at once); ignored when joining.
 
     Returns True when this call initialised Ray (the caller shuts it down), False when it was already up.
     """
@@ -51,6 +53,8 @@ def connect(address: str | None) -> bool:
     kwargs: dict[str, Any] = {"include_dashboard": False, "log_to_driver": False}
     if address and address != "local":
         kwargs["address"] = address
+    elif num_cpus is not None:
+        kwargs["num_cpus"] = int(num_cpus)
     # Workers must render headless like the driver (MuJoCo reads MUJOCO_GL at import).
     env = {k: os.environ[k] for k in ("MUJOCO_GL", "PYOPENGL_PLATFORM") if k in os.environ}
     if env:

@@ -117,8 +117,11 @@ def _warn_once(key: str, msg: str) -> None:
 
 
 def post_outcome(api_base: str, session_id: str, outcome: dict[str, Any], timeout_s: float = 5.0,
-                 token: str | None = None) -> bool:
-    """POST ``outcome`` to ``{api_base}/v1/sessions/{session_id}/outcome``; True when accepted.
+                 token: str | None = None) -> dict[str, Any] | None:
+    """POST ``outcome`` to ``{api_base}/v1/sessions/{session_id}/outcome``; the answer when accepted.
+
+    The proxy answers with its own session counts under "session" (alarms, holds, violations):
+    the authoritative numbers, since the robot learns of an alarm one chunk late.
 
     token: the proxy's API token (mutating endpoints need it); default ``$SAFECONTRACT_TOKEN``.
     A 404 (endpoint or session unknown), a 401 and network errors are logged once and return False.
@@ -132,16 +135,22 @@ def post_outcome(api_base: str, session_id: str, outcome: dict[str, Any], timeou
     req = urllib.request.Request(url, data=data, method="POST", headers=headers)
     try:
         with urllib.request.urlopen(req, timeout=timeout_s) as resp:
-            return 200 <= resp.status < 300
+            if not 200 <= resp.status < 300:
+                return None
+            try:
+                answer = json.loads(resp.read() or b"{}")
+            except json.JSONDecodeError:
+                answer = {}
+            return answer if isinstance(answer, dict) else {}
     except urllib.error.HTTPError as exc:
         if exc.code == 404:
             _warn_once("404", f"proxy API answered 404 for {url}; outcomes are not recorded by the proxy")
         else:
             _warn_once(f"http{exc.code}", f"proxy API answered {exc.code} for {url}")
-        return False
+        return None
     except (urllib.error.URLError, OSError, TimeoutError) as exc:
         _warn_once("net", f"cannot reach the proxy API at {api_base}: {exc}")
-        return False
+        return None
 
 
 # ---------------------------------------------------------------------------------------------
@@ -297,8 +306,12 @@ def run_episode(task: SimTask, url: str, index: int, seed: int, *, exec_steps: i
             record["max_coverage"] = max(coverage)
         # Report the outcome while the session (= this connection) is still open on the proxy.
         if ended and session_id is not None and proxy_api:
-            record["outcome_posted"] = post_outcome(proxy_api, session_id, token=api_key, outcome={
+            answer = post_outcome(proxy_api, session_id, token=api_key, outcome={
                 "success": record["success"], "steps": record["steps"], "coverage": record["coverage"]})
+            record["outcome_posted"] = answer is not None
+            proxy_session = (answer or {}).get("session")
+            if isinstance(proxy_session, dict):
+                record["proxy_session"] = _json_safe(proxy_session)
         if client is not None:
             ws = getattr(client, "_ws", None)  # openpi-client 0.1.2 has no close(); close the socket
             try:
@@ -308,6 +321,10 @@ def run_episode(task: SimTask, url: str, index: int, seed: int, *, exec_steps: i
                 pass
     record["wall_s"] = round(time.perf_counter() - t0, 4)
     record["safety"] = tally.to_dict() if saw_safety else None
+    if record["safety"] is not None and isinstance(record.get("proxy_session"), dict):
+        # The proxy's alarm count wins: the robot learns of an alarm one chunk late, so it never
+        # hears of one raised on the episode's last chunk; the proxy has observed that chunk too.
+        record["safety"]["alarms"] = int(record["proxy_session"].get("alarms", record["safety"]["alarms"]))
     dim = task.action_dim if task is not None else 0
     n = len(executed)
     arrays_out: dict[str, np.ndarray] = {

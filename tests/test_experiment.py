@@ -155,13 +155,14 @@ def test_resume_after_lost_records_and_config_check(run_a: tuple[Path, dict[str,
 def test_ray_backend_matches_local(run_a: tuple[Path, dict[str, Any]], tmp_path: Path) -> None:
     ray = pytest.importorskip("ray")
     out_a, _ = run_a
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
     try:
+        # "local": the experiment starts a Ray instance bounded to --workers CPUs, and shuts it down.
         res = run_experiment(_cfg(tmp_path / "ray", policies=[POLICIES[0]], conditions=["none"], episodes=2,
-                                  ray="local"))
-        assert ray.is_initialized()  # an instance the caller started is left to the caller
+                                  ray="local", workers=2))
+        assert not ray.is_initialized()
     finally:
-        ray.shutdown()
+        if ray.is_initialized():
+            ray.shutdown()
     folders = json.loads((out_a / "experiment.json").read_text())["folders"]
     local = read_index(out_a / folders[POLICIES[0]] / "none")
     remote = read_index(tmp_path / "ray" / folders[POLICIES[0]] / "none")

@@ -205,7 +205,7 @@ def test_unreachable_server_and_404_outcome(tmp_path, outcome_api) -> None:
                progress=False)
     assert recs[0]["success"] is False and "Connection" in recs[0]["error"] and recs[0]["steps"] == 0
     api, posts = outcome_api
-    assert post_outcome(api, "unknown-session", {"success": True, "steps": 3, "coverage": None}) is False
+    assert post_outcome(api, "unknown-session", {"success": True, "steps": 3, "coverage": None}) is None
     assert posts[-1][0] == "/v1/sessions/unknown-session/outcome"
     with pytest.raises(ValueError):
         RunConfig(task="pusht", server="http://x:1", episodes=1).validate()

@@ -277,7 +277,8 @@ def create_app(config: ProxyConfig, *, plugins: Sequence[Plugin] = ()) -> FastAP
         check_name(name)
         body = await _read_body(request, service.config)
         episodes, kwargs = _parse_calibration(body)
-        from safecontract.proxy.calibrate import calibrate
+        # calibrate() plus the monitor thresholds derived from the same demos (stored in the contract).
+        from safecontract.proxy.guard import calibrate_contract as calibrate
 
         try:
             # CPU-bound: off the event loop so the relay keeps serving robots.
@@ -347,7 +348,11 @@ def create_app(config: ProxyConfig, *, plugins: Sequence[Plugin] = ()) -> FastAP
             session.outcome = record
         service.bus.publish("outcome", session_id, record)
         persisted = await run_in_threadpool(service.writer.flush, 5.0)
-        return {"session_id": session_id, "outcome": record, "persisted": persisted}
+        answer: dict[str, Any] = {"session_id": session_id, "outcome": record, "persisted": persisted}
+        if session is not None:
+            # The proxy's own counts (alarms included: monitoring of the last chunk has run by now).
+            answer["session"] = to_jsonable(session.summary())
+        return answer
 
     @app.get("/v1/audit", tags=["sessions"])
     async def audit(
