@@ -169,3 +169,14 @@ def test_default_db_path_honours_env(monkeypatch, tmp_path) -> None:
     monkeypatch.delenv("SAFECONTRACT_DB")
     monkeypatch.setenv("XDG_DATA_HOME", str(tmp_path))
     assert default_db_path() == tmp_path / "safecontract" / "safecontract.db"
+
+
+def test_drops_are_counted_per_session_for_the_session_report() -> None:
+    from safecontract.proxy.service.events import EventBus
+
+    bus = EventBus()
+    slow = bus.subscribe("rerun:test", maxsize=2)
+    for i in range(5):
+        bus.publish("chunk", "s1" if i < 3 else "s2", {"chunk": i})
+    assert slow.dropped == 3
+    assert bus.drops_for_session("s1") == {"rerun:test": 3} and bus.drops_for_session("s2") == {"rerun:test": 0}

@@ -318,7 +318,8 @@ def create_app(config: ProxyConfig, *, plugins: Sequence[Plugin] = ()) -> FastAP
     async def get_session(session_id: str) -> dict[str, Any]:
         session = service.registry.get(session_id)
         if session is not None:
-            return session.detail()
+            # Subscribers (audit writer, metrics, Rerun sink) that fell behind and dropped this session's events.
+            return {**session.detail(), "event_drops": service.bus.drops_for_session(session_id)}
         record = await run_in_threadpool(service.store.session_record, session_id)
         if record is None:
             raise HTTPException(status_code=404, detail=f"session {session_id!r} not found")

@@ -92,6 +92,7 @@ class Subscription:
         self._cond = threading.Condition(threading.Lock())
         self.enqueued = 0  # events offered to this queue (accepted, including later-dropped ones)
         self.dropped = 0  # oldest events pushed out of a full queue
+        self.dropped_by_session: dict[str, int] = {}  # the same drops, by the dropped event's session
         self.taken = 0  # events handed to the consumer
         self.closed = False
         self._waiters = 0  # consumers blocked in get_batch; notify only then (saves a syscall per event)
@@ -102,6 +103,8 @@ class Subscription:
         with self._cond:
             if len(self._queue) == self.maxsize:
                 self.dropped += 1  # deque(maxlen) discards the leftmost (oldest) on append
+                sid = self._queue[0].session_id
+                self.dropped_by_session[sid] = self.dropped_by_session.get(sid, 0) + 1
             self._queue.append(event)
             self.enqueued += 1
             if self._waiters:
@@ -201,3 +204,7 @@ class EventBus:
     def stats(self) -> dict[str, dict[str, int]]:
         """Per-subscriber queue statistics (name -> queued/enqueued/dropped/taken/maxsize)."""
         return {s.name: s.stats() for s in self._subs}
+
+    def drops_for_session(self, session_id: str) -> dict[str, int]:
+        """Events of one session dropped by each subscriber (e.g. a slow dashboard); 0s included."""
+        return {s.name: s.dropped_by_session.get(session_id, 0) for s in self._subs}
