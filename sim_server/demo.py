@@ -161,6 +161,8 @@ def run_demo(opts: DemoOptions) -> int:
         answer = stack.request(opts.mode, "POST", f"/v1/contracts/{contract_name}/calibrate", body,
                                content_type="application/msgpack")
         report = CalibrationReport.from_dict(answer["report"])
+        # Offline selection must score episodes with the same thresholds the proxy monitored with.
+        monitor_config = (answer["contract"].get("metadata") or {}).get("monitors")
         (out / "contract.json").write_text(json.dumps(answer["contract"], indent=2))
         (out / "calibration.json").write_text(json.dumps(answer["report"], indent=2))
         say(f"\n== calibration (POST /v1/contracts/{contract_name}/calibrate; envelope: {envelope['source']}) ==")
@@ -178,7 +180,7 @@ def run_demo(opts: DemoOptions) -> int:
             entry: dict[str, Any] = {"run_dir": str(run_dir), "summary": summary}
             # 5. monitor selection through the proxy's REST endpoint
             try:
-                sel_body = select_body_from_run(run_dir)
+                sel_body = select_body_from_run(run_dir, config=monitor_config)
                 entry["selection"] = stack.request(opts.mode, "POST", "/v1/monitors/select", sel_body)
             except Exception as exc:  # too few successes/failures for AUROC: say so, keep going
                 entry["selection_error"] = str(exc)
@@ -188,13 +190,14 @@ def run_demo(opts: DemoOptions) -> int:
         pooled: list[dict[str, Any]] = []
         for entry in results["profiles"].values():
             try:
-                pooled += select_body_from_run(entry["run_dir"])["episodes"]
+                pooled += select_body_from_run(entry["run_dir"], config=monitor_config)["episodes"]
             except ValueError:
                 pass
         try:
             results["pooled_selection"] = stack.request(
                 opts.mode, "POST", "/v1/monitors/select",
-                {"episodes": pooled, "bootstrap": {"resamples": 2000, "seed": 0}})
+                {"episodes": pooled, "bootstrap": {"resamples": 2000, "seed": 0},
+                 **({"config": monitor_config} if monitor_config else {})})
         except Exception as exc:
             results["pooled_selection_error"] = str(exc)
 
