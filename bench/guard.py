@@ -24,7 +24,7 @@ def smooth_episodes(n_episodes: int, length: int, dim: int, seed: int) -> list[n
     return eps
 
 
-def bench_step(horizon: int, dim: int, repeat: int) -> tuple[np.ndarray, dict]:
+def bench_step(horizon: int, dim: int, repeat: int, part: str = "step") -> tuple[np.ndarray, dict]:
     from safecontract.proxy import SafetyGuard
 
     demos = smooth_episodes(40, 400, dim, seed=1)
@@ -42,7 +42,12 @@ def bench_step(horizon: int, dim: int, repeat: int) -> tuple[np.ndarray, dict]:
     it = iter(range(10**9))
 
     def call() -> None:
-        guard.step(chunks[next(it) % len(chunks)])
+        chunk = chunks[next(it) % len(chunks)]
+        if part == "step":
+            guard.step(chunk)
+        else:  # what the proxy does before it answers: enforcement only (observe runs after the send)
+            guard.enforce_chunk(chunk)
+            guard._pending = None
 
     times = time_calls(call, repeat=repeat, warmup=50)
     _, report = guard.step(chunks[0])
@@ -62,6 +67,11 @@ def main(argv: list[str]) -> int:
         t, info = bench_step(horizon, dim, rep)
         med = float(np.median(t))
         rows.append([f"SafetyGuard.step ({horizon}, {dim}), clip, {info['monitors']} monitors + p-values + CUSUM",
+                     fmt_us(med), fmt_us(float(np.percentile(t, 99))), f"{med / horizon * 1e6:.2f} µs", str(rep)])
+    for horizon, dim in ((50, 14), (10, 2)):
+        t, _ = bench_step(horizon, dim, rep, part="enforce")
+        med = float(np.median(t))
+        rows.append([f"SafetyGuard.enforce_chunk ({horizon}, {dim}), clip (the proxy's pre-send part)",
                      fmt_us(med), fmt_us(float(np.percentile(t, 99))), f"{med / horizon * 1e6:.2f} µs", str(rep)])
 
     demos = smooth_episodes(50, 400, 14, seed=3)  # 20,000 frames of 14-D demos
