@@ -36,6 +36,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="proxy REST base URL (e.g. http://127.0.0.1:8080): POST each episode's outcome "
                    "to /v1/sessions/{id}/outcome when the proxy's metadata names a session")
     p.add_argument("--api-key", default=None, help="sent as 'Authorization: Api-Key KEY' (openpi-client)")
+    p.add_argument("--proxy-token", default=None,
+                   help="the proxy's REST token for posting episode outcomes (default: $SAFECONTRACT_TOKEN)")
     p.add_argument("--workers", type=int, default=1,
                    help="episodes run in parallel, each in its own process and connection (default 1)")
     p.add_argument("--save-demos", default=None, metavar="DIR",
@@ -55,7 +57,7 @@ def run(args: argparse.Namespace) -> int:
     out = args.out or f"runs/sim-{args.task}-seed{args.seed}"
     cfg = RunConfig(task=args.task, server=args.server, episodes=args.episodes, seed=args.seed, out=out,
                     exec_steps=args.exec_steps, proxy_api=args.proxy_api, workers=args.workers,
-                    api_key=args.api_key)
+                    api_key=args.api_key, proxy_token=args.proxy_token)
     try:
         records = run_episodes(cfg, progress=not args.no_progress)
     except ValueError as exc:

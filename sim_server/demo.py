@@ -174,7 +174,7 @@ def run_demo(opts: DemoOptions) -> int:
             say(f"\n== {spec}: {opts.episodes} episodes through the proxy ==")
             cfg = RunConfig(task=opts.task, server=stack.robot_url(spec, proxy=opts.mode), episodes=opts.episodes,
                             seed=opts.seed, out=str(run_dir), proxy_api=stack.api(opts.mode), workers=opts.workers,
-                            api_key=stack.token)
+                            proxy_token=stack.token)
             records = run(cfg, progress=not opts.quiet)
             summary = summarize(records)
             entry: dict[str, Any] = {"run_dir": str(run_dir), "summary": summary}

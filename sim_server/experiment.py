@@ -30,8 +30,12 @@ Alarm lead time (documented choice): the recorded raw actions of each episode ar
 chunk as the robot executed them (the runner's ``chunk_start``), through a ``SafetyGuard`` built from the
 stored contract in monitor mode. The detector sees only the raw executed steps' conformal p-values, exactly
 as in the proxy, so the replay is deterministic and exact; the replayed alarm count is checked against the
-proxy's per-chunk ``alarm`` flags the runner tallied (``replay_alarm_mismatches``). An alarm raised on a
-chunk is known to the robot when that chunk arrives, so its time is the chunk's first step.
+proxy's per-chunk ``alarm`` flags the runner tallied (``replay_alarm_mismatches``). Only the last chunk
+may legitimately differ by one alarm (the proxy scores its unexecuted tail; a proxy that observes a
+chunk after answering it reports an alarm in the next response, which the last chunk never gets):
+those are counted apart (``alarm_count_differs_on_last_chunk``). The alarm time is the first step of
+the chunk whose observation raised it: the detector's own knowledge time, independent of when the
+relay tells the robot (which may be one chunk later).
 """
 
 from __future__ import annotations
@@ -615,7 +619,7 @@ def replay_alarms(eps: list[tuple[dict[str, Any], dict[str, np.ndarray]]], contr
     c = Contract.from_dict(contract)
     guards: dict[int | None, SafetyGuard] = {}
     lead: list[int] = []
-    fail_n = fail_alarmed = succ_n = succ_alarmed = mismatches = 0
+    fail_n = fail_alarmed = succ_n = succ_alarmed = mismatches = tail_alarms = 0
     first_alarm_steps: list[int | None] = []
     for rec, arrs in eps:
         raw = np.asarray(arrs["raw_actions"], dtype=np.float64)
@@ -631,16 +635,27 @@ def replay_alarms(eps: list[tuple[dict[str, Any], dict[str, np.ndarray]]], contr
         guard.reset()
         first: int | None = None
         n_alarms = 0
+        last_alarm = False
         bounds = list(starts) + [raw.shape[0]]
         for a, b in zip(bounds[:-1], bounds[1:]):
             _, report = guard.step(raw[a:b])
+            last_alarm = bool(report.alarm)
             if report.alarm:
                 n_alarms += 1
                 if first is None:
                     first = int(a)
         recorded = (rec.get("safety") or {}).get("alarms")
         if recorded is not None and int(recorded) != n_alarms:
-            mismatches += 1
+            # Only the last chunk may legitimately disagree: (a) the proxy scores all K steps of it
+            # while the robot may have stopped inside it (one more proxy alarm, on steps never
+            # executed); (b) a proxy that observes a chunk after answering it tells the robot about an
+            # alarm in the NEXT response, so an alarm on the last chunk never reaches the robot's tally.
+            truncated = k is not None and bounds[-1] - bounds[-2] < int(k)
+            diff = int(recorded) - n_alarms
+            if (diff == 1 and truncated) or (diff == -1 and last_alarm):
+                tail_alarms += 1
+            else:
+                mismatches += 1
         first_alarm_steps.append(first)
         if rec.get("success"):
             succ_n += 1
@@ -662,7 +677,7 @@ def replay_alarms(eps: list[tuple[dict[str, Any], dict[str, np.ndarray]]], contr
             "false_alarms_on_successes": rate(succ_alarmed, succ_n),
             "lead_time_steps": {"values": sorted(lead), "min": _r(q[0]), "q25": _r(q[1]), "median": _r(q[2]),
                                 "q75": _r(q[3]), "max": _r(q[4])},
-            "replay_alarm_mismatches": mismatches}
+            "replay_alarm_mismatches": mismatches, "alarm_count_differs_on_last_chunk": tail_alarms}
 
 
 def analyze_experiment(out: Path, cfg: ExperimentConfig, folders: dict[str, str], contract: dict[str, Any],

@@ -158,7 +158,11 @@ def render_table(results: dict[str, Any]) -> str:
         lines += [""] + [f"- n/a: {w}" for w in sorted(why)]
 
     lines += ["", "## Alarm lead time (LLR CUSUM on conformal p-value exceedances, exact replay)", "",
-              "Lead time = steps from the first alarm to the end of a failed episode.", ""]
+              "Lead time = steps from the first alarm to the end of a failed episode; the alarms are replayed "
+              "on the executed raw steps; an alarm's time is the start of the chunk that raised it. Replay ≠ proxy: "
+              "episodes whose alarm count differs from the robot's tally of the proxy's flags; (last chunk): "
+              "differences of one alarm on the last chunk, explained (unexecuted tail / alarm reported in "
+              "the next response).", ""]
     rows = []
     for s in specs:
         for cond, a in pols[s]["alarms"].items():
@@ -166,9 +170,9 @@ def render_table(results: dict[str, Any]) -> str:
             lead = "–" if lt["median"] is None else f"{lt['median']:.0f} [{lt['q25']:.0f}, {lt['q75']:.0f}]"
             rows.append([pols[s]["label"], f"`{cond}`", f"{d['k']}/{d['n']}" + (f" {_ci(*d['wilson_ci95'])}" if d['n'] else ""),
                          lead, f"{f['k']}/{f['n']}" + (f" {_ci(*f['wilson_ci95'])}" if f['n'] else ""),
-                         str(a["replay_alarm_mismatches"])])
+                         f"{a['replay_alarm_mismatches']} ({a.get('alarm_count_differs_on_last_chunk', 0)})"])
     lines += _md(["Policy", "Condition", "Failures alarmed", "Lead time, median [IQR] steps",
-                  "False alarms (successes)", "Replay ≠ proxy"], rows)
+                  "False alarms (successes)", "Replay ≠ proxy (last chunk)"], rows)
     return "\n".join(lines) + "\n"
 
 
@@ -200,8 +204,8 @@ def write_figures(results: dict[str, Any], out: str | Path) -> list[Path]:
             hi.append(0.0 if e is None else e["ci95"][1] - e["auroc"])
         if not np.all(np.isnan(vals)):
             drawn = True
-        ax.bar(x + (j - (len(specs) - 1) / 2) * width, vals, width, yerr=[lo, hi], capsize=2,
-               label=pols[s]["label"])
+        label = pols[s]["label"] + (" — no AUROC: too few successes or failures" if "error" in sel else "")
+        ax.bar(x + (j - (len(specs) - 1) / 2) * width, vals, width, yerr=[lo, hi], capsize=2, label=label)
     ax.axhline(0.5, color="grey", lw=1, ls="--")
     ax.set_xticks(x, [ROW_NAMES.get(m, m) for m in metrics], rotation=45, ha="right", fontsize=8)
     ax.set_ylim(0, 1.05)

@@ -61,7 +61,9 @@ class RunConfig:
     exec_steps: int | None = None
     proxy_api: str | None = None  # proxy REST base URL, for POST /v1/sessions/{id}/outcome
     workers: int = 1
-    api_key: str | None = None
+    api_key: str | None = None  # openpi `Authorization: Api-Key` sent on the WebSocket handshake
+    proxy_token: str | None = None  # REST token for the outcome POST (default $SAFECONTRACT_TOKEN);
+    # kept apart from api_key: a proxy passes a robot's Api-Key header on to the upstream.
     task_kwargs: dict[str, Any] = field(default_factory=dict)
 
     def validate(self) -> None:
@@ -218,7 +220,7 @@ def _split_safety(safety: dict[str, Any]) -> tuple[dict[str, np.ndarray], dict[s
 
 
 def run_episode(task: SimTask, url: str, index: int, seed: int, *, exec_steps: int | None, out_dir: Path,
-                proxy_api: str | None = None, api_key: str | None = None,
+                proxy_api: str | None = None, api_key: str | None = None, proxy_token: str | None = None,
                 task_factory: Callable[[dict], SimTask] | None = None) -> tuple[dict[str, Any], SimTask]:
     """Run one episode over a fresh connection; write its npz; return (JSON record, task).
 
@@ -306,7 +308,7 @@ def run_episode(task: SimTask, url: str, index: int, seed: int, *, exec_steps: i
             record["max_coverage"] = max(coverage)
         # Report the outcome while the session (= this connection) is still open on the proxy.
         if ended and session_id is not None and proxy_api:
-            answer = post_outcome(proxy_api, session_id, token=api_key, outcome={
+            answer = post_outcome(proxy_api, session_id, token=proxy_token, outcome={
                 "success": record["success"], "steps": record["steps"], "coverage": record["coverage"]})
             record["outcome_posted"] = answer is not None
             proxy_session = (answer or {}).get("session")
@@ -441,7 +443,8 @@ def _worker_episode(cfg: RunConfig, index: int) -> dict[str, Any]:
     out = Path(cfg.out)
     rec, _WORKER_TASK = run_episode(_WORKER_TASK, normalize_ws_url(cfg.server), index, cfg.seed + index,
                                     exec_steps=cfg.exec_steps, out_dir=out, proxy_api=cfg.proxy_api,
-                                    api_key=cfg.api_key, task_factory=_task_factory(cfg.task, cfg.task_kwargs))
+                                    api_key=cfg.api_key, proxy_token=cfg.proxy_token,
+                                    task_factory=_task_factory(cfg.task, cfg.task_kwargs))
     return rec
 
 
@@ -517,7 +520,8 @@ def run(cfg: RunConfig, *, progress: bool = True) -> list[dict[str, Any]]:
             try:
                 for i in todo:
                     rec, task = run_episode(task, url, i, cfg.seed + i, exec_steps=cfg.exec_steps, out_dir=out,
-                                            proxy_api=cfg.proxy_api, api_key=cfg.api_key, task_factory=factory)
+                                            proxy_api=cfg.proxy_api, api_key=cfg.api_key,
+                                            proxy_token=cfg.proxy_token, task_factory=factory)
                     if not first_meta_written and task is not None:
                         _write_run_json(cfg, out, {"robot_profile": task.robot_profile()})
                         first_meta_written = True

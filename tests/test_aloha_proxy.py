@@ -66,7 +66,7 @@ def test_a_seeded_transfer_cube_episode_succeeds_through_the_proxy(aloha_demos, 
                           token=token, db_path=tmp_path / "proxy.db", log_level="warning")
         with ProxyServer(cfg) as proxy:
             records = run(RunConfig(task="aloha-transfer-cube", server=proxy.ws_url, episodes=1, seed=7,
-                                    out=str(tmp_path / "run"), proxy_api=proxy.http_url, api_key=token),
+                                    out=str(tmp_path / "run"), proxy_api=proxy.http_url, proxy_token=token),
                           progress=False)
     rec = records[0]
     assert rec.get("error") is None and rec["success"] is True, json.dumps(rec)[:2000]

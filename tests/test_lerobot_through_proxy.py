@@ -32,7 +32,7 @@ def test_pusht_robot_through_the_proxy_to_a_lerobot_policy_server(kind, tmp_path
                           db_path=tmp_path / "proxy.db", log_level="warning")
         with ProxyServer(cfg) as proxy:
             records = run(RunConfig(task="pusht", server=proxy.ws_url, episodes=2, seed=3, out=str(tmp_path / "run"),
-                                    proxy_api=proxy.http_url, api_key=token, task_kwargs={"max_steps": 24}),
+                                    proxy_api=proxy.http_url, proxy_token=token, task_kwargs={"max_steps": 24}),
                           progress=False)
     index = read_index(tmp_path / "run")
     assert len(records) == 2 and all(r.get("error") is None for r in records), records
