@@ -41,62 +41,9 @@ import numpy as np
 H, D = 50, 14  # ALOHA-sized chunks (openpi's usual horizon)
 
 
-def _echo_server(port_queue: Any) -> None:
-    """Child process: openpi-protocol policy server answering each observation's "chunk" as actions."""
-    import asyncio
-
-    from websockets.asyncio.server import serve
-
-    from safecontract.clients import wire
-
-    async def handler(ws: Any) -> None:
-        await ws.send(wire.packb({"policy": "echo", "action_horizon": H, "action_dim": D}))
-        async for message in ws:
-            obs = wire.unpackb(message)
-            await ws.send(wire.packb({"actions": obs["chunk"], "server_timing": {"infer_ms": 0.0}}))
-
-    async def main() -> None:
-        async with serve(handler, "127.0.0.1", 0, compression=None, max_size=None) as server:
-            port_queue.put(next(iter(server.sockets)).getsockname()[1])
-            await asyncio.Future()
-
-    asyncio.run(main())
-
-
-def _trajectory(t: int, rng: np.random.Generator) -> np.ndarray:
-    """A smooth (T, D) random walk with mean-reverting velocity (in distribution for the demos)."""
-    x, v = rng.normal(0.0, 0.05, size=D), np.zeros(D)
-    out = np.empty((t, D))
-    noise = rng.normal(0.0, 0.002, size=(t, D))
-    for i in range(t):
-        v = 0.98 * v + noise[i] - 0.002 * x
-        x = x + v
-        out[i] = x
-    return out
-
-
-def _demos(n: int, t: int, seed: int) -> list[np.ndarray]:
-    rng = np.random.default_rng(seed)
-    return [_trajectory(t, rng) for _ in range(n)]
-
-
-def _requests(n: int, stride: int, seed: int) -> list[dict[str, np.ndarray]]:
-    """n observations along one trajectory; chunk i starts where the executed part of i-1 ended."""
-    traj = _trajectory(n * stride + H, np.random.default_rng(seed)).astype(np.float32)
-    return [{"state": traj[i * stride].copy(), "chunk": traj[i * stride : i * stride + H]} for i in range(n)]
-
-
-def _stats(ms: list[float]) -> dict[str, float]:
-    a = np.asarray(ms)
-    return {"n": int(a.size), "median_ms": float(np.median(a)), "p99_ms": float(np.percentile(a, 99)), "max_ms": float(a.max())}
-
-
-def _connect(url: str) -> Any:
-    from openpi_client.websocket_client_policy import WebsocketClientPolicy
-
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", DeprecationWarning)  # openpi-client 0.1.2 + websockets >= 15
-        return WebsocketClientPolicy(url)
+# The same echo upstream, demonstrations and request stream as the proxy benchmark, so the two
+# benchmarks measure the same workload.
+from safecontract.bench.proxy import _connect, _demos, _echo_server, _requests, _stats  # noqa: E402
 
 
 def _paced(url: str, reqs: list[dict], sessions: int, hz: float, duration: float) -> list[float]:

@@ -32,22 +32,13 @@ from typing import Any
 
 import numpy as np
 
-from safecontract.proxy.service.events import Event, EventBus, Subscription
+from safecontract.proxy.service.events import Event, EventBus, Subscription, EVENT_KINDS
 
 log = logging.getLogger("safecontract.proxy.store")
 
 SCHEMA_VERSION = 1
 # Audited event kinds: everything except the per-chunk stream (that goes to metrics/dashboard).
-AUDIT_KINDS: tuple[str, ...] = (
-    "session_start",
-    "violation",
-    "hold",
-    "fault",
-    "alarm",
-    "reset",
-    "outcome",
-    "session_end",
-)
+AUDIT_KINDS: tuple[str, ...] = tuple(k for k in EVENT_KINDS if k != "chunk")
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
