@@ -52,12 +52,22 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--workers", type=int, default=2, help="episodes run in parallel (default 2)")
     p.add_argument("--out", type=Path, default=None, help="run folder (default runs/demo-TIMESTAMP)")
     p.add_argument("--rerun", action="append", default=None, metavar="OUTPUT",
-                   help="Rerun outputs of the proxy: save (default: DIR/rerun.rrd), web (live viewer in "
-                   "the browser), spawn, connect=URL, save=FILE, or off; repeatable")
+                   help="extra Rerun outputs of the proxy, repeatable: web (live viewer in the browser), "
+                   "spawn, connect=URL, save=FILE; the demo always records DIR/rerun.rrd unless 'off'")
     p.add_argument("--cache-dir", type=Path, default=None,
                    help="where demonstrations are cached (default $XDG_CACHE_HOME/safecontract or ~/.cache/safecontract)")
     p.add_argument("--quiet", action="store_true", help="no progress output")
     p.set_defaults(func=run)
+
+
+def _rerun_outputs(given: list[str] | None) -> list[str]:
+    """The demo always records DIR/rerun.rrd unless told `off` or given its own save=FILE."""
+    given = list(given or [])
+    if "off" in given:
+        return [g for g in given if g != "off"] or ["off"]
+    if not any(g.partition("=")[0] == "save" for g in given):
+        given.insert(0, "save")
+    return given
 
 
 def run(args: argparse.Namespace) -> int:
@@ -73,7 +83,7 @@ def run(args: argparse.Namespace) -> int:
         profiles = [args.policy_server]
     opts = DemoOptions(out=args.out, task=args.task, episodes=args.episodes, seed=args.seed, profiles=profiles,
                        demo_episodes=args.demo_episodes, workers=args.workers, mode=args.mode,
-                       policy_server=args.policy_server, rerun=args.rerun or ["save"],
+                       policy_server=args.policy_server, rerun=_rerun_outputs(args.rerun),
                        cache_dir=args.cache_dir, quiet=args.quiet)
     try:
         return run_demo(opts)

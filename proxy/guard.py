@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import time
 from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -169,6 +170,8 @@ class SafetyGuard:
         self._paper_cusum = PaperCUSUM(k=self.detector_config.alpha if k is None else k, h=self.detector_config.paper_h)
         self._last_horizon = 1
         self._last_monitors: dict[str, float] = {}
+        #: the calibration report when the guard was built by `from_demos`, else None
+        self.calibration_report: CalibrationReport | None = None
         self.reset()
 
     # ------------------------------------------------------------------ construction helpers
@@ -200,8 +203,6 @@ class SafetyGuard:
         guard.calibration_report = report
         return guard
 
-    calibration_report: CalibrationReport | None = None
-
     # ------------------------------------------------------------------ the hot path
     def step(self, chunk: Any) -> tuple[np.ndarray, ChunkReport]:
         """Validate, enforce and monitor one chunk. chunk: (H, D) numeric, env units.
@@ -223,8 +224,6 @@ class SafetyGuard:
         the next chunk (the proxy does it after the response went out, so monitoring never delays
         the robot).
         """
-        import time
-
         t0 = time.perf_counter()
         if self._pending is not None:
             self._observe_pending()  # the caller skipped observe(): never lose a chunk's monitoring
@@ -304,8 +303,6 @@ class SafetyGuard:
         return report
 
     def _observe_pending(self) -> None:
-        import time
-
         t0 = time.perf_counter()
         report, raw_exec = self._pending  # type: ignore[misc]
         self._pending = None

@@ -479,8 +479,10 @@ def _parse_calibration(body: dict[str, Any]) -> tuple[list[np.ndarray], dict[str
     for i, ep in enumerate(eps):
         where = f"episodes[{i}]"
         if isinstance(ep, dict):
-            if set(ep) - {"actions", "success", "metadata"} or "actions" not in ep:
-                raise _fail(f"{where} must be {{'actions': [[...], ...]}} (or a bare array)")
+            # Other keys of an episode record (seed, success, steps, coverage, ...: what
+            # `safecontract record-demos` writes) are ignored, as offline calibration does.
+            if "actions" not in ep:
+                raise _fail(f"{where} must be {{'actions': [[...], ...], ...}} (or a bare array)")
             ep = ep["actions"]
         episodes.append(_as_matrix(ep, where))
     dim = episodes[0].shape[1]
