@@ -114,6 +114,19 @@ def test_calibrate_from_json_stores_a_new_version(http) -> None:
     assert http.get("/v1/contracts/cal-json/versions").json()["versions"][0]["source"] == "calibrate"
 
 
+def test_calibrate_accepts_record_demos_files_and_stores_monitor_thresholds(http, tmp_path) -> None:
+    # `safecontract record-demos --out x.json` writes extra keys per episode (seed, success, ...).
+    from safecontract.sim_server.demos import save_demos
+
+    eps = demo_episodes(seed=9)
+    path = save_demos(tmp_path / "demos.json", eps, [{"seed": i, "success": True, "steps": len(e)} for i, e in enumerate(eps)])
+    r = http.post("/v1/contracts/from-file/calibrate", content=path.read_bytes(),
+                  headers={**AUTH, "Content-Type": "application/json"})
+    assert r.status_code == 200, r.text
+    metadata = r.json()["contract"]["metadata"]
+    assert "monitors" in metadata and metadata["monitors"]["max_delta"] is not None  # thresholds from the demos
+
+
 def test_calibrate_from_msgpack_numpy(http) -> None:
     eps = demo_episodes(d=2, seed=5)
     body = {"episodes": [e.astype(np.float32) for e in eps], "envelope": {"lower": [-3.0, -3.0], "upper": [3.0, 3.0]}}
