@@ -214,6 +214,10 @@ class CalibrationReport:
     upper: list[float] = field(default_factory=list)
     max_delta: list[float] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)
+    holdout_episodes: list[int] = field(default_factory=list)  # indices into the input episodes
+    # Filled by `safecontract.proxy.guard.calibrate_contract`: the change detector replayed on the
+    # holdout episodes, {"episodes", "alarmed", "rate"} (a measured per-episode false-alarm rate).
+    detector_holdout: dict[str, Any] | None = None
 
     def to_dict(self) -> dict:
         """JSON-safe dict (builtins only)."""
@@ -266,6 +270,13 @@ class CalibrationReport:
             lines.append(
                 f"{name[:12]:>12} {self.lower[j]:12.5g} {self.upper[j]:12.5g} {self.max_delta[j]:11.4g} "
                 f"{pct(cov):>7} {pct(vcov):>7} {self.width_ratio_vs_4sigma[j]:7.3f}  {','.join(notes)}"
+            )
+        if self.detector_holdout:
+            dh = self.detector_holdout
+            lines.append(
+                f"change detector on holdout demos: {dh['alarmed']}/{dh['episodes']} episodes alarmed "
+                f"(measured false-alarm rate {100 * dh['rate']:.0f} % per episode; the computed ARL assumes "
+                "independent frames)"
             )
         for w in self.warnings:
             lines.append(f"warning: {w}")
@@ -427,6 +438,7 @@ def calibrate(
             vcov_all = float(hdd.all(axis=1).mean())
 
     report = CalibrationReport(
+        holdout_episodes=[int(i) for i in hold_idx],
         n_episodes=n,
         n_cal_episodes=int(n_cal),
         n_holdout_episodes=int(len(hold_idx)),

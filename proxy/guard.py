@@ -537,7 +537,31 @@ def calibrate_contract(
     config = monitor_config_from_demos(episodes, contract)
     metadata = dict(contract.metadata)
     metadata["monitors"] = config.to_dict()
-    return dataclasses.replace(contract, metadata=metadata), report
+    contract = dataclasses.replace(contract, metadata=metadata)
+    report.detector_holdout = holdout_false_alarms(contract, [episodes[i] for i in report.holdout_episodes])
+    return contract, report
+
+
+def holdout_false_alarms(contract: Contract, episodes: Sequence[np.ndarray], chunk: int = 10) -> dict[str, Any] | None:
+    """The change detector replayed on (successful, in-distribution) episodes: how many alarm.
+
+    This is the detector's measured per-episode false-alarm rate. It is usually well above what the
+    computed ARL promises, because consecutive actions are not independent.
+    """
+    if not episodes:
+        return None
+    guard = SafetyGuard(contract, "monitor")
+    if guard.scorer is None:
+        return None
+    alarmed = 0
+    for ep in episodes:
+        guard.reset()
+        a = np.asarray(ep, dtype=np.float64)
+        fired = False
+        for start in range(0, a.shape[0], chunk):
+            fired |= guard.step(a[start:start + chunk])[1].alarm
+        alarmed += int(fired)
+    return {"episodes": len(episodes), "alarmed": alarmed, "rate": alarmed / len(episodes)}
 
 
 __all__ = [
@@ -547,5 +571,6 @@ __all__ = [
     "SafetyGuard",
     "WIRE_VIOLATION_LIMIT",
     "calibrate_contract",
+    "holdout_false_alarms",
     "monitor_config_from_demos",
 ]

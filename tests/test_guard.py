@@ -261,3 +261,17 @@ def test_skipping_observe_never_loses_a_chunk():
         b.enforce_chunk(c)  # observe() never called: the next call (or summary) catches up
     assert a.episode_metrics() == b.episode_metrics()
     assert a.summary() == b.summary()
+
+
+def test_calibration_measures_the_detectors_false_alarms_on_holdout_demos(guard_contract, demos):
+    from safecontract.proxy.guard import holdout_false_alarms
+
+    contract, report = guard_contract
+    dh = report.detector_holdout
+    assert dh is not None and dh["episodes"] == report.n_holdout_episodes == len(report.holdout_episodes)
+    again = holdout_false_alarms(contract, [demos[i] for i in report.holdout_episodes])
+    assert again == dh and 0 <= dh["alarmed"] <= dh["episodes"] and dh["rate"] == dh["alarmed"] / dh["episodes"]
+    assert "holdout demos" in report.format_table()
+    # Far-off "episodes" must alarm: the count is a real measurement, not a constant.
+    far = [np.tile(contract.upper + 10 * (contract.upper - contract.lower), (60, 1))] * 2
+    assert holdout_false_alarms(contract, far) == {"episodes": 2, "alarmed": 2, "rate": 1.0}
