@@ -48,6 +48,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--per-condition-selection", action="store_true",
                    help="also rank monitors on each enforced condition's episodes")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.add_argument("--no-rerun", action="store_true",
+                   help="do not record the proxies' Rerun view (default: DIR/recordings/<condition>-group<n>.rrd)")
     p.set_defaults(func=run)
 
 
@@ -62,7 +64,8 @@ def run(args: argparse.Namespace) -> int:
                            seed=args.seed, conditions=[c.strip() for c in args.conditions.split(",") if c.strip()],
                            demos=args.demos, exec_steps=args.exec_steps, workers=args.workers, ray=args.ray,
                            task_kwargs=task_kwargs, resamples=args.resamples, layout=args.layout,
-                           per_condition_selection=args.per_condition_selection, progress=not args.no_progress)
+                           per_condition_selection=args.per_condition_selection, progress=not args.no_progress,
+                           rerun=not args.no_rerun)
     try:
         results = run_experiment(cfg)
     except (ExperimentError, StackError) as exc:

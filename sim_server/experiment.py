@@ -97,6 +97,7 @@ class ExperimentConfig:
     layout: str = "auto"  # "shared" | "per-policy" | "auto" (see _plan_groups)
     per_condition_selection: bool = False
     progress: bool = True
+    rerun: bool = True  # each condition's proxy records DIR/recordings/<condition>-group<n>.rrd
 
     def validate(self) -> None:
         if self.task not in TASKS:
@@ -327,11 +328,19 @@ def _plan_groups(cfg: ExperimentConfig) -> list[list[str]]:
     return ([local] if local else []) + urls
 
 
-def _proxies(cfg: ExperimentConfig) -> dict[str, Any]:
+def _proxies(cfg: ExperimentConfig, recordings: Path | None = None, group: int = 0) -> dict[str, Any]:
+    """One proxy per condition; with `recordings`, each saves a Rerun recording of its sessions there
+    (open one with `rerun FILE.rrd`)."""
     from safecontract.sim_server.stack import ProxySpec
 
-    return {c: ProxySpec(mode=CONDITIONS[c], contract=CONTRACT_NAME, exec_steps=cfg.exec_steps)
-            for c in cfg.conditions}
+    def extra(c: str) -> tuple[str, ...]:
+        if recordings is None or not cfg.rerun:
+            return ()
+        recordings.mkdir(parents=True, exist_ok=True)
+        return ("--rerun", "save", str(recordings / f"{c}-group{group}.rrd"))
+
+    return {c: ProxySpec(mode=CONDITIONS[c], contract=CONTRACT_NAME, exec_steps=cfg.exec_steps,
+                         extra_args=extra(c)) for c in cfg.conditions}
 
 
 def _start_stack(cfg: ExperimentConfig, group: list[str], out: Path, db: Path, token: str, n: int) -> Any:
@@ -340,10 +349,11 @@ def _start_stack(cfg: ExperimentConfig, group: list[str], out: Path, db: Path, t
     from safecontract.sim_server.stack import LocalStack
 
     run_dir = out / "stack" / f"group{n}"
+    proxies = _proxies(cfg, out / "recordings", n)
     if is_url(group[0]):
-        stack = LocalStack(run_dir, upstream=group[0], proxies=_proxies(cfg), db_path=db, token=token)
+        stack = LocalStack(run_dir, upstream=group[0], proxies=proxies, db_path=db, token=token)
     else:
-        stack = LocalStack(run_dir, policies=group, proxies=_proxies(cfg), db_path=db, token=token,
+        stack = LocalStack(run_dir, policies=group, proxies=proxies, db_path=db, token=token,
                            policy_args=_policy_args(cfg))
     stack.start()
     return stack

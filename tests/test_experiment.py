@@ -123,6 +123,23 @@ def test_table_matches_episode_records(run_a: tuple[Path, dict[str, Any]]) -> No
         assert (out / fig).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
+def test_run_folder_reopens_in_the_dashboard_and_in_select(run_a: tuple[Path, dict[str, Any]]) -> None:
+    from safecontract.commands.select import load_body
+    from safecontract.dashboard.readback import read_recording
+
+    out, results = run_a
+    recordings = sorted((out / "recordings").glob("*.rrd"))
+    assert {p.name.split("-group")[0] for p in recordings} == {"none", "clip"}
+    for rec in recordings:
+        entities = read_recording(rec)
+        assert any("/sessions/" in e and "/actions" in e for e in entities), sorted(entities)[:10]
+    folders = sorted(d for d in out.iterdir() if (d / "none" / "episodes.jsonl").exists())
+    assert len(folders) == len(POLICIES) == len(results["policies"])
+    for folder in folders:
+        body = load_body(str(folder / "none"))  # what `safecontract select DIR/<policy>/none` reads
+        assert len(body["episodes"]) == 3 and all("actions" in e for e in body["episodes"])
+
+
 def test_same_command_same_table(run_a: tuple[Path, dict[str, Any]], tmp_path: Path) -> None:
     out_a, results_a = run_a
     results_b = run_experiment(_cfg(tmp_path / "b"))
