@@ -414,6 +414,11 @@ class SafetyGuard:
     def dim(self) -> int | None:
         return self._dim
 
+    @property
+    def next_chunk(self) -> int:
+        """The episode chunk index the next `step` / `enforce_chunk` / `hold` will report."""
+        return self._chunk_index + 1
+
     # ------------------------------------------------------------------ internals
     def _init_dim(self, dim: int) -> None:
         self._dim = dim

@@ -463,11 +463,13 @@ class Relay:
 
     def _fault(self, session: Session, t0: float, kind: str, message: str) -> tuple[bytes, dict[str, Any]]:
         """Trip the watchdog: latch, drop the upstream, raise fault + alarm, answer with a hold."""
+        chunk = session.guard.next_chunk  # the hold below is that chunk (the guard's per-episode index)
         fault = {
             "kind": kind,
             "message": message,
             "latched": True,
-            "chunk": session.chunks,
+            "chunk": chunk,
+            "session_chunks": session.chunks,
             "time": time.time(),
             "upstream": session.upstream_url,
         }
@@ -476,9 +478,9 @@ class Relay:
         self._drop(session.upstream)
         session.upstream = None
         log.error("session %s: upstream fault (%s): %s; holding until POST /v1/sessions/%s/reset", session.id, kind, message, session.id)
-        self.bus.publish("fault", session.id, {"chunk": session.chunks, "kind": kind, "message": message, "upstream": session.upstream_url})
+        self.bus.publish("fault", session.id, {"chunk": chunk, "kind": kind, "message": message, "upstream": session.upstream_url})
         self.bus.publish(
-            "alarm", session.id, {"chunk": session.chunks, "source": "fault", "detector": None, "message": f"{kind}: {message}"}
+            "alarm", session.id, {"chunk": chunk, "source": "fault", "detector": None, "message": f"{kind}: {message}"}
         )
         session.alarms += 1
         return self._hold_response(session, t0, fault, source="fault")
