@@ -30,7 +30,6 @@ import multiprocessing as mp
 import os
 import sys
 import tempfile
-import threading
 import time
 import warnings
 from pathlib import Path
@@ -44,46 +43,7 @@ H, D = 50, 14  # ALOHA-sized chunks (openpi's usual horizon)
 # The same echo upstream, demonstrations and request stream as the proxy benchmark, so the two
 # benchmarks measure the same workload.
 from safecontract.bench.proxy import _connect, _demos, _echo_server, _requests, _stats  # noqa: E402
-
-
-def _paced(url: str, reqs: list[dict], sessions: int, hz: float, duration: float) -> list[float]:
-    """``sessions`` robots, each sending one request per 1/hz s (phases spread), for ``duration`` s."""
-    period = 1.0 / hz
-    results: list[list[float]] = [[] for _ in range(sessions)]
-    errors: list[BaseException] = []
-    clients = [_connect(url) for _ in range(sessions)]
-    barrier = threading.Barrier(sessions)
-
-    def robot(i: int) -> None:
-        try:
-            c = clients[i]
-            c.infer(reqs[i])
-            barrier.wait()
-            next_t = time.perf_counter() + period * i / sessions
-            end = time.perf_counter() + duration
-            k = 0
-            while next_t < end:
-                delay = next_t - time.perf_counter()
-                if delay > 0:
-                    time.sleep(delay)
-                t0 = time.perf_counter()
-                c.infer(reqs[(i * 97 + k) % len(reqs)])
-                results[i].append((time.perf_counter() - t0) * 1e3)
-                next_t += period
-                k += 1
-        except BaseException as exc:  # reported after join
-            errors.append(exc)
-
-    threads = [threading.Thread(target=robot, args=(i,)) for i in range(sessions)]
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join()
-    for c in clients:
-        c._ws.close()
-    if errors:
-        raise RuntimeError(f"{len(errors)} robot sessions failed: {errors[0]!r}")
-    return [x for r in results for x in r]
+from safecontract.bench.proxy import paced_latencies as _paced  # noqa: E402
 
 
 def _proxy_child(upstream: str, contract_path: str, db: str, mode: str, exec_steps: int | None,

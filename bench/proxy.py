@@ -139,6 +139,11 @@ def sequential(direct_url: str, proxy_url: str, warm: list[dict], reqs: list[dic
 
 
 def concurrent(url: str, reqs: list[dict], sessions: int, hz: float, duration: float) -> dict[str, Any]:
+    return _stats(paced_latencies(url, reqs, sessions, hz, duration))
+
+
+def paced_latencies(url: str, reqs: list[dict], sessions: int, hz: float, duration: float) -> list[float]:
+    """Round-trip times (ms) of `sessions` robots, each paced at `hz` for `duration` s, phases spread."""
     period = 1.0 / hz
     results: list[list[float]] = [[] for _ in range(sessions)]
     errors: list[BaseException] = []
@@ -176,7 +181,7 @@ def concurrent(url: str, reqs: list[dict], sessions: int, hz: float, duration: f
         c._ws.close()
     if errors:
         raise RuntimeError(f"{len(errors)} robot sessions failed: {errors[0]!r}")
-    return _stats([x for r in results for x in r])
+    return [x for r in results for x in r]
 
 
 def run(args: argparse.Namespace) -> dict[str, Any]:

@@ -26,11 +26,13 @@ from safecontract.sim_server.runner import (
     EPISODE_DIR,
     INDEX_FILE,
     RunConfig,
+    _task_factory,
     normalize_ws_url,
     read_index,
     run_episode,
     summarize,
 )
+from safecontract.sim_server.runner import _write_run_json as _runner_write_run_json
 from safecontract.sim_server.tasks import make_task
 
 log = logging.getLogger(__name__)
@@ -68,11 +70,7 @@ def _episode(cfg_dict: dict[str, Any], index: int) -> tuple[dict[str, Any], byte
     cfg = RunConfig(**cfg_dict)
     key = json.dumps([cfg.task, cfg.task_kwargs], sort_keys=True)
 
-    def factory(meta: dict) -> Any:
-        kw = dict(cfg.task_kwargs)
-        if isinstance(meta, dict) and meta.get("obs_keys") and "obs_keys" not in kw:
-            kw["obs_keys"] = list(meta["obs_keys"])
-        return make_task(cfg.task, **kw)
+    factory = _task_factory(cfg.task, cfg.task_kwargs)
 
     with tempfile.TemporaryDirectory(prefix="safecontract-ray-") as tmp:
         rec, task = run_episode(_TASKS.get(key), normalize_ws_url(cfg.server), index, cfg.seed + index,
@@ -85,22 +83,8 @@ def _episode(cfg_dict: dict[str, Any], index: int) -> tuple[dict[str, Any], byte
 
 
 def _write_run_json(cfg: RunConfig, out: Path, extra: dict[str, Any]) -> None:
-    """run.json as the runner writes it (config, version, timestamps, extras), plus backend = ray."""
-    from safecontract._version import __version__
-    from safecontract.sim_server.runner import _json_safe
-
-    path = out / CONFIG_FILE
-    prev: dict[str, Any] = {}
-    if path.exists():
-        try:
-            prev = json.loads(path.read_text())
-        except json.JSONDecodeError:
-            prev = {}
-    body = {**prev, "config": _json_safe(asdict(cfg)), "version": __version__, "backend": "ray", **_json_safe(extra)}
-    body.setdefault("created", time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()))
-    tmp = path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(body, indent=2) + "\n")
-    os.replace(tmp, path)
+    """run.json exactly as the runner writes it, marked backend = ray."""
+    _runner_write_run_json(cfg, out, {**extra, "backend": "ray"})
 
 
 def run_ray(cfg: RunConfig, *, progress: bool = True, address: str | None = None) -> list[dict[str, Any]]:
