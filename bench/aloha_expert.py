@@ -27,8 +27,8 @@ _STATE: dict[str, Any] = {}  # per worker process: the env and the expert, reuse
 def _worker_pair(task: str, horizon: int) -> tuple[Any, Any, np.ndarray, np.ndarray]:
     key = (task, horizon)
     if _STATE.get("key") != key:
-        from safecontract.clients.policies.aloha_expert import AlohaExpert
-        from safecontract.sim_server.aloha import AlohaTask
+        from safecontract.sim_server.policies.aloha_expert import AlohaExpert
+        from safecontract.clients.aloha import AlohaTask
 
         if "task" in _STATE:
             _STATE["task"].close()
@@ -42,7 +42,7 @@ def _worker_pair(task: str, horizon: int) -> tuple[Any, Any, np.ndarray, np.ndar
 def run_episode(args: tuple[str, int, int, int | None]) -> dict[str, Any]:
     """One seeded episode -> JSON-safe record (seed, success, steps, wall_s, infer_ms, out_of_profile)."""
     task, seed, horizon, exec_steps = args
-    from safecontract.sim_server.demos import rollout_local
+    from safecontract.lab.demos import rollout_local
 
     env, policy, lower, upper = _worker_pair(task, horizon)
     ep = rollout_local(env, policy, seed, exec_steps=exec_steps)

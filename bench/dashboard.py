@@ -37,6 +37,8 @@ from typing import Any
 
 import numpy as np
 
+from safecontract.proxy.modes import MODES
+
 H, D = 50, 14  # ALOHA-sized chunks (openpi's usual horizon)
 
 
@@ -199,7 +201,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--duration", type=float, default=10.0, help="seconds per proxy (paced part)")
     p.add_argument("--rounds", type=int, default=4, help="alternating off/on rounds the paced duration is split into")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--mode", choices=["monitor", "clip", "scale", "reject"], default="clip")
+    p.add_argument("--mode", choices=MODES, default="clip")
     p.add_argument("--exec-steps", type=int, default=None, help="proxy --exec-steps (default: all 50)")
     p.add_argument("--outputs", nargs="+", choices=["web", "save"], default=["web", "save"], help="sink outputs when on")
     p.add_argument("--isolation", choices=["process", "thread"], default="process", help="RerunSink isolation")

@@ -36,6 +36,8 @@ from typing import Any
 
 import numpy as np
 
+from safecontract.proxy.modes import MODES
+
 H, D = 50, 14
 
 
@@ -45,7 +47,7 @@ def _echo_server(port_queue: Any) -> None:
 
     from websockets.asyncio.server import serve
 
-    from safecontract.clients import wire
+    from safecontract.wire import msgpack_numpy as wire
 
     async def handler(ws: Any) -> None:
         await ws.send(wire.packb({"policy": "echo", "action_horizon": H, "action_dim": D}))
@@ -269,7 +271,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--hz", type=float, default=10.0)
     p.add_argument("--duration", type=float, default=10.0, help="seconds per path (concurrent part)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--mode", choices=["monitor", "clip", "scale", "reject"], default="clip")
+    p.add_argument("--mode", choices=MODES, default="clip")
     p.add_argument("--exec-steps", type=int, default=None, help="proxy --exec-steps (default: all 50)")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     args = p.parse_args(argv)

@@ -1,1 +1,1 @@
-"""Policy-side code: the openpi wire codec, policy servers, scripted experts and fault profiles."""
+"""The robot side: simulated robots (PushT, ALOHA) as openpi robot clients, the episode runner and run folders."""

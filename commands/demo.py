@@ -1,9 +1,12 @@
-"""`safecontract demo`: the main job on embedded defaults (see sim_server/demo.py)."""
+"""`safecontract demo`: the main job on embedded defaults (see lab/demo.py)."""
 
 from __future__ import annotations
 
 import argparse
 from pathlib import Path
+
+from safecontract.clients.tasks import TASKS
+from safecontract.proxy.modes import MODES
 
 _DESCRIPTION = """\
 The main job, end to end, with nothing to configure: records PushT demonstrations with the scripted
@@ -30,12 +33,12 @@ examples:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    from safecontract.sim_server.demo import DEFAULT_PROFILES
+    from safecontract.lab.demo import DEFAULT_PROFILES
 
     p = sub.add_parser("demo", help="the main job: demos, calibration, proxy, episodes, monitor ranking",
                        description=_DESCRIPTION, epilog=_EPILOG,
                        formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--task", default="pusht", choices=("pusht", "aloha-transfer-cube", "aloha-insertion"),
+    p.add_argument("--task", default="pusht", choices=tuple(TASKS),
                    help="simulated task (default pusht). ALOHA calibrates a 14-D contract inside the MJCF "
                    "joint limits from scripted-expert demonstrations")
     p.add_argument("--episodes", type=int, default=12, help="episodes per profile (default 12)")
@@ -45,7 +48,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    f"server spec, or a LeRobot checkpoint folder (default: {', '.join(DEFAULT_PROFILES)})")
     p.add_argument("--policy-server", metavar="URL", default=None,
                    help="use your running PushT policy server (ws://HOST:PORT) instead of starting one")
-    p.add_argument("--mode", default="clip", choices=("monitor", "clip", "scale", "reject"),
+    p.add_argument("--mode", default="clip", choices=MODES,
                    help="the proxy's enforcement mode (default clip)")
     p.add_argument("--demos", type=int, default=20, dest="demo_episodes",
                    help="expert demonstrations to calibrate from (default 20; cached)")
@@ -73,7 +76,7 @@ def _rerun_outputs(given: list[str] | None) -> list[str]:
 def run(args: argparse.Namespace) -> int:
     import sys
 
-    from safecontract.sim_server.demo import TASK_PROFILES, DemoOptions, run_demo
+    from safecontract.lab.demo import TASK_PROFILES, DemoOptions, run_demo
 
     if args.episodes < 1 or args.workers < 1 or args.demo_episodes < 2:
         print("error: --episodes and --workers must be >= 1 and --demos >= 2", file=sys.stderr)

@@ -6,7 +6,9 @@ import argparse
 import logging
 import sys
 
-TASK_CHOICES = ("pusht", "aloha-transfer-cube", "aloha-insertion")
+from safecontract.clients.tasks import TASKS
+
+TASK_CHOICES = tuple(TASKS)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -54,9 +56,9 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from safecontract.sim_server.experiment import ExperimentConfig, ExperimentError, run_experiment
-    from safecontract.sim_server.report import render_table
-    from safecontract.sim_server.stack import StackError
+    from safecontract.lab.experiment import ExperimentConfig, ExperimentError, run_experiment
+    from safecontract.lab.report import render_table
+    from safecontract.lab.stack import StackError
 
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     task_kwargs = {} if args.max_steps is None else {"max_steps": args.max_steps}

@@ -85,8 +85,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     import logging
 
-    from safecontract.clients.policies import make_policy
-    from safecontract.clients.policy_server import serve
+    from safecontract.sim_server.policies import make_policy
+    from safecontract.sim_server.policy_server import serve
 
     logging.basicConfig(level=args.log_level, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     if not 0 <= args.port <= 65535:

@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 import sys
 
+from safecontract.clients.tasks import TASKS
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
@@ -19,7 +21,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         ),
         epilog="example: safecontract record-demos --task pusht --episodes 50 --seed 1000 --out demos/pusht.npz",
     )
-    p.add_argument("--task", default="pusht", choices=("pusht", "aloha-transfer-cube", "aloha-insertion"),
+    p.add_argument("--task", default="pusht", choices=tuple(TASKS),
                    help="task (default pusht)")
     p.add_argument("--episodes", type=int, default=50, help="episodes to run (default 50)")
     p.add_argument("--seed", type=int, default=1000,
@@ -35,7 +37,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from safecontract.sim_server.demos import record_demos
+    from safecontract.lab.demos import record_demos
 
     policy_kw = {"action_horizon": args.horizon} if args.horizon is not None else {}
     try:

@@ -32,7 +32,7 @@ def load_body(path: str) -> dict:
     """The select body from a JSON file, or built from a run folder's episode records."""
     p = Path(path)
     if p.is_dir():
-        from safecontract.sim_server.runfolder import select_body_from_run
+        from safecontract.clients.runfolder import select_body_from_run
 
         return select_body_from_run(p)
     try:

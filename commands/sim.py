@@ -6,7 +6,9 @@ import argparse
 import logging
 import sys
 
-TASK_CHOICES = ("pusht", "aloha-transfer-cube", "aloha-insertion")
+from safecontract.clients.tasks import TASKS
+
+TASK_CHOICES = tuple(TASKS)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -50,8 +52,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
-    from safecontract.sim_server.demos import save_demos
-    from safecontract.sim_server.runner import RunConfig, format_summary, load_episode, run as run_episodes, summarize
+    from safecontract.lab.demos import save_demos
+    from safecontract.clients.runner import RunConfig, format_summary, load_episode, run as run_episodes, summarize
 
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     out = args.out or f"runs/sim-{args.task}-seed{args.seed}"

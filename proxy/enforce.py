@@ -68,7 +68,7 @@ from safecontract.proxy.contract import Contract
 
 __all__ = ["MODES", "KINDS", "Violation", "EnforceResult", "Enforcer"]
 
-MODES = ("monitor", "clip", "scale", "reject")
+from safecontract.proxy.modes import MODES, check_mode  # noqa: E402  (the one home of the mode names)
 KINDS = ("bounds", "velocity", "acceleration", "jerk", "non_finite", "shape", "dtype")
 _KIND_ORDER = {k: i for i, k in enumerate(KINDS)}
 
@@ -260,8 +260,7 @@ class Enforcer:
     def __init__(self, contract: Contract, mode: str = "clip", executed_steps: int | None = None) -> None:
         if not isinstance(contract, Contract):
             raise ValueError(f"Enforcer needs a Contract, got {type(contract).__name__}")
-        if mode not in MODES:
-            raise ValueError(f"unknown enforcement mode {mode!r}; expected one of {MODES}")
+        check_mode(mode)
         if executed_steps is not None and (isinstance(executed_steps, bool) or int(executed_steps) != executed_steps
                                            or executed_steps < 1):
             raise ValueError(f"executed_steps must be a positive integer or None, got {executed_steps!r}")

@@ -1,1 +1,1 @@
-"""Simulated robots (PushT, ALOHA) that act as openpi robot clients; run folders, demo, experiments."""
+"""The policy side: openpi-protocol policy servers, scripted experts, fault profiles and LeRobot checkpoints."""

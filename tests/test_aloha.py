@@ -1,5 +1,5 @@
-"""ALOHA SimTask (sim_server/aloha.py), robot profile (sim_server/robot_profile.py) and the scripted
-expert (clients/policies/aloha_expert.py), on the real gym-aloha envs with rendering off."""
+"""ALOHA SimTask (clients/aloha.py), robot profile (clients/robot_profile.py) and the scripted
+expert (sim_server/policies/aloha_expert.py), on the real gym-aloha envs with rendering off."""
 
 from __future__ import annotations
 
@@ -14,10 +14,10 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import mujoco  # noqa: E402
 from gym_aloha.constants import ASSETS_DIR, START_ARM_POSE  # noqa: E402
 
-from safecontract.clients.policies.aloha_expert import ACTION_SPAN, AlohaExpert  # noqa: E402
-from safecontract.clients.policies.base import PolicyInputError  # noqa: E402
-from safecontract.sim_server.aloha import AlohaTask, sim_state_layout  # noqa: E402
-from safecontract.sim_server.robot_profile import (  # noqa: E402
+from safecontract.sim_server.policies.aloha_expert import ACTION_SPAN, AlohaExpert  # noqa: E402
+from safecontract.sim_server.policies.base import PolicyInputError  # noqa: E402
+from safecontract.clients.aloha import AlohaTask, sim_state_layout  # noqa: E402
+from safecontract.clients.robot_profile import (  # noqa: E402
     aloha_robot_profile,
     load_robot_profile,
     write_robot_profile,
@@ -150,8 +150,8 @@ def test_one_seeded_reset_and_same_seed_same_state(cube_task: AlohaTask) -> None
 
 
 def test_wire_observation_layout(insertion_task: AlohaTask) -> None:
-    from safecontract.clients.policies.base import ChunkPolicy
-    from safecontract.sim_server.tasks import SimTask
+    from safecontract.sim_server.policies.base import ChunkPolicy
+    from safecontract.clients.tasks import SimTask
 
     assert isinstance(insertion_task, SimTask) and isinstance(AlohaExpert(), ChunkPolicy)
     assert insertion_task.name == "aloha-insertion" and insertion_task.max_steps == 300
@@ -232,7 +232,7 @@ def test_rendering_off_skips_the_cameras_and_patch_is_reversible(cube_task: Aloh
 
 
 def test_rendering_on_gives_a_shadow_free_top_image() -> None:
-    from safecontract.sim_server.tasks import make_task
+    from safecontract.clients.tasks import make_task
 
     # Through the factory, the way the runner builds it from a policy's metadata obs_keys.
     task = make_task("aloha-transfer-cube", obs_keys=["observation.state", "observation.images.top"],
@@ -278,7 +278,7 @@ def test_expert_through_the_policy_server_matches_in_process(cube_task: AlohaTas
     from openpi_client.action_chunk_broker import ActionChunkBroker
     from openpi_client.websocket_client_policy import WebsocketClientPolicy
 
-    from safecontract.clients.policy_server import PolicyServerThread
+    from safecontract.sim_server.policy_server import PolicyServerThread
 
     seed, horizon, k = 8, 20, 10
     info_local, actions_local, _ = _episode(cube_task, AlohaExpert(action_horizon=horizon), seed, k)

@@ -27,7 +27,8 @@ def test_public_api_imports_with_numpy_and_scipy_only() -> None:
     assert not leaked, f"guard core imported {leaked}"
     assert "numpy" in mods and "scipy" in mods
     assert not any(m.startswith("safecontract.proxy.service") for m in mods)
-    assert not any(m.startswith(("safecontract.clients", "safecontract.sim_server", "safecontract.dashboard"))
+    assert not any(m.startswith(("safecontract.clients", "safecontract.sim_server", "safecontract.lab",
+                                 "safecontract.wire", "safecontract.dashboard"))
                    for m in mods)
 
 

@@ -24,7 +24,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 from safecontract.proxy.guard import calibrate_contract
 from safecontract.proxy.select import select_monitors
 from safecontract.proxy.stats import fisher_exact_p
-from safecontract.sim_server.experiment import (
+from safecontract.lab.experiment import (
     ExperimentConfig,
     ExperimentError,
     analyze_experiment,
@@ -35,9 +35,9 @@ from safecontract.sim_server.experiment import (
     replay_alarms,
     run_experiment,
 )
-from safecontract.sim_server.report import render_table
-from safecontract.sim_server.runfolder import select_body_from_run
-from safecontract.sim_server.runner import read_index
+from safecontract.lab.report import render_table
+from safecontract.clients.runfolder import select_body_from_run
+from safecontract.clients.runner import read_index
 
 POLICIES = ["pusht-expert+spike:p=0.01", "pusht-expert+noise:sigma=25"]
 

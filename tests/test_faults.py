@@ -7,9 +7,9 @@ import time
 import numpy as np
 import pytest
 
-from safecontract.clients.policies import make_policy
-from safecontract.clients.policies.base import PolicyDisconnect, SinePolicy
-from safecontract.clients.policies.faults import FAULTS, FaultedPolicy, FaultSpec, format_fault_specs, parse_fault_specs
+from safecontract.sim_server.policies import make_policy
+from safecontract.sim_server.policies.base import PolicyDisconnect, SinePolicy
+from safecontract.sim_server.policies.faults import FAULTS, FaultedPolicy, FaultSpec, format_fault_specs, parse_fault_specs
 
 H, D = 16, 3
 
@@ -251,13 +251,13 @@ def test_make_policy_options_and_errors(tmp_path) -> None:
     with pytest.raises(ValueError, match="unknown policy"):
         make_policy("no-such-policy")
     with pytest.raises(ValueError, match="not available"):
-        make_policy("safecontract.clients.policies.no_such_module:Policy")
+        make_policy("safecontract.sim_server.policies.no_such_module:Policy")
     with pytest.raises(ValueError, match="did not build a ChunkPolicy"):
         make_policy("collections:OrderedDict")
-    own = make_policy("safecontract.clients.policies.base:HoldPolicy", action_dim=2, horizon=3, value=1.0)
+    own = make_policy("safecontract.sim_server.policies.base:HoldPolicy", action_dim=2, horizon=3, value=1.0)
     assert np.array_equal(own.infer({}), np.ones((3, 2)))
     # The longest existing-path prefix is the base, so a folder named with '+' still parses.
-    from safecontract.clients.policies import split_policy_spec
+    from safecontract.sim_server.policies import split_policy_spec
 
     folder = tmp_path / "ckpt+v2"
     folder.mkdir()
@@ -266,7 +266,7 @@ def test_make_policy_options_and_errors(tmp_path) -> None:
 
 
 def test_scripted_test_policies_and_helpers() -> None:
-    from safecontract.clients.policies.base import HoldPolicy, PolicyInputError, as_chunk, make_metadata
+    from safecontract.sim_server.policies.base import HoldPolicy, PolicyInputError, as_chunk, make_metadata
 
     sine = SinePolicy(action_dim=2, horizon=30, period=30.0, amplitude=[1.0, 2.0], center=0.0)
     sine.reset(4)

@@ -10,10 +10,10 @@ import pytest
 import torch
 from openpi_client.websocket_client_policy import WebsocketClientPolicy
 
-from safecontract.clients.policies import make_policy
-from safecontract.clients.policies.base import PolicyInputError
-from safecontract.clients.policies.lerobot_policy import TINY_KINDS, LeRobotPolicy, make_tiny_lerobot_checkpoint
-from safecontract.clients.policy_server import PolicyServerThread
+from safecontract.sim_server.policies import make_policy
+from safecontract.sim_server.policies.base import PolicyInputError
+from safecontract.sim_server.policies.lerobot_policy import TINY_KINDS, LeRobotPolicy, make_tiny_lerobot_checkpoint
+from safecontract.sim_server.policy_server import PolicyServerThread
 
 torch.set_num_threads(1)
 

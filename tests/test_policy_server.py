@@ -21,10 +21,10 @@ from openpi_client.websocket_client_policy import WebsocketClientPolicy
 from websockets.exceptions import ConnectionClosed, InvalidStatus
 
 from safecontract.cli import build_parser
-from safecontract.clients.policies import make_policy
-from safecontract.clients.policies.base import PolicyInputError, SinePolicy, make_metadata
-from safecontract.clients.policy_server import PolicyServerThread
-from safecontract.clients.wire import WireLimits, packb, unpackb
+from safecontract.sim_server.policies import make_policy
+from safecontract.sim_server.policies.base import PolicyInputError, SinePolicy, make_metadata
+from safecontract.sim_server.policy_server import PolicyServerThread
+from safecontract.wire.msgpack_numpy import WireLimits, packb, unpackb
 
 H, D = 10, 3
 REPO = Path(__file__).resolve().parents[1]
@@ -294,8 +294,8 @@ def test_cli_serves_until_sigterm() -> None:
 def test_a_factory_gives_every_connection_its_own_policy_and_routes_select_by_path():
     from openpi_client.websocket_client_policy import WebsocketClientPolicy
 
-    from safecontract.clients.policies import make_policy
-    from safecontract.clients.policy_server import PolicyServerThread
+    from safecontract.sim_server.policies import make_policy
+    from safecontract.sim_server.policy_server import PolicyServerThread
 
     made: list[object] = []
 

@@ -9,16 +9,16 @@ import numpy as np
 import pytest
 
 from safecontract.cli import main as cli_main
-from safecontract.clients.policies.pusht_expert import (
+from safecontract.sim_server.policies.pusht_expert import (
     PushTExpert,
     PushTPlanner,
     block_pose_from_keypoints,
     make_contacts,
 )
 from safecontract.formats import load_episodes
-from safecontract.sim_server.demos import record_demos, rollout_local, save_demos
-from safecontract.sim_server.pusht import PushTTask
-from safecontract.sim_server.tasks import SimTask, make_task
+from safecontract.lab.demos import record_demos, rollout_local, save_demos
+from safecontract.clients.pusht import PushTTask
+from safecontract.clients.tasks import SimTask, make_task
 
 
 @pytest.fixture(scope="module")

@@ -23,9 +23,9 @@ from websockets.exceptions import ConnectionClosed
 from websockets.sync.server import serve
 
 from safecontract.cli import main as cli_main
-from safecontract.clients.policies.pusht_expert import PushTExpert
+from safecontract.sim_server.policies.pusht_expert import PushTExpert
 from safecontract.formats import load_episodes
-from safecontract.sim_server.runner import RunConfig, load_episode, post_outcome, read_index, run, summarize
+from safecontract.clients.runner import RunConfig, load_episode, post_outcome, read_index, run, summarize
 
 
 class HoldPolicy:
@@ -238,7 +238,7 @@ def test_sim_cli_with_save_demos(tmp_path, policy_server, capsys) -> None:
 
 def test_against_the_project_policy_server(tmp_path) -> None:
     """The runner + the real openpi-client against safecontract's own policy server."""
-    from safecontract.clients.policy_server import PolicyServerThread
+    from safecontract.sim_server.policy_server import PolicyServerThread
 
     with PolicyServerThread(PushTExpert(8)) as srv:
         recs = run(RunConfig(task="pusht", server=f"127.0.0.1:{srv.port}", episodes=1, seed=0,

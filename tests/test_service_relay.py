@@ -556,8 +556,8 @@ def test_a_contract_name_not_stored_yet_refuses_robots_until_it_is_stored(upstre
 
 
 def test_the_robot_path_is_forwarded_to_the_upstream(tmp_path) -> None:
-    from safecontract.clients.policies import make_policy
-    from safecontract.clients.policy_server import PolicyServerThread
+    from safecontract.sim_server.policies import make_policy
+    from safecontract.sim_server.policy_server import PolicyServerThread
 
     def sine():
         return make_policy("sine", horizon=H, action_dim=D)

@@ -10,7 +10,7 @@ import httpx
 import numpy as np
 import pytest
 
-from safecontract.clients import wire
+from safecontract.wire import msgpack_numpy as wire
 from safecontract.proxy.contract import Contract
 from safecontract.proxy.service.config import ProxyConfig
 from safecontract.proxy.service.server import ProxyServer
@@ -116,7 +116,7 @@ def test_calibrate_from_json_stores_a_new_version(http) -> None:
 
 def test_calibrate_accepts_record_demos_files_and_stores_monitor_thresholds(http, tmp_path) -> None:
     # `safecontract record-demos --out x.json` writes extra keys per episode (seed, success, ...).
-    from safecontract.sim_server.demos import save_demos
+    from safecontract.lab.demos import save_demos
 
     eps = demo_episodes(seed=9)
     path = save_demos(tmp_path / "demos.json", eps, [{"seed": i, "success": True, "steps": len(e)} for i, e in enumerate(eps)])

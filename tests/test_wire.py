@@ -17,7 +17,7 @@ from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 from openpi_client import msgpack_numpy as openpi
 
-from safecontract.clients.wire import DEFAULT_LIMITS, DecodeError, WireLimits, is_supported_dtype, packb, unpackb
+from safecontract.wire.msgpack_numpy import DEFAULT_LIMITS, DecodeError, WireLimits, is_supported_dtype, packb, unpackb
 
 NUMERIC = [f"{o}{c}" for o in "<>" for c in ("i2", "i4", "i8", "u2", "u4", "u8", "f2", "f4", "f8")]
 NUMERIC += ["|b1", "|i1", "|u1"]

@@ -48,7 +48,7 @@ from fastapi.responses import JSONResponse, PlainTextResponse, Response
 from pydantic import BaseModel, ConfigDict, Field, StrictBool, StrictInt, field_validator
 
 from safecontract._version import __version__
-from safecontract.clients import wire
+from safecontract.wire import msgpack_numpy as wire
 from safecontract.proxy.contract import Contract
 from safecontract.proxy.service.auth import NO_TOKEN_MESSAGE, AuthResult, Authenticator
 from safecontract.proxy.service.config import ProxyConfig, is_loopback

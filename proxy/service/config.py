@@ -9,7 +9,7 @@ from pathlib import Path
 
 TOKEN_ENV = "SAFECONTRACT_TOKEN"
 DB_ENV = "SAFECONTRACT_DB"
-MODES: tuple[str, ...] = ("monitor", "clip", "scale", "reject")
+from safecontract.proxy.modes import MODES  # noqa: E402,F401  (re-exported for the service)
 
 
 def default_db_path() -> Path:

@@ -10,7 +10,7 @@ Per robot connection (``Relay.handle``):
    HTTP 503 (a robot must never start moving on proxy-invented actions).
 3. Send the upstream's metadata plus ``"safety": {session_id, contract, contract_version, mode,
    proxy_version, exec_steps, upstream_timeout_s, monitor_only[, warning]}``.
-4. Strict one-in/one-out. Each robot frame is validated with ``safecontract.clients.wire.unpackb``;
+4. Strict one-in/one-out. Each robot frame is validated with ``safecontract.wire.msgpack_numpy.unpackb``;
    a malformed one gets a short text frame and close 1011 (only that connection). Valid frames are
    forwarded **byte for byte**. The upstream's answer is validated, ``SafetyGuard.step`` runs on
    ``actions``, and the robot receives the upstream's dict with ``actions`` replaced by the enforced
@@ -52,7 +52,7 @@ from websockets.asyncio.client import ClientConnection, connect
 from websockets.protocol import State
 
 from safecontract._version import __version__
-from safecontract.clients import wire
+from safecontract.wire import msgpack_numpy as wire
 from safecontract.proxy.contract import Contract
 from safecontract.proxy.guard import SafetyGuard
 from safecontract.proxy.service.auth import AuthResult, Authenticator

@@ -32,6 +32,8 @@ from typing import Any
 
 import numpy as np
 
+from safecontract.wire.json_safe import json_safe
+
 from safecontract.proxy.service.events import Event, EventBus, Subscription, EVENT_KINDS
 
 log = logging.getLogger("safecontract.proxy.store")
@@ -79,29 +81,8 @@ CREATE TABLE IF NOT EXISTS sessions (
 
 
 def to_jsonable(obj: Any, *, max_array: int = 4096) -> Any:
-    """Strict-JSON-safe copy: NaN/Inf -> None, ndarray -> list (or a summary if huge), bytes -> len.
-
-    Starlette's JSONResponse refuses NaN (allow_nan=False), and violation values can be NaN.
-    """
-    if obj is None or isinstance(obj, (bool, str)):
-        return obj
-    if isinstance(obj, int):
-        return obj
-    if isinstance(obj, float):
-        return obj if math.isfinite(obj) else None
-    if isinstance(obj, dict):
-        return {str(k if not isinstance(k, bytes) else k.decode("utf-8", "replace")): to_jsonable(v, max_array=max_array) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [to_jsonable(v, max_array=max_array) for v in obj]
-    if isinstance(obj, np.ndarray):
-        if obj.dtype.kind in "biuf" and obj.size <= max_array:
-            return to_jsonable(obj.tolist(), max_array=max_array)
-        return {"ndarray": {"shape": list(obj.shape), "dtype": obj.dtype.str}}
-    if isinstance(obj, np.generic):
-        return to_jsonable(obj.item(), max_array=max_array)
-    if isinstance(obj, (bytes, bytearray, memoryview)):
-        return {"bytes": len(obj)}
-    return str(obj)
+    """Strict-JSON-safe copy (NaN/Inf -> None, big arrays summarised): Starlette refuses NaN."""
+    return json_safe(obj, max_array=max_array)
 
 
 def dumps(obj: Any) -> str:

@@ -27,6 +27,8 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
+from safecontract.wire.json_safe import json_safe
+
 __all__ = [
     "ChunkPolicy",
     "HoldPolicy",
@@ -69,16 +71,8 @@ class ChunkPolicy(Protocol):
 
 
 def to_jsonable(value: Any) -> Any:
-    """Convert numpy scalars/arrays and tuples inside `value` to JSON-safe builtins."""
-    if isinstance(value, np.ndarray):
-        return value.tolist()
-    if isinstance(value, np.generic):
-        return value.item()
-    if isinstance(value, Mapping):
-        return {str(k): to_jsonable(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [to_jsonable(v) for v in value]
-    return value
+    """Metadata-safe builtins (msgpack carries NaN/Inf, so they are kept)."""
+    return json_safe(value, keep_nonfinite=True)
 
 
 def make_metadata(policy: str, action_dim: int, action_horizon: int, obs_keys: Sequence[str] = (),

@@ -2,7 +2,7 @@
 
 A SimTask wraps one simulated robot. Its observations are what goes on the wire to the policy
 server (str keys, numpy values); its actions are (D,) arrays in env units. Implementations live in
-``sim_server/pusht.py`` and ``sim_server/aloha.py`` and are imported lazily, so asking for PushT
+``clients/pusht.py`` and ``clients/aloha.py`` and are imported lazily, so asking for PushT
 never imports MuJoCo and vice versa.
 """
 
@@ -11,7 +11,10 @@ from __future__ import annotations
 import importlib
 from typing import Any, Protocol, runtime_checkable
 
-import numpy as np
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    import numpy as np
 
 
 @runtime_checkable
@@ -38,11 +41,11 @@ class SimTask(Protocol):
         ...
 
 
-# name -> (module, class, fixed constructor kwargs)
+# The one home of the task names: name -> (module, class, fixed constructor kwargs).
 TASKS: dict[str, tuple[str, str, dict[str, Any]]] = {
-    "pusht": ("safecontract.sim_server.pusht", "PushTTask", {}),
-    "aloha-transfer-cube": ("safecontract.sim_server.aloha", "AlohaTask", {"task": "aloha-transfer-cube"}),
-    "aloha-insertion": ("safecontract.sim_server.aloha", "AlohaTask", {"task": "aloha-insertion"}),
+    "pusht": ("safecontract.clients.pusht", "PushTTask", {}),
+    "aloha-transfer-cube": ("safecontract.clients.aloha", "AlohaTask", {"task": "aloha-transfer-cube"}),
+    "aloha-insertion": ("safecontract.clients.aloha", "AlohaTask", {"task": "aloha-insertion"}),
 }
 
 

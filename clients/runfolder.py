@@ -11,7 +11,7 @@ from typing import Any
 
 import numpy as np
 
-from safecontract.sim_server.runner import load_episode, read_index
+from safecontract.clients.runner import load_episode, read_index
 
 
 def select_body_from_run(

@@ -20,17 +20,17 @@ import re
 from collections.abc import Sequence
 from typing import Any
 
-from safecontract.clients.policies.base import ChunkPolicy, HoldPolicy, SinePolicy
+from safecontract.sim_server.policies.base import ChunkPolicy, HoldPolicy, SinePolicy
 
 __all__ = ["POLICY_REGISTRY", "ChunkPolicy", "HoldPolicy", "SinePolicy", "make_policy", "policy_names",
            "split_policy_spec"]
 
 # name -> "module:Class". Values are import paths so unfinished modules never break other names.
 POLICY_REGISTRY: dict[str, str] = {
-    "sine": "safecontract.clients.policies.base:SinePolicy",
-    "hold": "safecontract.clients.policies.base:HoldPolicy",
-    "pusht-expert": "safecontract.clients.policies.pusht_expert:PushTExpert",
-    "aloha-expert": "safecontract.clients.policies.aloha_expert:AlohaExpert",
+    "sine": "safecontract.sim_server.policies.base:SinePolicy",
+    "hold": "safecontract.sim_server.policies.base:HoldPolicy",
+    "pusht-expert": "safecontract.sim_server.policies.pusht_expert:PushTExpert",
+    "aloha-expert": "safecontract.sim_server.policies.aloha_expert:AlohaExpert",
 }
 
 _IMPORT_PATH_RE = re.compile(r"[A-Za-z_][\w.]*:[A-Za-z_]\w*")
@@ -121,7 +121,7 @@ def make_policy(spec: str, *, faults: str | Sequence[str] | None = None, seed: i
         factory = _import(POLICY_REGISTRY[base_spec])
         policy = _construct_with_optional_seed(factory, base_spec, options, options_with_seed)
     elif os.path.isdir(os.path.expanduser(base_spec)) or _HUB_ID_RE.fullmatch(base_spec):
-        from safecontract.clients.policies.lerobot_policy import LeRobotPolicy
+        from safecontract.sim_server.policies.lerobot_policy import LeRobotPolicy
 
         policy = _construct(LeRobotPolicy, base_spec, {"path_or_id": base_spec, **options_with_seed})
     elif _IMPORT_PATH_RE.fullmatch(base_spec):
@@ -139,7 +139,7 @@ def make_policy(spec: str, *, faults: str | Sequence[str] | None = None, seed: i
     if faults:
         fault_items += [faults] if isinstance(faults, str) else list(faults)
     if fault_items:
-        from safecontract.clients.policies.faults import FaultedPolicy
+        from safecontract.sim_server.policies.faults import FaultedPolicy
 
         policy = FaultedPolicy(policy, fault_items, seed=seed or 0, executed_steps=executed_steps)
     elif executed_steps is not None and executed_steps < 1:

@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from safecontract.sim_server.tasks import SimTask
+from safecontract.clients.tasks import SimTask
 
 
 @dataclass
@@ -161,17 +161,17 @@ _POLICIES: dict[str, str] = {"pusht": "pusht-expert", "aloha-transfer-cube": "al
 def _local_pair(task_name: str, policy_spec: str | None, policy_kw: dict[str, Any],
                 task_kw: dict[str, Any] | None = None) -> tuple[SimTask, Any]:
     """(task, expert policy) built in-process. Only scripted experts are supported here."""
-    from safecontract.sim_server.tasks import make_task
+    from safecontract.clients.tasks import make_task
 
     spec = policy_spec or _POLICIES.get(task_name)
     if spec == "pusht-expert":
-        from safecontract.clients.policies.pusht_expert import PushTExpert
+        from safecontract.sim_server.policies.pusht_expert import PushTExpert
 
         policy = PushTExpert(**policy_kw)
     elif spec:
         # Other experts come from the policy factory of DESIGN.md (clients.policies.make_policy).
         try:
-            from safecontract.clients.policies import make_policy  # type: ignore[attr-defined]
+            from safecontract.sim_server.policies import make_policy  # type: ignore[attr-defined]
         except ImportError as exc:
             raise ValueError(f"no in-process policy {spec!r} for task {task_name!r}: {exc}") from exc
         # Task-specific experts (e.g. AlohaExpert(task=...)) need the task; the factory passes

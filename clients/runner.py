@@ -40,7 +40,8 @@ from typing import Any
 
 import numpy as np
 
-from safecontract.sim_server.tasks import SimTask, make_task
+from safecontract.clients.tasks import SimTask, make_task
+from safecontract.wire.json_safe import json_safe
 
 log = logging.getLogger(__name__)
 
@@ -89,23 +90,6 @@ def normalize_ws_url(url: str) -> str:
     return u
 
 
-def _json_safe(x: Any) -> Any:
-    """Builtins only (for JSON records): arrays -> lists, numpy scalars -> Python, NaN -> None."""
-    if isinstance(x, dict):
-        return {str(k): _json_safe(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_json_safe(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return _json_safe(x.tolist())
-    if isinstance(x, np.generic):
-        return _json_safe(x.item())
-    if isinstance(x, float) and not math.isfinite(x):
-        return None
-    if isinstance(x, bytes):
-        return x.decode("utf-8", "replace")
-    return x
-
-
 # ---------------------------------------------------------------------------------------------
 # Outcome reporting to the proxy's REST API
 # ---------------------------------------------------------------------------------------------
@@ -129,7 +113,7 @@ def post_outcome(api_base: str, session_id: str, outcome: dict[str, Any], timeou
     A 404 (endpoint or session unknown), a 401 and network errors are logged once and return False.
     """
     url = f"{api_base.rstrip('/')}/v1/sessions/{urllib.parse.quote(str(session_id), safe='')}/outcome"
-    data = json.dumps(_json_safe(outcome)).encode()
+    data = json.dumps(json_safe(outcome)).encode()
     headers = {"Content-Type": "application/json"}
     token = token or os.environ.get("SAFECONTRACT_TOKEN")
     if token:
@@ -193,9 +177,9 @@ class _SafetyTally:
                 if isinstance(v, dict) and "kind" in v:
                     self.violations[str(v["kind"])] += 1
         if isinstance(report.get("detector"), dict):
-            self.last_detector = _json_safe(report["detector"])
+            self.last_detector = json_safe(report["detector"])
         if isinstance(report.get("monitors"), dict):
-            self.last_monitors = _json_safe(report["monitors"])
+            self.last_monitors = json_safe(report["monitors"])
 
     def to_dict(self) -> dict[str, Any]:
         return {"chunks": self.chunks, "holds": self.holds, "alarms": self.alarms,
@@ -313,7 +297,7 @@ def run_episode(task: SimTask, url: str, index: int, seed: int, *, exec_steps: i
             record["outcome_posted"] = answer is not None
             proxy_session = (answer or {}).get("session")
             if isinstance(proxy_session, dict):
-                record["proxy_session"] = _json_safe(proxy_session)
+                record["proxy_session"] = json_safe(proxy_session)
         if client is not None:
             ws = getattr(client, "_ws", None)  # openpi-client 0.1.2 has no close(); close the socket
             try:
@@ -348,7 +332,7 @@ def run_episode(task: SimTask, url: str, index: int, seed: int, *, exec_steps: i
     np.savez_compressed(tmp, **arrays_out)
     os.replace(tmp, out_dir / rel)  # atomic: a reader never sees a half-written episode
     record["npz"] = rel
-    return _json_safe(record), task
+    return json_safe(record), task
 
 
 # ---------------------------------------------------------------------------------------------
@@ -458,7 +442,7 @@ def _write_run_json(cfg: RunConfig, out: Path, extra: dict[str, Any]) -> None:
             prev = json.loads(path.read_text())
         except json.JSONDecodeError:
             prev = {}
-    body = {**prev, "config": _json_safe(asdict(cfg)), "version": __version__, **_json_safe(extra)}
+    body = {**prev, "config": json_safe(asdict(cfg)), "version": __version__, **json_safe(extra)}
     body.setdefault("created", time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()))
     tmp = path.with_suffix(".json.tmp")
     tmp.write_text(json.dumps(body, indent=2) + "\n")

@@ -21,7 +21,7 @@ from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
-from safecontract.sim_server.runner import (
+from safecontract.clients.runner import (
     CONFIG_FILE,
     EPISODE_DIR,
     INDEX_FILE,
@@ -32,8 +32,8 @@ from safecontract.sim_server.runner import (
     run_episode,
     summarize,
 )
-from safecontract.sim_server.runner import _write_run_json as _runner_write_run_json
-from safecontract.sim_server.tasks import make_task
+from safecontract.clients.runner import _write_run_json as _runner_write_run_json
+from safecontract.clients.tasks import make_task
 
 log = logging.getLogger(__name__)
 

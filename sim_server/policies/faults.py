@@ -45,7 +45,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from safecontract.clients.policies.base import ChunkPolicy, PolicyDisconnect, as_chunk
+from safecontract.sim_server.policies.base import ChunkPolicy, PolicyDisconnect, as_chunk
 
 __all__ = [
     "FAULTS",

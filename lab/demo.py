@@ -10,7 +10,7 @@
    violations by kind, holds, alarms and the monitor ranking;
 6. writes everything to a run folder and stops every process, also on Ctrl-C.
 
-The fault profiles are **synthetic** transformations of the expert's chunks (clients/policies/faults.py),
+The fault profiles are **synthetic** transformations of the expert's chunks (sim_server/policies/faults.py),
 chosen so the demo shows successes and failures of different kinds; none of them is a model of a real
 policy architecture.
 """
@@ -26,6 +26,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from safecontract.wire.json_safe import json_safe
 
 #: Default synthetic fault profiles of the demo per task (spec -> what it imitates).
 TASK_PROFILES: dict[str, dict[str, str]] = {
@@ -50,7 +52,7 @@ def task_envelope(task: str) -> dict[str, Any]:
     """The hard envelope calibration may never exceed: PushT's workspace, ALOHA's MJCF joint limits."""
     if task == "pusht":
         return {"lower": [0.0, 0.0], "upper": [512.0, 512.0], "joint_names": ["x", "y"], "source": "env"}
-    from safecontract.sim_server.robot_profile import aloha_robot_profile
+    from safecontract.clients.robot_profile import aloha_robot_profile
 
     prof = aloha_robot_profile(task.removeprefix("aloha-"))
     return {"lower": prof["lower"], "upper": prof["upper"], "joint_names": prof["joint_names"], "source": prof["source"]}
@@ -83,7 +85,7 @@ def cache_dir(opts: DemoOptions) -> Path:
 def demonstrations(opts: DemoOptions, say) -> tuple[list[np.ndarray], Path, bool]:
     """Expert demos for calibration: loaded from the cache, or recorded (and cached) now."""
     from safecontract.formats import load_episodes
-    from safecontract.sim_server.demos import record_demos
+    from safecontract.lab.demos import record_demos
 
     path = cache_dir(opts) / "demos" / f"{opts.task}-expert-n{opts.demo_episodes}-seed{opts.demo_seed}.npz"
     if path.exists():
@@ -100,12 +102,12 @@ def _slug(spec: str) -> str:
 
 
 def run_demo(opts: DemoOptions) -> int:
-    from safecontract.clients.wire import packb
+    from safecontract.wire.msgpack_numpy import packb
     from safecontract.proxy.calibrate import CalibrationReport
     from safecontract.proxy.select import format_ranking_table
-    from safecontract.sim_server.runfolder import select_body_from_run
-    from safecontract.sim_server.runner import RunConfig, run, summarize
-    from safecontract.sim_server.stack import LocalStack, ProxySpec
+    from safecontract.clients.runfolder import select_body_from_run
+    from safecontract.clients.runner import RunConfig, run, summarize
+    from safecontract.lab.stack import LocalStack, ProxySpec
 
     t_start = time.perf_counter()
     out = Path(opts.out or Path("runs") / time.strftime("demo-%Y%m%d-%H%M%S")).resolve()
@@ -146,7 +148,7 @@ def run_demo(opts: DemoOptions) -> int:
         stack = LocalStack(out, upstream=opts.policy_server, proxies=proxies)
     else:
         stack = LocalStack(out, policies=opts.profiles, proxies=proxies)
-    results: dict[str, Any] = {"options": _jsonable(asdict(opts)), "profiles": {}}
+    results: dict[str, Any] = {"options": json_safe(asdict(opts)), "profiles": {}}
     with stack:
         say(f"policy server: {stack.upstream}   proxy: {stack.api(opts.mode)} (mode {opts.mode})   logs: {stack.log_dir}")
         if any(r.partition("=")[0] == "web" for r in opts.rerun):
@@ -205,7 +207,7 @@ def run_demo(opts: DemoOptions) -> int:
         results["sessions"] = len(sessions.get("sessions", sessions)) if isinstance(sessions, dict) else len(sessions)
 
     results["wall_s"] = time.perf_counter() - t_start
-    (out / "summary.json").write_text(json.dumps(_jsonable(results), indent=2))
+    (out / "summary.json").write_text(json.dumps(json_safe(results), indent=2))
     say(format_demo_summary(results, format_ranking_table))
     say(f"\nrun folder: {out}")
     if (out / "rerun.rrd").exists():
@@ -266,18 +268,6 @@ def _short_error(err: str | None) -> str:
         except (ValueError, AttributeError):
             pass
     return err
-
-
-def _jsonable(x: Any) -> Any:
-    if isinstance(x, dict):
-        return {str(k): _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, Path):
-        return str(x)
-    if isinstance(x, np.generic):
-        return x.item()
-    return x
 
 
 __all__: Sequence[str] = ("DEFAULT_PROFILES", "TASK_PROFILES", "DemoOptions", "run_demo", "task_envelope")

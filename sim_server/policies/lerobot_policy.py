@@ -36,7 +36,7 @@ from typing import Any
 
 import numpy as np
 
-from safecontract.clients.policies.base import PolicyInputError, make_metadata
+from safecontract.sim_server.policies.base import PolicyInputError, make_metadata
 
 __all__ = ["LeRobotPolicy", "TINY_KINDS", "make_tiny_lerobot_checkpoint"]
 

@@ -16,7 +16,7 @@ Recipe: ``shared/design/pusht_expert.md`` (measured there at 99/100). In short:
   *predicted* end state, so a chunk never straddles a re-plan) or when the observed state drifts
   from the prediction (e.g. a safety proxy clipped the actions). Re-planning every chunk fails.
 
-Observation contract (what ``safecontract.sim_server.pusht.PushTTask`` sends, all float64):
+Observation contract (what ``safecontract.clients.pusht.PushTTask`` sends, all float64):
 
 * ``"observation.state"``: (2,) agent position [x, y] in pixels (required);
 * ``"observation.environment_state"``: (16,) the T's 8 keypoints ``[x0, y0, ..., x7, y7]`` in pixels,

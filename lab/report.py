@@ -1,4 +1,4 @@
-"""Tables and figures of an experiment's results.json (see sim_server/experiment.py).
+"""Tables and figures of an experiment's results.json (see lab/experiment.py).
 
 ``render_table(results)`` is Markdown laid out like the founding paper's Table I: rows = monitor metrics,
 columns = policies, cells ``AUROC [CI low, CI high]``; then the success / safety block per (policy,

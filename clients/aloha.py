@@ -39,7 +39,7 @@ from typing import Any
 
 import numpy as np
 
-from safecontract.sim_server.robot_profile import aloha_profile_from_model, canonical_aloha_task
+from safecontract.clients.robot_profile import aloha_profile_from_model, canonical_aloha_task
 
 GYM_IDS: dict[str, str] = {
     "transfer-cube": "gym_aloha/AlohaTransferCube-v0",
@@ -187,7 +187,7 @@ class AlohaTask:
         }
 
     def robot_profile(self) -> dict[str, Any]:
-        """Joint limits from this env's compiled MJCF (``physics.model``); see sim_server/robot_profile.py."""
+        """Joint limits from this env's compiled MJCF (``physics.model``); see clients/robot_profile.py."""
         return aloha_profile_from_model(self.physics.model, self.task)
 
     def close(self) -> None:

@@ -2,7 +2,7 @@
 
 Wire behaviour, matching openpi's `WebsocketPolicyServer` where it is sound:
 
-- WebSocket on **any path**, binary msgpack frames (`safecontract.clients.wire`), no compression;
+- WebSocket on **any path**, binary msgpack frames (`safecontract.wire.msgpack_numpy`), no compression;
 - on connect the server sends one frame: the policy's metadata dict;
 - then strict one-in/one-out: each observation frame gets exactly one response frame
   `{"actions": (H, D), "server_timing": {"infer_ms", "prev_total_ms" (from the 2nd request)},
@@ -42,8 +42,8 @@ from websockets.asyncio.server import Server, ServerConnection, serve as ws_serv
 from websockets.exceptions import ConnectionClosed
 from websockets.http11 import Request, Response
 
-from safecontract.clients.policies.base import ChunkPolicy, PolicyDisconnect, PolicyInputError, as_chunk
-from safecontract.clients.wire import DEFAULT_LIMITS, DecodeError, WireLimits, packb, unpackb
+from safecontract.sim_server.policies.base import ChunkPolicy, PolicyDisconnect, PolicyInputError, as_chunk
+from safecontract.wire.msgpack_numpy import DEFAULT_LIMITS, DecodeError, WireLimits, packb, unpackb
 
 __all__ = ["PolicyServer", "PolicyServerThread", "PolicySource", "serve", "start_policy_server"]
 
@@ -98,7 +98,7 @@ class _Route:
         self.metadata = {**dict(probe.metadata), **(metadata_extra or {})}
         for key in ("policy", "action_dim", "action_horizon"):
             if key not in self.metadata:
-                raise ValueError(f"policy metadata lacks {key!r} (see ChunkPolicy in clients/policies/base.py)")
+                raise ValueError(f"policy metadata lacks {key!r} (see ChunkPolicy in sim_server/policies/base.py)")
         self.metadata_frame = packb(self.metadata)  # fails early if metadata is not msgpack-safe
         self.horizon = int(self.metadata["action_horizon"])
         self.dim = int(self.metadata["action_dim"])

@@ -14,7 +14,7 @@ Recipe: ``shared/design/aloha_expert.md`` (measured there at 100/100 on both tas
   pose at every call, with the peg's in-hand offset measured from the observation (forward
   kinematics of the observed joints + the observed peg pose) and frozen at the first call >= 150.
 
-Observation contract (what ``safecontract.sim_server.aloha.AlohaTask`` sends, float64):
+Observation contract (what ``safecontract.clients.aloha.AlohaTask`` sends, float64):
 
 * ``"observation.state"``: (14,) joints ``[left 6 (rad), left g, right 6 (rad), right g]``;
 * ``"sim_state"``: ``[step, object poses (x, y, z, qw, qx, qy, qz) ...]``: (8,) box for
@@ -39,7 +39,7 @@ from typing import Any
 
 import numpy as np
 
-from safecontract.clients.policies.base import PolicyInputError
+from safecontract.sim_server.policies.base import PolicyInputError
 
 __all__ = ["ACTION_SPAN", "AlohaExpert", "ArmIK", "Keyframe", "TASK_XML", "joint_names"]
 

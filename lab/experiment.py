@@ -55,10 +55,14 @@ from typing import Any
 
 import numpy as np
 
+from safecontract.clients.tasks import TASKS as task_registry
+from safecontract.proxy.modes import MODES
+
 log = logging.getLogger(__name__)
 
-CONDITIONS: dict[str, str] = {"none": "monitor", "clip": "clip", "scale": "scale", "reject": "reject"}
-TASKS: tuple[str, ...] = ("pusht", "aloha-transfer-cube", "aloha-insertion")
+# condition name -> proxy mode: "none" is the proxy in monitor mode; every other mode is its own condition.
+CONDITIONS: dict[str, str] = {"none": "monitor", **{m: m for m in MODES if m != "monitor"}}
+TASKS: tuple[str, ...] = tuple(task_registry)
 CONTRACT_NAME = "experiment"
 CONFIG_FILE = "experiment.json"
 RESULTS_FILE = "results.json"
@@ -149,7 +153,7 @@ def policy_label(spec: str) -> str:
     """How a policy is shown in tables and figures. Fault profiles are labelled as what they are."""
     if is_url(spec):
         return f"{spec} (external policy server)"
-    from safecontract.clients.policies import POLICY_REGISTRY, split_policy_spec
+    from safecontract.sim_server.policies import POLICY_REGISTRY, split_policy_spec
 
     base, faults = split_policy_spec(spec)
     if faults:
@@ -219,7 +223,7 @@ def envelope_for(task: str) -> tuple[list[float], list[float], list[str]]:
     """(lower, upper, joint names): the hard envelope a calibrated contract may never exceed."""
     if task == "pusht":
         return [0.0, 0.0], [512.0, 512.0], ["x", "y"]
-    from safecontract.sim_server.robot_profile import aloha_robot_profile, canonical_aloha_task
+    from safecontract.clients.robot_profile import aloha_robot_profile, canonical_aloha_task
 
     prof = aloha_robot_profile(canonical_aloha_task(task))
     return [float(x) for x in prof["lower"]], [float(x) for x in prof["upper"]], list(prof["joint_names"])
@@ -231,7 +235,7 @@ def ensure_demos(cfg: ExperimentConfig, out: Path) -> list[np.ndarray]:
     Demos run to the task's own time limit (``max_steps`` of ``task_kwargs`` is an evaluation cap, not
     a property of the expert): a calibration set of complete, successful expert episodes.
     """
-    from safecontract.sim_server.demos import load_demos, record_demos
+    from safecontract.lab.demos import load_demos, record_demos
 
     path = out / "demos" / "demos.npz"
     if path.exists():
@@ -265,8 +269,8 @@ def calibrate_via_proxy(cfg: ExperimentConfig, out: Path, demos: Sequence[np.nda
     if it is the one in DIR/contract.json; a re-calibration that gives another contract is an error
     (the finished episodes ran under the old one).
     """
-    from safecontract.clients import wire
-    from safecontract.sim_server.stack import LocalStack, ProxySpec, StackError
+    from safecontract.wire import msgpack_numpy as wire
+    from safecontract.lab.stack import LocalStack, ProxySpec, StackError
 
     saved_path = out / "contract.json"
     saved = json.loads(saved_path.read_text()) if saved_path.exists() else None
@@ -331,7 +335,7 @@ def _plan_groups(cfg: ExperimentConfig) -> list[list[str]]:
 def _proxies(cfg: ExperimentConfig, recordings: Path | None = None, group: int = 0) -> dict[str, Any]:
     """One proxy per condition; with `recordings`, each saves a Rerun recording of its sessions there
     (open one with `rerun FILE.rrd`)."""
-    from safecontract.sim_server.stack import ProxySpec
+    from safecontract.lab.stack import ProxySpec
 
     def extra(c: str) -> tuple[str, ...]:
         if recordings is None or not cfg.rerun:
@@ -346,7 +350,7 @@ def _proxies(cfg: ExperimentConfig, recordings: Path | None = None, group: int =
 def _start_stack(cfg: ExperimentConfig, group: list[str], out: Path, db: Path, token: str, n: int) -> Any:
     """A started LocalStack for `group`: its own policy server (or a running one for a URL spec) and one
     proxy per condition, all on the experiment's contract database and token."""
-    from safecontract.sim_server.stack import LocalStack
+    from safecontract.lab.stack import LocalStack
 
     run_dir = out / "stack" / f"group{n}"
     proxies = _proxies(cfg, out / "recordings", n)
@@ -399,7 +403,7 @@ def _post_missing_outcomes(stack: Any, cond: str, records: list[dict[str, Any]])
     the runner gets no proxy API and the driver posts after each run; the proxy accepts an outcome
     for a closed session. ``records``: only the episodes this invocation ran (no duplicates on resume).
     """
-    from safecontract.sim_server.stack import StackError
+    from safecontract.lab.stack import StackError
 
     for rec in records:
         if rec.get("outcome_posted") or not rec.get("session_id") or rec.get("error"):
@@ -415,7 +419,7 @@ def _post_missing_outcomes(stack: Any, cond: str, records: list[dict[str, Any]])
 
 def run_all(cfg: ExperimentConfig, out: Path, folders: dict[str, str], db: Path, token: str) -> dict[str, float]:
     """Run every (policy, condition); returns wall seconds per run folder (relative path)."""
-    from safecontract.sim_server.runner import RunConfig, read_index, run as run_local
+    from safecontract.clients.runner import RunConfig, read_index, run as run_local
 
     groups = _plan_groups(cfg)
     walls: dict[str, float] = {}
@@ -451,7 +455,7 @@ def run_all(cfg: ExperimentConfig, out: Path, folders: dict[str, str], db: Path,
                     before = {i for i, r in read_index(out / rel).items() if not r.get("error")}
                     t0 = time.perf_counter()
                     if cfg.ray:
-                        from safecontract.sim_server.ray_backend import run_ray
+                        from safecontract.lab.ray_backend import run_ray
 
                         records = run_ray(rc, progress=cfg.progress)
                     else:
@@ -480,7 +484,7 @@ def run_experiment(cfg: ExperimentConfig) -> dict[str, Any]:
     token = secrets.token_urlsafe(24)
     ray_started = False
     if cfg.ray:
-        from safecontract.sim_server.ray_backend import connect
+        from safecontract.lab.ray_backend import connect
 
         ray_started = connect(cfg.ray, num_cpus=cfg.workers)  # --workers bounds a local Ray instance too
     try:
@@ -502,7 +506,7 @@ def run_experiment(cfg: ExperimentConfig) -> dict[str, Any]:
 
 
 def write_outputs(out: Path, results: dict[str, Any]) -> None:
-    from safecontract.sim_server.report import render_table, write_figures
+    from safecontract.lab.report import render_table, write_figures
 
     _write_json(out / RESULTS_FILE, results)
     (out / TABLE_FILE).write_text(render_table(results))
@@ -527,7 +531,7 @@ def monitor_config_for(contract: dict[str, Any], demos: Sequence[np.ndarray]) ->
 
 def _finished(run_dir: Path, episodes: int) -> list[tuple[dict[str, Any], dict[str, np.ndarray]]]:
     """(record, arrays) of episodes 0..episodes-1 that ended without an infrastructure error."""
-    from safecontract.sim_server.runner import load_episode, read_index
+    from safecontract.clients.runner import load_episode, read_index
 
     index = read_index(run_dir)
     out = []
@@ -695,7 +699,7 @@ def analyze_experiment(out: Path, cfg: ExperimentConfig, folders: dict[str, str]
     """results.json's body (no timings) from the run folders under `out`."""
     from safecontract.proxy.monitors import BASELINE_METRICS, CORRECTED_METRICS, PAPER_METRICS
     from safecontract.proxy.stats import fisher_exact_p
-    from safecontract.sim_server.runner import read_index
+    from safecontract.clients.runner import read_index
 
     config = monitor_config_for(contract, demos)
     policies: dict[str, Any] = {}
@@ -754,7 +758,7 @@ def analyze_experiment(out: Path, cfg: ExperimentConfig, folders: dict[str, str]
 
 def analyze_folder(out: str | Path) -> dict[str, Any]:
     """Re-analyse an existing experiment folder (no runs) and rewrite its outputs; returns the results."""
-    from safecontract.sim_server.demos import load_demos
+    from safecontract.lab.demos import load_demos
 
     out = Path(out)
     meta = json.loads((out / CONFIG_FILE).read_text())
