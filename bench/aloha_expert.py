@@ -27,8 +27,8 @@ _STATE: dict[str, Any] = {}  # per worker process: the env and the expert, reuse
 def _worker_pair(task: str, horizon: int) -> tuple[Any, Any, np.ndarray, np.ndarray]:
     key = (task, horizon)
     if _STATE.get("key") != key:
-        from safecontract.sim_server.policies.aloha_expert import AlohaExpert
         from safecontract.clients.aloha import AlohaTask
+        from safecontract.sim_server.policies.aloha_expert import AlohaExpert
 
         if "task" in _STATE:
             _STATE["task"].close()

@@ -31,11 +31,9 @@ import os
 import sys
 import tempfile
 import time
-import warnings
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 
 from safecontract.proxy.modes import MODES
 

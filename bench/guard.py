@@ -83,14 +83,16 @@ def main(argv: list[str]) -> int:
     episodes = []
     for i in range(100):
         ok = i % 2 == 0
-        episodes.append({"success": ok, "actions": (np.cumsum(rng.normal(0, 1.0 if ok else 1.6, size=(rng.integers(80, 300), 2)), axis=0) + 256).tolist()})
+        steps = rng.normal(0, 1.0 if ok else 1.6, size=(rng.integers(80, 300), 2))
+        episodes.append({"success": ok, "actions": (np.cumsum(steps, axis=0) + 256).tolist()})
     body = {"episodes": episodes, "bootstrap": {"resamples": 2000, "seed": 0}}
     t0 = time.perf_counter()
     select_monitors(body)  # warm-up (also parses the body)
     first = time.perf_counter() - t0
     t = time_calls(lambda: select_monitors(body), repeat=3 if args.quick else 7, warmup=0)
     rows.append(["select_monitors: 100 episodes (raw actions), 2,000 bootstrap resamples",
-                 fmt_us(float(np.median(t))), fmt_us(float(np.percentile(t, 99))), f"first call {fmt_us(first)}", str(len(t))])
+                 fmt_us(float(np.median(t))), fmt_us(float(np.percentile(t, 99))), f"first call {fmt_us(first)}",
+                 str(len(t))])
 
     print_table(
         f"guard core benchmark ({platform.processor() or platform.machine()}, numpy {np.__version__})",

@@ -99,7 +99,8 @@ def _requests(n: int, stride: int, seed: int) -> list[dict[str, np.ndarray]]:
 
 def _stats(ms: list[float]) -> dict[str, float]:
     a = np.asarray(ms)
-    return {"n": int(a.size), "median_ms": float(np.median(a)), "p99_ms": float(np.percentile(a, 99)), "max_ms": float(a.max())}
+    return {"n": int(a.size), "median_ms": float(np.median(a)), "p99_ms": float(np.percentile(a, 99)),
+            "max_ms": float(a.max())}
 
 
 def _connect(url: str) -> Any:
@@ -112,7 +113,7 @@ def _connect(url: str) -> Any:
 
 def sequential(direct_url: str, proxy_url: str, warm: list[dict], reqs: list[dict], block: int) -> dict[str, Any]:
     clients = {"direct": _connect(direct_url), "proxy": _connect(proxy_url)}
-    for name, c in clients.items():
+    for c in clients.values():
         for r in warm:
             c.infer(r)
     times: dict[str, list[float]] = {"direct": [], "proxy": []}
@@ -136,7 +137,7 @@ def sequential(direct_url: str, proxy_url: str, warm: list[dict], reqs: list[dic
         "proxy": _stats(times["proxy"]),
         "proxy_internal": _stats(overhead),
         "guard_step": _stats(guard),
-        "proxy_internal_without_guard": _stats([o - g for o, g in zip(overhead, guard)]),
+        "proxy_internal_without_guard": _stats([o - g for o, g in zip(overhead, guard, strict=True)]),
     }
 
 
@@ -171,7 +172,7 @@ def paced_latencies(url: str, reqs: list[dict], sessions: int, hz: float, durati
                 results[i].append((time.perf_counter() - t0) * 1e3)
                 next_t += period
                 k += 1
-        except BaseException as exc:  # reported after join
+        except BaseException as exc:  # noqa: BLE001  (reported after join)
             errors.append(exc)
 
     threads = [threading.Thread(target=robot, args=(i,)) for i in range(sessions)]
@@ -198,7 +199,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     try:
         echo_port = q.get(timeout=30)
         demos = _demos(40, 400, seed=args.seed)
-        contract, report = calibrate(demos, alpha=0.05, seed=args.seed, name="bench")
+        contract, _report = calibrate(demos, alpha=0.05, seed=args.seed, name="bench")
         tmp = Path(tempfile.mkdtemp(prefix="safecontract-bench-"))
         contract.to_json(tmp / "bench.json")
         proxy = ProxyProcess.spawn(
@@ -219,8 +220,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         conc_proxy = concurrent(proxy_url, reqs, args.sessions, args.hz, args.duration)
         return {
             "chunk": [H, D],
-            "contract": {"conformal": "conformal" in contract.metadata, "mode": args.mode, "exec_steps": args.exec_steps,
-                         "n_demo_episodes": len(demos)},
+            "contract": {"conformal": "conformal" in contract.metadata, "mode": args.mode,
+                         "exec_steps": args.exec_steps, "n_demo_episodes": len(demos)},
             "sequential": {**seq, "added_median_ms": seq["proxy"]["median_ms"] - seq["direct"]["median_ms"],
                            "added_p99_ms": seq["proxy"]["p99_ms"] - seq["direct"]["p99_ms"]},
             "concurrent": {
@@ -242,7 +243,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
 
 def _print(res: dict[str, Any]) -> None:
     def row(name: str, s: dict[str, float]) -> str:
-        return f"  {name:<24} n={s['n']:>6}  median {s['median_ms']:7.3f} ms  p99 {s['p99_ms']:7.3f} ms  max {s['max_ms']:8.2f} ms"
+        return (f"  {name:<24} n={s['n']:>6}  median {s['median_ms']:7.3f} ms  p99 {s['p99_ms']:7.3f} ms  "
+                f"max {s['max_ms']:8.2f} ms")
 
     s, c = res["sequential"], res["concurrent"]
     c0 = res["contract"]
@@ -255,7 +257,8 @@ def _print(res: dict[str, Any]) -> None:
     print(row("proxy in-process time", s["proxy_internal"]))
     print(row("  of which guard.step", s["guard_step"]))
     print(row("  of which the rest", s["proxy_internal_without_guard"]))
-    print(f"  added latency: median {s['added_median_ms']:+.3f} ms (target <= 0.5), p99 {s['added_p99_ms']:+.3f} ms (target <= 2)")
+    print(f"  added latency: median {s['added_median_ms']:+.3f} ms (target <= 0.5), "
+          f"p99 {s['added_p99_ms']:+.3f} ms (target <= 2)")
     print(f"concurrent ({c['sessions']} robots at {c['hz']:g} Hz for {c['duration_s']:g} s each path):")
     print(row("direct", c["direct"]))
     print(row("through proxy", c["proxy"]))

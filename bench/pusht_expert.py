@@ -19,9 +19,9 @@ import numpy as np
 
 def _episode(args: tuple[int, int, int | None, bool]) -> dict[str, Any]:
     seed, horizon, exec_steps, cheap = args
-    from safecontract.sim_server.policies.pusht_expert import ExpertConfig, PushTExpert
-    from safecontract.lab.demos import rollout_local
     from safecontract.clients.pusht import PushTTask
+    from safecontract.lab.demos import rollout_local
+    from safecontract.sim_server.policies.pusht_expert import ExpertConfig, PushTExpert
 
     global _TASK
     if _TASK is None:

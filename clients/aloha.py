@@ -83,8 +83,8 @@ class AlohaTask:
                  obs_keys: Sequence[str] | None = None, image_size: tuple[int, int] = (480, 640),
                  privileged: bool = True, max_steps: int = 300) -> None:
         os.environ.setdefault("MUJOCO_GL", "egl")  # headless; must be set before dm_control loads
-        import gymnasium as gym
         import gym_aloha  # noqa: F401  (registers the envs)
+        import gymnasium as gym
 
         self.task = canonical_aloha_task(task)
         self.name = f"aloha-{self.task}"

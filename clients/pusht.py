@@ -101,8 +101,10 @@ class PushTTask:
         }
 
     def robot_profile(self) -> dict[str, Any]:
-        return {"name": "pusht", "joint_names": ["x", "y"], "lower": [0.0, 0.0], "upper": [512.0, 512.0],
-                "source": "env"}
+        """Workspace [0, 512]^2 px; ``state_key`` "observation.state" (agent px, the action's units)."""
+        from safecontract.clients.robot_profile import pusht_robot_profile
+
+        return pusht_robot_profile()
 
     def close(self) -> None:
         self.env.close()

@@ -2,9 +2,22 @@
 
 A robot profile is a JSON-safe dict (DESIGN.md "Simulated tasks")::
 
-    {"name", "joint_names": [...D], "lower": [...D], "upper": [...D], "source": "mjcf" | "env", ...}
+    {"name", "joint_names": [...D], "lower": [...D], "upper": [...D], "source": "mjcf" | "env",
+     "state_key": "observation.state", ...}
 
-Calibration uses it as the hard envelope a calibrated contract may never exceed.
+Calibration uses it as the hard envelope a calibrated contract may never exceed. ``state_key`` names
+the observation key that holds the robot's current position **in action units** (what a hold
+before the first executed action must answer with, instead of an invented pose):
+
+* PushT: ``"observation.state"`` = gym-pusht's ``agent_pos`` (2,) [x, y] px; the action is the
+  agent's absolute target [x, y] px, so the units match.
+* ALOHA: ``"observation.state"`` = gym-aloha's ``agent_pos`` = ``get_qpos`` (14,): the 6 arm joint
+  positions (rad) per side, the same joints and units as the action's joint targets, and each
+  gripper as ``normalize_puppet_gripper_position(finger qpos)``, the inverse of the map the action's
+  normalised command g goes through (``unnormalize_puppet_gripper_position``), so the units match
+  too (the finger's ctrlrange keeps the observed value inside about [0.065, 0.975] of [0, 1]).
+
+``robot_profile_for(task)`` gives any task's profile without building its env.
 
 ALOHA (gym-aloha 0.1.5, both tasks share the two ViperX 300s arms). The 14-dim action is
 ``[left waist, shoulder, elbow, forearm_roll, wrist_angle, wrist_rotate, gripper, right ...same]``:
@@ -41,6 +54,8 @@ SIDES: tuple[str, ...] = ("left", "right")
 ALOHA_JOINT_NAMES: tuple[str, ...] = tuple(
     f"{side}_{j}" for side in SIDES for j in (*ARM_JOINTS, "gripper")
 )
+STATE_KEY = "observation.state"  # both tasks; units checked in the module docstring
+PUSHT_WORKSPACE: tuple[float, float] = (0.0, 512.0)  # px, gym-pusht's action box on each axis
 GRIPPER_RANGE: tuple[float, float] = (0.0, 1.0)  # normalised command, see the module docstring
 CONTROL_HZ = 50  # gym_aloha.constants.DT = 0.02 s
 MAX_STEPS = 300  # gym TimeLimit of both registered envs
@@ -120,6 +135,7 @@ def aloha_profile_from_model(model: Any, task: str) -> dict[str, Any]:
         "upper": upper,
         "units": ["rad"] * 6 + ["normalized"] + ["rad"] * 6 + ["normalized"],
         "source": "mjcf",
+        "state_key": STATE_KEY,
         "mjcf": {"xml": ALOHA_TASKS[t], "joints": mjcf_joints},
         "gripper": {
             "range": list(GRIPPER_RANGE),
@@ -143,6 +159,22 @@ def _actuator_for_joint(model: Any, joint_id: int) -> int | None:
         if model.actuator_trntype[i] == mujoco.mjtTrn.mjTRN_JOINT and model.actuator_trnid[i, 0] == joint_id:
             return i
     return None
+
+
+def pusht_robot_profile() -> dict[str, Any]:
+    """PushT's profile: the agent target's workspace [0, 512]^2 px (the env clips actions to it)."""
+    lo, hi = PUSHT_WORKSPACE
+    return {"name": "pusht", "joint_names": ["x", "y"], "lower": [lo, lo], "upper": [hi, hi],
+            "source": "env", "state_key": STATE_KEY}
+
+
+def robot_profile_for(task: str) -> dict[str, Any]:
+    """The profile of a SimTask name ("pusht", "aloha-transfer-cube", "aloha-insertion"), no env built."""
+    if task == "pusht":
+        return pusht_robot_profile()
+    if str(task).startswith("aloha-"):
+        return aloha_robot_profile(canonical_aloha_task(task))
+    raise ValueError(f"no robot profile for task {task!r}")
 
 
 def aloha_robot_profile(task: str = "transfer-cube") -> dict[str, Any]:

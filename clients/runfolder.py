@@ -1,17 +1,95 @@
-"""Reading run folders back: episode records and raw actions -> a monitor-selection request body.
+"""The run folder format: constants, reading records and arrays back, summaries, a selection body.
 
-A run folder (written by `sim_server.runner`) holds `episodes.jsonl` (one record per episode, the
-last record of an index wins) and `episodes/NNNNN.npz` with `raw_actions` / `executed_actions`.
+A run folder ``DIR`` (written by ``clients/runner.py``, format in its module docstring) holds
+``DIR/run.json``, ``DIR/episodes.jsonl`` (one record per episode, the last record of an index wins)
+and ``DIR/episodes/NNNNN.npz`` with ``raw_actions`` / ``executed_actions`` (T, D) in env units.
+Everything here only reads; the runner and ``clients/episode.py`` write.
 """
 
 from __future__ import annotations
 
+import json
+from collections import Counter
+from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from safecontract.clients.runner import load_episode, read_index
+INDEX_FILE = "episodes.jsonl"
+CONFIG_FILE = "run.json"
+EPISODE_DIR = "episodes"
+
+
+def read_index(out_dir: str | Path) -> dict[int, dict[str, Any]]:
+    """Records of ``DIR/episodes.jsonl`` by episode index (the last record of an index wins)."""
+    path = Path(out_dir) / INDEX_FILE
+    records: dict[int, dict[str, Any]] = {}
+    if not path.exists():
+        return records
+    with path.open() as f:
+        for line in f:
+            line = line.strip()
+            if not line:
+                continue
+            try:
+                rec = json.loads(line)
+            except json.JSONDecodeError:
+                continue  # a torn last line from a killed run: that episode is simply re-run
+            if isinstance(rec, dict) and isinstance(rec.get("index"), int):
+                records[rec["index"]] = rec
+    return records
+
+
+def load_episode(out_dir: str | Path, index: int) -> dict[str, np.ndarray]:
+    """The arrays of ``DIR/episodes/{index:05d}.npz``."""
+    with np.load(Path(out_dir) / EPISODE_DIR / f"{index:05d}.npz") as z:
+        return {k: z[k] for k in z.files}
+
+
+def summarize(records: Iterable[dict[str, Any]]) -> dict[str, Any]:
+    """Success rate, mean/median steps (all and successful), errors, safety totals."""
+    recs = list(records)
+    n = len(recs)
+    succ = [r for r in recs if r.get("success")]
+    steps = [int(r.get("steps", 0)) for r in recs]
+    s_steps = [int(r.get("steps", 0)) for r in succ]
+    violations: Counter = Counter()
+    holds = alarms = 0
+    for r in recs:
+        s = r.get("safety") or {}
+        violations.update({k: int(v) for k, v in (s.get("violations") or {}).items()})
+        holds += int(s.get("holds", 0) or 0)
+        alarms += int(s.get("alarms", 0) or 0)
+    return {
+        "episodes": n,
+        "successes": len(succ),
+        "success_rate": (len(succ) / n) if n else None,
+        "mean_steps": float(np.mean(steps)) if steps else None,
+        "median_steps": float(np.median(steps)) if steps else None,
+        "mean_steps_success": float(np.mean(s_steps)) if s_steps else None,
+        "errors": sum(1 for r in recs if r.get("error")),
+        "violations": dict(violations),
+        "holds": holds,
+        "alarms": alarms,
+    }
+
+
+def format_summary(summary: dict[str, Any]) -> str:
+    """A few human-readable lines for the end of a run."""
+    n = summary["episodes"]
+    if not n:
+        return "no episodes"
+    lines = [f"success {summary['successes']}/{n} ({100.0 * summary['success_rate']:.1f} %)",
+             f"steps: mean {summary['mean_steps']:.1f}, median {summary['median_steps']:.0f}"
+             + (f", mean over successes {summary['mean_steps_success']:.1f}"
+                if summary["mean_steps_success"] is not None else "")]
+    if summary["errors"]:
+        lines.append(f"errors: {summary['errors']} episode(s) ended by a connection/server error")
+    if summary["violations"] or summary["holds"] or summary["alarms"]:
+        v = ", ".join(f"{k} {c}" for k, c in sorted(summary["violations"].items())) or "none"
+        lines.append(f"safety: violations {v}; holds {summary['holds']}; alarms {summary['alarms']}")
+    return "\n".join(lines)
 
 
 def select_body_from_run(
@@ -28,7 +106,7 @@ def select_body_from_run(
     the paper's monitor runs) or "executed_actions". Episodes that ended with an `error` are left out.
     """
     run_dir = Path(run_dir)
-    if not (run_dir / "episodes.jsonl").exists():
+    if not (run_dir / INDEX_FILE).exists():
         raise ValueError(f"{run_dir}: not a run folder (no episodes.jsonl)")
     index = read_index(run_dir)
     episodes: list[dict[str, Any]] = []

@@ -9,9 +9,7 @@ never imports MuJoCo and vice versa.
 from __future__ import annotations
 
 import importlib
-from typing import Any, Protocol, runtime_checkable
-
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
 
 if TYPE_CHECKING:
     import numpy as np
@@ -34,7 +32,11 @@ class SimTask(Protocol):
         ...
 
     def robot_profile(self) -> dict:
-        """{"name", "joint_names": [...], "lower": [...], "upper": [...], "source": "mjcf"|"env"}."""
+        """{"name", "joint_names", "lower", "upper", "source": "mjcf"|"env", "state_key", ...}.
+
+        ``state_key``: the observation key holding the robot's current position in action units
+        (clients/robot_profile.py), or None when the robot does not observe it.
+        """
         ...
 
     def close(self) -> None:

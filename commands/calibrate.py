@@ -1,4 +1,4 @@
-"""`safecontract calibrate DEMOS --out CONTRACT.json`: offline split-conformal calibration."""
+"""`safecontract calibrate DEMOS --out CONTRACT.json`: offline calibration of a two-tier contract and its alarm."""
 
 from __future__ import annotations
 
@@ -13,18 +13,26 @@ def register(sub: argparse._SubParsersAction) -> None:
         "calibrate",
         help="calibrate a contract from demonstration episodes (offline)",
         description=(
-            "Calibrate a safety contract from demonstrations with split-conformal prediction: "
-            "episode-level split, L-infinity z-score nonconformity, finite-sample quantile, bounds "
-            "mu +/- q*sigma, per-joint velocity limits at a percentile of within-episode deltas, "
-            "optionally capped by a hard envelope (e.g. a robot profile's joint limits). Prints the "
-            "calibration report (holdout coverage, q-hat, width vs 4 sigma) and writes the contract."
+            "Calibrate a two-tier safety contract from demonstrations. HARD tier (enforced by clip/scale/"
+            "reject): the robot envelope (--envelope) and velocity/acceleration limits at 1.5x the largest "
+            "per-episode peak, which demonstrations essentially never touch. SOFT tier (monitored only, never "
+            "changes an action): the split-conformal box mu +/- q*sigma at level alpha and percentile rate "
+            "limits. ALARM: a CUSUM of soft-tier evidence whose threshold is a conformal quantile over held-out "
+            "demonstration episodes, so P(a nominal episode alarms) <= beta. Prints both tiers, how often "
+            "held-out demos touch each, the alarm's guarantee, and writes the contract (schema v2)."
         ),
     )
     p.add_argument("demos", help="demonstrations: .npz (one (T, D) array per episode) or .json "
                    '({"episodes": [{"actions": [[...], ...]}, ...]})')
     p.add_argument("--out", required=True, help="where to write the contract JSON")
     p.add_argument("--name", default=None, help="contract name (default: the output file's stem)")
-    p.add_argument("--alpha", type=float, default=0.05, help="miscoverage level (default 0.05)")
+    p.add_argument("--alpha", type=float, default=0.05, help="soft tier miscoverage level (default 0.05)")
+    p.add_argument("--beta", type=float, default=0.05,
+                   help="target probability that a nominal episode alarms (default 0.05; needs >= 1/beta - 1 "
+                   "demonstration episodes for the guarantee)")
+    p.add_argument("--state-key", default=None,
+                   help="observation key holding the robot's current position in action units (e.g. "
+                   "observation.state): a fault before any executed action holds there instead of failing")
     p.add_argument("--cal-fraction", type=float, default=0.8,
                    help="fraction of episodes used for calibration; the rest is holdout (default 0.8)")
     p.add_argument("--velocity-percentile", type=float, default=99.0,
@@ -55,6 +63,8 @@ def run(args: argparse.Namespace) -> int:
         contract, report = calibrate(
             episodes,
             alpha=args.alpha,
+            beta=args.beta,
+            state_key=args.state_key or None,
             cal_fraction=args.cal_fraction,
             velocity_percentile=args.velocity_percentile,
             seed=args.seed,

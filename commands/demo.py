@@ -34,6 +34,7 @@ examples:
 
 def register(sub: argparse._SubParsersAction) -> None:
     from safecontract.lab.demo import DEFAULT_PROFILES
+    from safecontract.lab.demos import DEFAULT_DEMOS
 
     p = sub.add_parser("demo", help="the main job: demos, calibration, proxy, episodes, monitor ranking",
                        description=_DESCRIPTION, epilog=_EPILOG,
@@ -50,15 +51,22 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="use your running PushT policy server (ws://HOST:PORT) instead of starting one")
     p.add_argument("--mode", default="clip", choices=MODES,
                    help="the proxy's enforcement mode (default clip)")
-    p.add_argument("--demos", type=int, default=20, dest="demo_episodes",
-                   help="expert demonstrations to calibrate from (default 20; cached)")
+    p.add_argument("--demos", type=int, default=DEFAULT_DEMOS, dest="demo_episodes",
+                   help=f"expert demonstrations to calibrate from (default {DEFAULT_DEMOS}; cached). The alarm "
+                   "threshold rests on held-out demo episodes: beta needs at least 1/beta - 1 of them, and 50 "
+                   "keep the realised false-alarm rate near beta (see safecontract experiment --help)")
+    p.add_argument("--alpha", type=float, default=0.05,
+                   help="soft tier: the alpha-conformal box, monitored and never enforced (default 0.05)")
+    p.add_argument("--beta", type=float, default=0.05,
+                   help="alarm budget: P(a nominal episode alarms) <= beta (default 0.05)")
     p.add_argument("--workers", type=int, default=2, help="episodes run in parallel (default 2)")
     p.add_argument("--out", type=Path, default=None, help="run folder (default runs/demo-TIMESTAMP)")
     p.add_argument("--rerun", action="append", default=None, metavar="OUTPUT",
                    help="extra Rerun outputs of the proxy, repeatable: web (live viewer in the browser), "
                    "spawn, connect=URL, save=FILE; the demo always records DIR/rerun.rrd unless 'off'")
     p.add_argument("--cache-dir", type=Path, default=None,
-                   help="where demonstrations are cached (default $XDG_CACHE_HOME/safecontract or ~/.cache/safecontract)")
+                   help="where demonstrations are cached "
+                   "(default $XDG_CACHE_HOME/safecontract or ~/.cache/safecontract)")
     p.add_argument("--quiet", action="store_true", help="no progress output")
     p.set_defaults(func=run)
 
@@ -81,11 +89,15 @@ def run(args: argparse.Namespace) -> int:
     if args.episodes < 1 or args.workers < 1 or args.demo_episodes < 2:
         print("error: --episodes and --workers must be >= 1 and --demos >= 2", file=sys.stderr)
         return 2
+    if not (0 < args.alpha < 1 and 0 < args.beta < 1):
+        print("error: --alpha and --beta must be in (0, 1)", file=sys.stderr)
+        return 2
     profiles = args.profiles or list(TASK_PROFILES[args.task])
     if args.policy_server:
         profiles = [args.policy_server]
     opts = DemoOptions(out=args.out, task=args.task, episodes=args.episodes, seed=args.seed, profiles=profiles,
                        demo_episodes=args.demo_episodes, workers=args.workers, mode=args.mode,
+                       alpha=args.alpha, beta=args.beta,
                        policy_server=args.policy_server, rerun=_rerun_outputs(args.rerun),
                        cache_dir=args.cache_dir, quiet=args.quiet)
     try:

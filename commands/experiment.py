@@ -7,11 +7,15 @@ import logging
 import sys
 
 from safecontract.clients.tasks import TASKS
+from safecontract.lab.demos import DEFAULT_DEMOS, min_alarm_episodes
 
 TASK_CHOICES = tuple(TASKS)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
+    from safecontract.lab.experiment.config import CONDITIONS, ExperimentConfig
+
+    defaults = ExperimentConfig(task="pusht", policies=[], episodes=1, out="")
     p = sub.add_parser(
         "experiment",
         help="run policies under enforcement conditions over the same seeds; tables and figures",
@@ -19,9 +23,12 @@ def register(sub: argparse._SubParsersAction) -> None:
             "Records expert demos, calibrates a contract through the proxy's REST API, starts one policy "
             "server for the policies and one proxy per condition (none = monitor mode: nothing enforced, "
             "violations still recorded), runs every (policy, condition) over seeds S..S+N-1 with the real "
-            "openpi-client, and writes DIR/results.json, DIR/table.md (laid out like the paper's Table I), "
+            "openpi-client, and writes DIR/results.json, DIR/table.md (laid out like the paper's Table I, plus the "
+            "trust table: steps modified, false alarms on successful episodes, detection on failed ones, lead "
+            "time), "
             "DIR/fig_auroc.png and DIR/fig_violations.png. Each DIR/<policy>/<condition> is a run folder "
-            "(safecontract select accepts it). Rerunning the same command resumes."
+            "(safecontract select accepts it). The task's expert alone runs first as the nominal row "
+            "(--no-nominal leaves it out). Rerunning the same command resumes."
         ),
         epilog=("example: safecontract experiment --task pusht --policy pusht-expert+noise:sigma=25 "
                 "--policy pusht-expert+quantize --episodes 50 --conditions none,clip --out runs/exp"),
@@ -31,19 +38,37 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="policy-server spec (scripted, fault profile, LeRobot folder) or ws:// URL of a running "
                    "policy server; repeat for several")
     p.add_argument("--episodes", type=int, required=True, help="episodes per (policy, condition)")
-    p.add_argument("--seed", type=int, default=0, help="episode i uses seed S+i (default 0)")
-    p.add_argument("--conditions", default="none,clip", help="comma list of none, clip, scale, reject (default none,clip)")
+    p.add_argument("--seed", type=int, default=defaults.seed, help=f"episode i uses seed S+i (default {defaults.seed})")
+    p.add_argument("--conditions", default=",".join(defaults.conditions),
+                   help=f"comma list of {', '.join(CONDITIONS)} (none = the proxy in monitor mode; "
+                   f"default {','.join(defaults.conditions)})")
     p.add_argument("--out", required=True, metavar="DIR", help="experiment folder")
-    p.add_argument("--workers", type=int, default=1, help="episodes in parallel local processes (default 1)")
+    p.add_argument("--workers", type=int, default=defaults.workers,
+                   help=f"episodes in parallel local processes (default {defaults.workers})")
     p.add_argument("--ray", default=None, metavar="ADDRESS",
                    help="run episodes as Ray tasks: 'local' (start an instance here with --workers CPUs), 'auto' or a "
                    "cluster address (workers must reach the loopback proxies: one machine)")
-    p.add_argument("--demos", type=int, default=20, help="expert demos for calibration (default 20)")
+    p.add_argument("--demos", type=int, default=DEFAULT_DEMOS,
+                   help=f"expert demos for calibration (default {DEFAULT_DEMOS}). The alarm threshold is a conformal "
+                   "quantile over held-out demo episodes: P(nominal episode alarms) <= beta needs at least "
+                   f"1/beta - 1 of them ({min_alarm_episodes(defaults.beta)} at beta={defaults.beta:g}); "
+                   "at that minimum "
+                   "the realised false-alarm rate exceeds 0.10 for ~12%% of calibration sets, with 50 for ~3%% "
+                   "(expected 0.039). About 1-1.5 s per PushT demo per core, once")
+    p.add_argument("--alpha", type=float, default=defaults.alpha,
+                   help="soft tier: the alpha-conformal box, monitored and never enforced "
+                   f"(default {defaults.alpha:g})")
+    p.add_argument("--beta", type=float, default=defaults.beta,
+                   help=f"alarm budget: P(a nominal episode alarms) <= beta, calibrated on demo episodes "
+                   f"(default {defaults.beta:g})")
+    p.add_argument("--no-nominal", action="store_true",
+                   help="do not add the task's expert alone (pusht-expert / aloha-expert) as the first policy")
     p.add_argument("--exec-steps", type=int, default=None, metavar="K",
                    help="actions executed per chunk (default: the policy's action_horizon)")
     p.add_argument("--max-steps", type=int, default=None,
                    help="episode step cap (task option; default the task's own, 300)")
-    p.add_argument("--resamples", type=int, default=2000, help="bootstrap resamples (default 2000)")
+    p.add_argument("--resamples", type=int, default=defaults.resamples,
+                   help=f"bootstrap resamples (default {defaults.resamples})")
     p.add_argument("--layout", choices=("auto", "shared", "per-policy"), default="auto",
                    help="one policy server for all specs (shared), one per spec, or shared when the proxy "
                    "routes by URL path (auto, default)")
@@ -66,6 +91,7 @@ def run(args: argparse.Namespace) -> int:
                            seed=args.seed, conditions=[c.strip() for c in args.conditions.split(",") if c.strip()],
                            demos=args.demos, exec_steps=args.exec_steps, workers=args.workers, ray=args.ray,
                            task_kwargs=task_kwargs, resamples=args.resamples, layout=args.layout,
+                           alpha=args.alpha, beta=args.beta, nominal=not args.no_nominal,
                            per_condition_selection=args.per_condition_selection, progress=not args.no_progress,
                            rerun=not args.no_rerun)
     try:

@@ -35,26 +35,32 @@ i.e. ~/.local/share/safecontract/safecontract.db): contracts with version histor
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    from safecontract.proxy.service.config import MODES, default_db_path
+    from safecontract.proxy.service.config import MODES, config_default, default_db_path
 
+    d = config_default  # every default below lives once, in ProxyConfig
     p = subparsers.add_parser(
         "proxy", help=HELP, description=HELP, epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     p.add_argument("--upstream", required=True, metavar="URL", help="policy server, ws://HOST:PORT")
-    p.add_argument("--host", default="127.0.0.1", help="listen address (default 127.0.0.1)")
-    p.add_argument("--port", type=int, default=8765, help="listen port (default 8765; 0 = any free port)")
+    p.add_argument("--host", default=d("host"), help="listen address (default %(default)s)")
+    p.add_argument("--port", type=int, default=d("port"), help="listen port (default %(default)s; 0 = any free port)")
     p.add_argument("--contract", metavar="NAME_OR_FILE", help="stored contract name or contract JSON file")
-    p.add_argument("--mode", choices=MODES, default="clip", help="enforcement mode (default clip)")
-    p.add_argument("--exec-steps", type=int, metavar="K", help="steps of each chunk the robot executes (default: all)")
-    p.add_argument("--upstream-timeout", type=float, default=5.0, metavar="S", help="watchdog deadline per chunk (default 5 s)")
-    p.add_argument("--upstream-connect-timeout", type=float, default=5.0, metavar="S", help="upstream connect deadline (default 5 s)")
-    p.add_argument("--hold-horizon", type=int, default=50, metavar="H",
-                   help="hold chunk length before any chunk was seen (default 50, or the upstream metadata's action_horizon)")
+    p.add_argument("--mode", choices=MODES, default=d("mode"), help="enforcement mode (default %(default)s)")
+    p.add_argument("--exec-steps", type=int, metavar="K", default=d("exec_steps"),
+                   help="steps of each chunk the robot executes (default: all)")
+    p.add_argument("--upstream-timeout", type=float, default=d("upstream_timeout"), metavar="S",
+                   help="watchdog deadline per chunk (default %(default)s s)")
+    p.add_argument("--upstream-connect-timeout", type=float, default=d("upstream_connect_timeout"), metavar="S",
+                   help="upstream connect deadline (default %(default)s s)")
+    p.add_argument("--hold-horizon", type=int, default=d("hold_horizon"), metavar="H",
+                   help="hold chunk length before any chunk was seen "
+                        "(default %(default)s, or the upstream metadata's action_horizon)")
     p.add_argument("--token", metavar="T", help="API token (default: $SAFECONTRACT_TOKEN)")
     p.add_argument("--require-robot-token", action="store_true", help="robots must send 'Authorization: Api-Key TOKEN'")
-    p.add_argument("--insecure-no-token", action="store_true", help="allow POST/PUT/DELETE without a token (local development only)")
+    p.add_argument("--insecure-no-token", action="store_true",
+                   help="allow POST/PUT/DELETE without a token (local development only)")
     p.add_argument("--db", metavar="PATH", help=f"SQLite database (default {default_db_path()})")
-    p.add_argument("--log-level", default="info", choices=["critical", "error", "warning", "info", "debug"])
+    p.add_argument("--log-level", default=d("log_level"), choices=["critical", "error", "warning", "info", "debug"])
     from safecontract.dashboard.cli_args import add_rerun_arguments
 
     add_rerun_arguments(p)  # --rerun web|spawn|connect|save: the live dashboard on the proxy's events

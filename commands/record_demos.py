@@ -9,6 +9,8 @@ from safecontract.clients.tasks import TASKS
 
 
 def register(sub: argparse._SubParsersAction) -> None:
+    from safecontract.lab.demos import DEFAULT_DEMOS
+
     p = sub.add_parser(
         "record-demos",
         help="record scripted-expert demonstrations in-process (no server)",
@@ -23,7 +25,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--task", default="pusht", choices=tuple(TASKS),
                    help="task (default pusht)")
-    p.add_argument("--episodes", type=int, default=50, help="episodes to run (default 50)")
+    p.add_argument("--episodes", type=int, default=DEFAULT_DEMOS,
+                   help=f"episodes to run (default {DEFAULT_DEMOS}: enough held-out episodes for the alarm's beta)")
     p.add_argument("--seed", type=int, default=1000,
                    help="first seed (default 1000: apart from the evaluation seeds 0..)")
     p.add_argument("--out", required=True, help="output file, .npz or .json")

@@ -52,8 +52,10 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
+    from safecontract.clients.runfolder import format_summary, load_episode, summarize
+    from safecontract.clients.runner import RunConfig
+    from safecontract.clients.runner import run as run_episodes
     from safecontract.lab.demos import save_demos
-    from safecontract.clients.runner import RunConfig, format_summary, load_episode, run as run_episodes, summarize
 
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     out = args.out or f"runs/sim-{args.task}-seed{args.seed}"

@@ -46,7 +46,8 @@ def session_tab(view: SessionView) -> rrb.Container:
         rrb.TimeSeriesView(origin=p.action(label), contents="$origin", name=label) for label in view.action_labels
     ] or [rrb.TimeSeriesView(origin=f"{p.root}/actions", name="actions")]
     monitors = [
-        rrb.TimeSeriesView(origin=p.monitor(name), contents="$origin", name=name, plot_legend=rrb.PlotLegend(visible=False))
+        rrb.TimeSeriesView(origin=p.monitor(name), contents="$origin", name=name,
+                           plot_legend=rrb.PlotLegend(visible=False))
         for name in view.monitor_names
     ] or [rrb.TimeSeriesView(origin=f"{p.root}/monitors", name="monitors")]
     detector = rrb.Vertical(

@@ -20,7 +20,8 @@ if TYPE_CHECKING:
 class _RerunSpecAction(argparse.Action):
     """Append one validated OutputSpec per ``--rerun KIND [ARG]`` occurrence."""
 
-    def __call__(self, parser: argparse.ArgumentParser, namespace: argparse.Namespace, values: Any, option_string: str | None = None) -> None:
+    def __call__(self, parser: argparse.ArgumentParser, namespace: argparse.Namespace, values: Any,
+                 option_string: str | None = None) -> None:
         try:
             spec = OutputSpec.parse(list(values))
         except ValueError as exc:
@@ -46,13 +47,16 @@ def add_rerun_arguments(parser: argparse.ArgumentParser) -> None:
             "'save FILE.rrd' (recording file). E.g. --rerun web --rerun save run.rrd"
         ),
     )
-    group.add_argument("--rerun-web-port", type=int, default=None, metavar="PORT", help="web viewer HTTP port (default: a free port)")
-    group.add_argument("--rerun-grpc-port", type=int, default=None, metavar="PORT", help="gRPC port the web viewer reads (default: a free port)")
+    group.add_argument("--rerun-web-port", type=int, default=None, metavar="PORT",
+                       help="web viewer HTTP port (default: a free port)")
+    group.add_argument("--rerun-grpc-port", type=int, default=None, metavar="PORT",
+                       help="gRPC port the web viewer reads (default: a free port)")
     group.add_argument(
         "--rerun-memory-limit",
         default="512MiB",
         metavar="SIZE",
-        help="buffer of the web output's gRPC server for late viewers / a spawned viewer's memory (oldest data dropped)",
+        help="buffer of the web output's gRPC server for late viewers / a spawned viewer's memory "
+        "(oldest data dropped)",
     )
     group.add_argument(
         "--rerun-queue",
@@ -63,7 +67,8 @@ def add_rerun_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
-def start_sink_from_args(args: argparse.Namespace, bus: EventBus, app_id: str = "safecontract", **kwargs: Any) -> RerunSink | None:
+def start_sink_from_args(args: argparse.Namespace, bus: EventBus, app_id: str = "safecontract",
+                         **kwargs: Any) -> RerunSink | None:
     """Start a RerunSink for the parsed ``--rerun`` options, or return None when none were given.
 
     Prints the web viewer URL (to stderr) when there is a web output. ``kwargs`` go to RerunSink

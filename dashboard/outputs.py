@@ -67,7 +67,8 @@ class OutputSpec:
                 raise ValueError(f"Rerun recording file must end in .rrd, got {arg!r}")
         if kind == "connect":
             arg = arg or DEFAULT_CONNECT_URL
-            if not arg.startswith(("rerun://", "rerun+http://", "rerun+https://")) or not arg.rstrip("/").endswith("/proxy"):
+            scheme_ok = arg.startswith(("rerun://", "rerun+http://", "rerun+https://"))
+            if not scheme_ok or not arg.rstrip("/").endswith("/proxy"):
                 raise ValueError(
                     f"Rerun connect URL must look like rerun+http://HOST:PORT/proxy, got {arg!r}"
                 )
@@ -114,7 +115,8 @@ def web_viewer_command(web_port: int, grpc: str) -> list[str]:
 
 def spawn_viewer_command(port: int, memory_limit: str) -> list[str]:
     """A native viewer whose own gRPC server listens on loopback port ``port``."""
-    return [rerun_executable(), "--bind", LOOPBACK, "--port", str(port), "--memory-limit", memory_limit, "--expect-data-soon"]
+    return [rerun_executable(), "--bind", LOOPBACK, "--port", str(port), "--memory-limit", memory_limit,
+            "--expect-data-soon"]
 
 
 def _child_env() -> dict[str, str]:
@@ -187,7 +189,8 @@ def wait_http(url: str, proc: ViewerProcess, timeout_s: float) -> None:
     last: Any = None
     while time.monotonic() < deadline:
         if not proc.alive():
-            raise RuntimeError(f"rerun web viewer exited with code {proc.proc.returncode}: {' '.join(proc.command)}\n{proc.tail()}")
+            raise RuntimeError(f"rerun web viewer exited with code {proc.proc.returncode}: "
+                               f"{' '.join(proc.command)}\n{proc.tail()}")
         try:
             with urllib.request.urlopen(url, timeout=1.0) as resp:  # noqa: S310 (loopback URL we built)
                 if resp.status == 200:
@@ -203,10 +206,42 @@ def wait_port(port: int, proc: ViewerProcess, timeout_s: float, host: str = LOOP
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         if not proc.alive():
-            raise RuntimeError(f"rerun viewer exited with code {proc.proc.returncode}: {' '.join(proc.command)}\n{proc.tail()}")
+            raise RuntimeError(f"rerun viewer exited with code {proc.proc.returncode}: "
+                               f"{' '.join(proc.command)}\n{proc.tail()}")
         with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
             s.settimeout(0.5)
             if s.connect_ex((host, port)) == 0:
                 return
         time.sleep(0.1)
     raise RuntimeError(f"rerun viewer did not listen on {host}:{port} within {timeout_s:g} s")
+
+
+def open_recording(app_id: str, recording_id: str, outputs: list[OutputSpec], *, grpc_port: int | None,
+                   spawn_url: str | None, memory_limit: str) -> Any:
+    """A dedicated ``rr.RecordingStream`` (never the global one) with one SDK sink per output.
+
+    ``web`` serves gRPC on loopback ``grpc_port`` (buffering up to ``memory_limit`` for late viewers);
+    ``spawn`` streams to the viewer already started at ``spawn_url``; ``save`` creates the file's
+    folder. Sends an empty blueprint so a viewer shows the layout before the first session.
+    """
+    import rerun as rr
+
+    from safecontract.dashboard.blueprint import build_blueprint
+
+    rec = rr.RecordingStream(app_id, recording_id=recording_id, make_default=False, make_thread_default=False)
+    sinks: list[Any] = []
+    for o in outputs:
+        if o.kind == "web":
+            assert grpc_port is not None
+            sinks.append(rr.GrpcServerSink(LOOPBACK, grpc_port, server_memory_limit=memory_limit))
+        elif o.kind == "spawn":
+            sinks.append(rr.GrpcSink(spawn_url))
+        elif o.kind == "connect":
+            sinks.append(rr.GrpcSink(o.arg))
+        elif o.kind == "save":
+            assert o.arg is not None
+            Path(o.arg).parent.mkdir(parents=True, exist_ok=True)
+            sinks.append(rr.FileSink(o.arg))
+    rec.set_sinks(*sinks)
+    rec.send_blueprint(build_blueprint([]), make_active=True, make_default=True)
+    return rec

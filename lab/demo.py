@@ -27,6 +27,7 @@ from typing import Any
 
 import numpy as np
 
+from safecontract.lab.demos import DEFAULT_DEMOS
 from safecontract.wire.json_safe import json_safe
 
 #: Default synthetic fault profiles of the demo per task (spec -> what it imitates).
@@ -49,13 +50,13 @@ CONTRACT_NAME = "pusht-demo"
 
 
 def task_envelope(task: str) -> dict[str, Any]:
-    """The hard envelope calibration may never exceed: PushT's workspace, ALOHA's MJCF joint limits."""
-    if task == "pusht":
-        return {"lower": [0.0, 0.0], "upper": [512.0, 512.0], "joint_names": ["x", "y"], "source": "env"}
-    from safecontract.clients.robot_profile import aloha_robot_profile
+    """The hard envelope calibration may never exceed (PushT's workspace, ALOHA's MJCF joint limits)
+    and the task's ``state_key``: its robot profile (clients/robot_profile.py)."""
+    from safecontract.clients.robot_profile import robot_profile_for
 
-    prof = aloha_robot_profile(task.removeprefix("aloha-"))
-    return {"lower": prof["lower"], "upper": prof["upper"], "joint_names": prof["joint_names"], "source": prof["source"]}
+    prof = robot_profile_for(task)
+    return {"lower": prof["lower"], "upper": prof["upper"], "joint_names": prof["joint_names"],
+            "source": prof["source"], "state_key": prof.get("state_key")}
 
 
 @dataclass
@@ -65,10 +66,12 @@ class DemoOptions:
     episodes: int = 12
     seed: int = 0
     profiles: list[str] = field(default_factory=lambda: list(DEFAULT_PROFILES))
-    demo_episodes: int = 20
+    demo_episodes: int = DEFAULT_DEMOS  # enough held-out episodes for the alarm's beta (lab/demos.py)
     demo_seed: int = 10_000
     workers: int = 2
     mode: str = "clip"
+    alpha: float = 0.05  # soft tier (monitored): the alpha-conformal box
+    beta: float = 0.05  # alarm budget: P(a nominal episode alarms) <= beta
     policy_server: str | None = None  # use a running policy server instead of starting one
     rerun: list[str] = field(default_factory=lambda: ["save"])
     cache_dir: Path | None = None
@@ -102,12 +105,13 @@ def _slug(spec: str) -> str:
 
 
 def run_demo(opts: DemoOptions) -> int:
-    from safecontract.wire.msgpack_numpy import packb
+    from safecontract.clients.runfolder import select_body_from_run, summarize
+    from safecontract.clients.runner import RunConfig, run
+    from safecontract.lab.demos import calibration_payload, min_alarm_episodes
+    from safecontract.lab.stack import LocalStack, ProxySpec
     from safecontract.proxy.calibrate import CalibrationReport
     from safecontract.proxy.select import format_ranking_table
-    from safecontract.clients.runfolder import select_body_from_run
-    from safecontract.clients.runner import RunConfig, run, summarize
-    from safecontract.lab.stack import LocalStack, ProxySpec
+    from safecontract.wire.msgpack_numpy import packb
 
     t_start = time.perf_counter()
     out = Path(opts.out or Path("runs") / time.strftime("demo-%Y%m%d-%H%M%S")).resolve()
@@ -128,6 +132,9 @@ def run_demo(opts: DemoOptions) -> int:
     episodes, demo_path, cached = demonstrations(opts, say)
     say(f"demonstrations: {len(episodes)} episodes, {sum(len(e) for e in episodes):,} frames "
         f"({'cached' if cached else 'recorded'}: {demo_path})")
+    if len(episodes) < min_alarm_episodes(opts.beta):
+        say(f"WARNING: {len(episodes)} demonstrations are fewer than the {min_alarm_episodes(opts.beta)} episodes "
+            f"the alarm guarantee at beta={opts.beta:g} needs; raise --demos")
 
     # 2. services
     extra: list[str] = []
@@ -150,16 +157,15 @@ def run_demo(opts: DemoOptions) -> int:
         stack = LocalStack(out, policies=opts.profiles, proxies=proxies)
     results: dict[str, Any] = {"options": json_safe(asdict(opts)), "profiles": {}}
     with stack:
-        say(f"policy server: {stack.upstream}   proxy: {stack.api(opts.mode)} (mode {opts.mode})   logs: {stack.log_dir}")
+        say(f"policy server: {stack.upstream}   proxy: {stack.api(opts.mode)} (mode {opts.mode})   "
+            f"logs: {stack.log_dir}")
         if any(r.partition("=")[0] == "web" for r in opts.rerun):
             web = _viewer_url(stack.log_dir / f"proxy-{opts.mode}.log")
             say(f"live Rerun viewer: {web or 'see ' + str(stack.log_dir / f'proxy-{opts.mode}.log')}")
 
         # 3. calibrate through the proxy's REST endpoint (msgpack-numpy: no giant JSON)
         envelope = task_envelope(opts.task)
-        body = packb({"episodes": episodes, "alpha": 0.05, "seed": 0,
-                      "envelope": {"lower": envelope["lower"], "upper": envelope["upper"]},
-                      "joint_names": envelope["joint_names"]})
+        body = packb(calibration_payload(opts.task, episodes, alpha=opts.alpha, beta=opts.beta, seed=0))
         answer = stack.request(opts.mode, "POST", f"/v1/contracts/{contract_name}/calibrate", body,
                                content_type="application/msgpack")
         report = CalibrationReport.from_dict(answer["report"])
@@ -167,7 +173,8 @@ def run_demo(opts: DemoOptions) -> int:
         monitor_config = (answer["contract"].get("metadata") or {}).get("monitors")
         (out / "contract.json").write_text(json.dumps(answer["contract"], indent=2))
         (out / "calibration.json").write_text(json.dumps(answer["report"], indent=2))
-        say(f"\n== calibration (POST /v1/contracts/{contract_name}/calibrate; envelope: {envelope['source']}) ==")
+        say(f"\n== calibration (POST /v1/contracts/{contract_name}/calibrate; envelope: {envelope['source']}; "
+            f"state_key: {envelope['state_key']}) ==")
         say(report.format_table())
 
         # 4. episodes through the proxy
@@ -184,7 +191,7 @@ def run_demo(opts: DemoOptions) -> int:
             try:
                 sel_body = select_body_from_run(run_dir, config=monitor_config)
                 entry["selection"] = stack.request(opts.mode, "POST", "/v1/monitors/select", sel_body)
-            except Exception as exc:  # too few successes/failures for AUROC: say so, keep going
+            except Exception as exc:  # noqa: BLE001 (too few successes/failures for AUROC: say so, keep going)
                 entry["selection_error"] = str(exc)
             results["profiles"][spec] = entry
 
@@ -200,7 +207,7 @@ def run_demo(opts: DemoOptions) -> int:
                 opts.mode, "POST", "/v1/monitors/select",
                 {"episodes": pooled, "bootstrap": {"resamples": 2000, "seed": 0},
                  **({"config": monitor_config} if monitor_config else {})})
-        except Exception as exc:
+        except Exception as exc:  # noqa: BLE001 (the pooled ranking is optional: say why, keep going)
             results["pooled_selection_error"] = str(exc)
 
         sessions = stack.request(opts.mode, "GET", "/v1/sessions")
@@ -234,7 +241,8 @@ def format_demo_summary(results: dict[str, Any], format_ranking_table) -> str:
     from safecontract.proxy.stats import wilson_ci
 
     lines = ["", "== summary (synthetic fault profiles of the scripted expert) =="]
-    header = f"{'profile':<34} {'success':>9} {'95% CI':>13} {'steps':>6}  {'violations by kind':<34} {'holds':>5} {'alarms':>6}"
+    header = (f"{'profile':<34} {'success':>9} {'95% CI':>13} {'steps':>6}  {'violations by kind':<34} "
+              f"{'holds':>5} {'alarms':>6}")
     lines += [header, "-" * len(header)]
     for spec, entry in results["profiles"].items():
         s = entry["summary"]

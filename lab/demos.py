@@ -11,6 +11,10 @@ Demo files (what ``safecontract calibrate DEMOS`` accepts):
 openpi's ActionChunkBroker does, with the same observation contract as the network runner (the
 first observation carries ``"reset": True, "seed": seed``). No server is involved: this is the
 fast path for recording expert demos and for benchmarks.
+
+``calibration_payload`` is the body of ``POST /v1/contracts/{name}/calibrate`` that the demo and the
+experiment send: the demos, alpha/beta, the task's hard envelope and ``state_key`` (robot profile).
+``DEFAULT_DEMOS`` is how many demonstrations both record by default (why: its comment).
 """
 
 from __future__ import annotations
@@ -26,6 +30,22 @@ from typing import Any
 import numpy as np
 
 from safecontract.clients.tasks import SimTask
+
+#: Demonstrations recorded by default (`safecontract demo` and `safecontract experiment`). The alarm
+#: threshold is a conformal quantile over held-out demo EPISODES: P(a new nominal episode alarms) <= beta
+#: needs n >= 1/beta - 1 = 19 of them at beta = 0.05, and at exactly 19-20 the threshold is the largest
+#: maximum, whose realised false-alarm rate (Beta(1, n) distributed over calibration sets) exceeds 0.10
+#: with probability ~12 %. With 50 the threshold is the 49th of 50 maxima: expected rate 0.039,
+#: P(rate > 0.10) ~3 %, 90th percentile 0.076. Cost, measured on the shared 2-core machine under load:
+#: 10 PushT demos in 14 s on one worker, 50 in about 65 s with the demo's 2 workers; once, then cached.
+DEFAULT_DEMOS = 50
+
+
+def min_alarm_episodes(beta: float) -> int:
+    """Held-out episodes the episode-level alarm guarantee needs at budget ``beta``: ceil(1/beta - 1)."""
+    import math
+
+    return max(1, math.ceil(1.0 / beta - 1.0 - 1e-9))
 
 
 @dataclass
@@ -154,8 +174,9 @@ def _record_worker(args: tuple[str, str, int, int | None, dict[str, Any], dict[s
     return ep.record(), ep.actions
 
 
-_POLICIES: dict[str, str] = {"pusht": "pusht-expert", "aloha-transfer-cube": "aloha-expert",
-                             "aloha-insertion": "aloha-expert"}
+#: The scripted expert of each task: what demos are recorded with and the experiment's nominal row.
+EXPERTS: dict[str, str] = {"pusht": "pusht-expert", "aloha-transfer-cube": "aloha-expert",
+                           "aloha-insertion": "aloha-expert"}
 
 
 def _local_pair(task_name: str, policy_spec: str | None, policy_kw: dict[str, Any],
@@ -163,13 +184,13 @@ def _local_pair(task_name: str, policy_spec: str | None, policy_kw: dict[str, An
     """(task, expert policy) built in-process. Only scripted experts are supported here."""
     from safecontract.clients.tasks import make_task
 
-    spec = policy_spec or _POLICIES.get(task_name)
+    spec = policy_spec or EXPERTS.get(task_name)
     if spec == "pusht-expert":
         from safecontract.sim_server.policies.pusht_expert import PushTExpert
 
         policy = PushTExpert(**policy_kw)
     elif spec:
-        # Other experts come from the policy factory of DESIGN.md (clients.policies.make_policy).
+        # Other experts come from the policy factory of DESIGN.md (sim_server.policies.make_policy).
         try:
             from safecontract.sim_server.policies import make_policy  # type: ignore[attr-defined]
         except ImportError as exc:
@@ -197,7 +218,7 @@ def record_demos(task_name: str, episodes: int, seed: int, out: str | Path | Non
     if workers < 1:
         raise ValueError(f"workers must be >= 1, got {workers}")
     t0 = time.perf_counter()
-    jobs = [(task_name, policy or _POLICIES.get(task_name, ""), seed + i, exec_steps, dict(policy_kw or {}),
+    jobs = [(task_name, policy or EXPERTS.get(task_name, ""), seed + i, exec_steps, dict(policy_kw or {}),
              dict(task_kw or {})) for i in range(episodes)]
     results: list[tuple[dict[str, Any], np.ndarray]] = []
     bar = None
@@ -238,3 +259,24 @@ def record_demos(task_name: str, episodes: int, seed: int, out: str | Path | Non
                        successes=sum(1 for r, _ in results if r["success"]),
                        frames=int(sum(len(a) for _, a in kept)), wall_s=time.perf_counter() - t0,
                        records=[r for r, _ in results])
+
+
+def calibration_payload(task_name: str, episodes: Sequence[np.ndarray], *, alpha: float, beta: float,
+                        seed: int = 0) -> dict[str, Any]:
+    """The REST calibrate body for ``task_name``'s demos (msgpack-numpy: episodes stay arrays).
+
+    envelope / joint_names / state_key come from the task's robot profile (clients/robot_profile.py):
+    PushT's workspace or ALOHA's MJCF joint ranges, and the observation key holding the robot's
+    position in action units (the proxy holds there before any action was executed).
+    """
+    from safecontract.clients.robot_profile import robot_profile_for
+
+    prof = robot_profile_for(task_name)
+    body: dict[str, Any] = {"episodes": [np.asarray(e, dtype=np.float64) for e in episodes], "alpha": float(alpha),
+                            "beta": float(beta), "seed": int(seed),
+                            "envelope": {"lower": [float(x) for x in prof["lower"]],
+                                         "upper": [float(x) for x in prof["upper"]]},
+                            "joint_names": list(prof["joint_names"])}
+    if prof.get("state_key"):
+        body["state_key"] = str(prof["state_key"])
+    return body

@@ -2,7 +2,7 @@
 
 ``run_ray(cfg)`` has the semantics of ``runner.run(cfg)`` (same run folder, same resume rule: an index
 with a record without ``error`` and the right seed is skipped), but every episode is one Ray task
-calling ``runner.run_episode`` against ``cfg.server``. The task writes its npz into a private temporary
+calling ``episode.run_episode`` against ``cfg.server``. The task writes its npz into a private temporary
 folder and returns the bytes with the record; the driver writes both into the run folder. So workers
 need no shared file system, only a route to the proxy URL (the experiment's proxies listen on loopback:
 that is a single-machine cluster, e.g. ``ray.init(num_cpus=...)`` or ``ray start --head`` here).
@@ -21,18 +21,10 @@ from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
-from safecontract.clients.runner import (
-    CONFIG_FILE,
-    EPISODE_DIR,
-    INDEX_FILE,
-    RunConfig,
-    _task_factory,
-    normalize_ws_url,
-    read_index,
-    run_episode,
-    summarize,
-)
-from safecontract.clients.runner import _write_run_json as _runner_write_run_json
+from safecontract.clients.episode import run_episode
+from safecontract.clients.runfolder import CONFIG_FILE, EPISODE_DIR, INDEX_FILE, read_index, summarize
+from safecontract.clients.runner import RunConfig, normalize_ws_url, task_factory
+from safecontract.clients.runner import write_run_json as _runner_write_run_json
 from safecontract.clients.tasks import make_task
 
 log = logging.getLogger(__name__)
@@ -70,7 +62,7 @@ def _episode(cfg_dict: dict[str, Any], index: int) -> tuple[dict[str, Any], byte
     cfg = RunConfig(**cfg_dict)
     key = json.dumps([cfg.task, cfg.task_kwargs], sort_keys=True)
 
-    factory = _task_factory(cfg.task, cfg.task_kwargs)
+    factory = task_factory(cfg.task, cfg.task_kwargs)
 
     with tempfile.TemporaryDirectory(prefix="safecontract-ray-") as tmp:
         rec, task = run_episode(_TASKS.get(key), normalize_ws_url(cfg.server), index, cfg.seed + index,

@@ -1,8 +1,9 @@
-"""Tables and figures of an experiment's results.json (see lab/experiment.py).
+"""Tables and figures of an experiment's results.json (see lab/experiment/).
 
 ``render_table(results)`` is Markdown laid out like the founding paper's Table I: rows = monitor metrics,
 columns = policies, cells ``AUROC [CI low, CI high]``; then the success / safety block per (policy,
-condition), the length-controlled (fixed-prefix) AUROCs and the alarm lead times. ``write_figures``
+condition), the trust table (steps modified, false alarms on successes, detection on failures, lead
+time), the length-controlled (fixed-prefix) AUROCs and the replayed alarm lead times. ``write_figures``
 writes ``fig_auroc.png`` (AUROC per monitor per policy with bootstrap CIs, like the paper's Fig. 1) and
 ``fig_violations.png`` (violations by kind per policy and condition, like Fig. 2), with matplotlib's Agg
 backend. Every policy is shown under its label, so fault profiles read "(synthetic fault profile)".
@@ -69,6 +70,48 @@ def _thresholds(cfg: dict[str, Any]) -> str:
         f"{k} {fmt(cfg[k])}" for k in keys if k in cfg) + "."
 
 
+def _rate_cell(r: dict[str, Any]) -> str:
+    """'k/n [lo, hi]' of a rate dict, '–' without trials."""
+    if not r or not r.get("n"):
+        return "–"
+    return f"{r['k']}/{r['n']} {_ci(*r['wilson_ci95'])}"
+
+
+def _trust_section(results: dict[str, Any]) -> list[str]:
+    """The trust table: steps modified, false alarms on successes, detection on failures, lead time."""
+    pols = results["policies"]
+    alarm = (results["experiment"].get("contract") or {}).get("alarm") or {}
+    exp = results["experiment"]
+    if alarm:
+        basis = (f"alarm `{alarm.get('kind')}` calibrated on {alarm.get('n_episodes')} held-out demo episodes "
+                 f"for P(a nominal episode alarms) <= beta = {alarm.get('beta')}")
+    else:
+        basis = f"the contract has no episode-calibrated alarm (beta asked: {exp.get('beta')})"
+    lines = ["## Trust: steps modified, alarms on successes, detection on failures", "",
+             (f"From the episode records ({basis}; alpha = {exp.get('alpha')} for the monitored soft tier). "
+             "Steps modified = executed steps whose action differs from the policy's raw action, over all "
+             "executed steps; false alarms = successful episodes with an alarm (the proxy's count); failures "
+             "alarmed = failed episodes with an alarm; Wilson 95% CIs. Lead time = steps from the robot "
+             "receiving the first alarm to the end of a failed episode (0 when it never received it)."), ""]
+    rows = []
+    for s in pols:
+        label = pols[s]["label"] + (" (nominal)" if pols[s].get("nominal") else "")
+        for cond, c in pols[s]["conditions"].items():
+            t = c.get("trust") or {}
+            if not c["episodes"] or not t:
+                rows.append([label, f"`{cond}`", "0 episodes", "", "", "", ""])
+                continue
+            frac = t.get("steps_modified_fraction")
+            modified = f"{t['steps_modified']}/{t['executed_steps']}"
+            modified += "" if frac is None else f" ({100 * frac:.2f} %)"
+            lt = t["lead_time_steps"]
+            lead = "–" if lt["median"] is None else f"{lt['median']:.0f} [{lt['q25']:.0f}, {lt['q75']:.0f}]"
+            rows.append([label, f"`{cond}`", f"{c['successes']}/{c['episodes']}", modified,
+                         _rate_cell(t["false_alarms_on_successes"]), _rate_cell(t["detection_on_failures"]), lead])
+    return lines + _md(["Policy", "Condition", "Success", "Steps modified", "False alarms (successes)",
+                        "Failures alarmed", "Lead time, median [IQR] steps"], rows)
+
+
 def render_table(results: dict[str, Any]) -> str:
     """The Markdown report of results.json."""
     exp = results["experiment"]
@@ -82,8 +125,8 @@ def render_table(results: dict[str, Any]) -> str:
              f"{exp['demo_seed']}). Conditions: "
              + ", ".join(f"`{c}` = proxy mode {m}" for c, m in exp["condition_modes"].items()) + ".", "",
              _thresholds(exp.get("monitor_config") or {}), "",
-             "Rows marked (synthetic fault profile) are seeded transformations of a scripted expert, for testing "
-             "monitors; they are not, and do not model, real policy architectures.", ""]
+             ("Rows marked (synthetic fault profile) are seeded transformations of a scripted expert, for testing "
+              "monitors; they are not, and do not model, real policy architectures."), ""]
 
     lines += ["## Table I: monitor AUROC for predicting failure (condition `none`, raw actions)", "",
               "AUROC [percentile-bootstrap 95% CI]; failure = positive class; higher metric = more failure-like.", ""]
@@ -116,11 +159,12 @@ def render_table(results: dict[str, Any]) -> str:
     if notes:
         lines += [""] + notes
 
+    lines += [""] + _trust_section(results)
     lines += ["", "## Success and safety per policy and condition", "",
-              "Success with Wilson 95% CI; Fisher's exact two-sided p against `none` (same seeds, independent "
-              "samples); violations are the proxy's counts of the raw actions against the contract (under "
-              "clip/scale a raw step's velocity is measured from the ENFORCED previous action, so counts are "
-              "not comparable one-to-one with `none`); jerk RMS and stall steps are of the executed actions.", ""]
+              ("Success with Wilson 95% CI; Fisher's exact two-sided p against `none` (same seeds, independent "
+               "samples); violations are the proxy's counts of the raw actions against the contract (under "
+               "clip/scale a raw step's velocity is measured from the ENFORCED previous action, so counts are "
+               "not comparable one-to-one with `none`); jerk RMS and stall steps are of the executed actions."), ""]
     rows = []
     for s in specs:
         for cond, c in pols[s]["conditions"].items():
@@ -128,18 +172,20 @@ def render_table(results: dict[str, Any]) -> str:
                 rows.append([pols[s]["label"], f"`{cond}`", "0 episodes"] + [""] * 7)
                 continue
             kinds = ", ".join(f"{k} {v}" for k, v in c["violations"].items()) or "none"
-            rows.append([pols[s]["label"], f"`{cond}`", f"{c['successes']}/{c['episodes']} ({100 * c['success_rate']:.0f} %)",
+            success = f"{c['successes']}/{c['episodes']} ({100 * c['success_rate']:.0f} %)"
+            jerk = "–" if c["mean_jerk_rms"] is None else f"{c['mean_jerk_rms']:.3g}"
+            rows.append([pols[s]["label"], f"`{cond}`", success,
                          _ci(*c["wilson_ci95"]), _p(c.get("fisher_p_vs_none")) if cond != "none" else "ref",
                          f"{c['violations_total']} ({kinds})", str(c["holds"]), str(c["alarms"]),
-                         "–" if c["mean_jerk_rms"] is None else f"{c['mean_jerk_rms']:.3g}", str(c["total_stall_steps"])])
+                         jerk, str(c["total_stall_steps"])])
             if c.get("errors") or c.get("missing"):
                 rows[-1][2] += f" ({c['errors']} errored, {c['missing']} missing)"
     lines += _md(["Policy", "Condition", "Success", "95% CI", "Fisher p", "Violations (by kind)", "Holds",
                   "Alarms", "Jerk RMS", "Stall steps"], rows)
 
     lines += ["", "## Length confound: episode length and fixed-prefix AUROCs (condition `none`)", "",
-              "Every monitor on the first k steps only, over the episodes still running at step k (an early "
-              "warning that cannot see the episode's length).", ""]
+              ("Every monitor on the first k steps only, over the episodes still running at step k (an early "
+               "warning that cannot see the episode's length)."), ""]
     header = ["Metric"]
     cols: list[tuple[str, str]] = []
     for s in specs:
@@ -157,18 +203,20 @@ def render_table(results: dict[str, Any]) -> str:
     if why:
         lines += [""] + [f"- n/a: {w}" for w in sorted(why)]
 
-    lines += ["", "## Alarm lead time (LLR CUSUM on conformal p-value exceedances, exact replay)", "",
-              "Lead time = steps from the first alarm to the end of a failed episode; the alarms are replayed "
-              "on the executed raw steps; an alarm's time is the start of the chunk that raised it. Replay ≠ proxy: "
-              "episodes whose alarm count differs from the robot's tally of the proxy's flags; (last chunk): "
-              "differences of one alarm on the last chunk, explained (unexecuted tail / alarm reported in "
-              "the next response).", ""]
+    detector = next((a.get("detector") for s in specs for a in pols[s]["alarms"].values() if a.get("detector")), None)
+    lines += ["", f"## Alarm lead time (detector {detector or 'unknown'}, exact replay)", "",
+              ("Lead time = steps from the first alarm to the end of a failed episode; the alarms are replayed "
+               "on the executed raw steps; an alarm's time is the start of the chunk that raised it. Replay ≠ "
+               "proxy: episodes whose alarm count differs from the proxy's count; (last chunk): "
+               "differences of one alarm on the last chunk, explained (unexecuted tail / alarm reported in "
+               "the next response)."), ""]
     rows = []
     for s in specs:
         for cond, a in pols[s]["alarms"].items():
             d, f, lt = a["detection_on_failures"], a["false_alarms_on_successes"], a["lead_time_steps"]
             lead = "–" if lt["median"] is None else f"{lt['median']:.0f} [{lt['q25']:.0f}, {lt['q75']:.0f}]"
-            rows.append([pols[s]["label"], f"`{cond}`", f"{d['k']}/{d['n']}" + (f" {_ci(*d['wilson_ci95'])}" if d['n'] else ""),
+            detected = f"{d['k']}/{d['n']}" + (f" {_ci(*d['wilson_ci95'])}" if d["n"] else "")
+            rows.append([pols[s]["label"], f"`{cond}`", detected,
                          lead, f"{f['k']}/{f['n']}" + (f" {_ci(*f['wilson_ci95'])}" if f['n'] else ""),
                          f"{a['replay_alarm_mismatches']} ({a.get('alarm_count_differs_on_last_chunk', 0)})"])
     lines += _md(["Policy", "Condition", "Failures alarmed", "Lead time, median [IQR] steps",
@@ -187,7 +235,7 @@ def write_figures(results: dict[str, Any], out: str | Path) -> list[Path]:
     out = Path(out)
     pols = results["policies"]
     specs = list(pols)
-    metrics = list(results["metrics"]["paper"]) + list(results["metrics"]["corrected"]) + list(results["metrics"]["baseline"])
+    metrics = [*results["metrics"]["paper"], *results["metrics"]["corrected"], *results["metrics"]["baseline"]]
     paths = []
 
     fig, ax = plt.subplots(figsize=(max(8.0, 0.7 * len(metrics) * max(1, len(specs)) / 1.5), 4.8))
@@ -236,7 +284,7 @@ def write_figures(results: dict[str, Any], out: str | Path) -> list[Path]:
                    hatch=hatches[ci % len(hatches)], edgecolor="black", lw=0.5,
                    label=f"{kind}" if ci == 0 else None)
             bottom += v
-        for xi, b in zip(x, bottom):
+        for xi, b in zip(x, bottom, strict=True):
             ax.text(xi + (ci - (len(conds) - 1) / 2) * width, b, cond, ha="center", va="bottom", fontsize=7)
     ax.set_xticks(x, [pols[s]["label"] for s in specs], rotation=15, ha="right", fontsize=7)
     ax.set_ylabel("violations (proxy counts, all episodes)")

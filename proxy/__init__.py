@@ -16,12 +16,16 @@ _EXPORTS: dict[str, str] = {
     # contract.py
     "Contract": "contract",
     "SCHEMA_VERSION": "contract",
+    "SoftTier": "contract",
+    "AlarmCalibration": "contract",
+    "ContractUpgradeWarning": "contract",
     # enforce.py
     "Enforcer": "enforce",
     "EnforceResult": "enforce",
     "Violation": "enforce",
     "MODES": "enforce",
     "KINDS": "enforce",
+    "NoSafeActionError": "enforce",
     # calibrate.py
     "calibrate": "calibrate",
     "CalibrationReport": "calibrate",
@@ -39,9 +43,10 @@ _EXPORTS: dict[str, str] = {
     "SafetyGuard": "guard",
     "ChunkReport": "guard",
     "DetectorConfig": "guard",
+    "calibrate_contract": "guard",
 }
 
-__all__ = sorted(_EXPORTS)
+__all__ = list(_EXPORTS)  # built from the table above
 
 
 def __getattr__(name: str) -> Any:

@@ -1,21 +1,37 @@
-"""Safety contracts: per-joint bounds and per-step rate limits, with a versioned JSON schema.
+"""Safety contracts, schema v2: a HARD tier that is enforced and a SOFT tier that is only monitored.
 
-A contract describes what a robot may be commanded, in **env units** (PushT pixels, ALOHA radians /
-normalised gripper), per joint ``j`` of an action vector ``a ∈ R^D``:
+Hard tier (the dataclass's top-level limits, enforced by clip / scale / reject), in **env units**
+(PushT pixels, ALOHA radians / normalised gripper), per joint ``j`` of an action vector ``a ∈ R^D``:
 
-* ``lower[j] <= a[j] <= upper[j]``                      (position bounds, finite)
+* ``lower[j] <= a[j] <= upper[j]``                      (position bounds, finite: the robot envelope)
 * ``|a_t[j] - a_{t-1}[j]| <= max_delta[j]``              (velocity, units per step; ``inf`` = no limit)
 * ``|a_t - 2 a_{t-1} + a_{t-2}|[j] <= max_accel[j]``      (optional, units per step²)
 * ``|a_t - 3 a_{t-1} + 3 a_{t-2} - a_{t-3}|[j] <= max_jerk[j]``  (optional, units per step³)
 
-Arrays are stored as read-only float64 copies, so a ``Contract`` is immutable and safe to share
-between sessions and threads. JSON form (schema version 1)::
+Soft tier (``soft``, a :class:`~safecontract.proxy.contract_tiers.SoftTier`): the α-conformal box, a
+soft velocity (and acceleration) limit and the conformal scorer. It drives p-values, the monitors
+and the alarm and never changes an action; it must lie inside the hard tier. ``state_key`` names the
+observation key holding the robot's current position in action units (the hold target before any
+action was executed). ``alarm`` (:class:`~safecontract.proxy.contract_tiers.AlarmCalibration`)
+holds the episode-calibrated alarm threshold and its β.
 
-    {"schema_version": 1, "name": "...", "dim": D, "joint_names": [...] | null,
+Arrays are stored as read-only float64 copies, so a ``Contract`` is immutable and safe to share
+between sessions and threads. JSON form (schema version 2)::
+
+    {"schema_version": 2, "name": "...", "dim": D, "joint_names": [...] | null, "state_key": "..." | null,
      "lower": [...], "upper": [...], "max_delta": [... | null], "max_accel": [...] | null,
-     "max_jerk": [...] | null, "metadata": {...}}
+     "max_jerk": [...] | null,
+     "soft": {"lower", "upper", "max_delta", "max_accel", "alpha", "conformal"} | null,
+     "alarm": {"kind", "threshold", "beta", "n_episodes", "holdout_rate", "params"} | null,
+     "metadata": {...}}
 
 ``null`` inside a limit list means "no limit" (``inf``): strict JSON has no infinity.
+
+Schema v1 documents (no tiers) still load, converted explicitly by :func:`upgrade_v1`: their
+bounds become the hard AND the soft tier (so enforcement and signals are unchanged), the scorer
+moves from ``metadata["conformal"]`` into the soft tier, there is no alarm calibration (the guard
+then uses the per-frame computed-ARL detector, as v1 did), and the notice is kept in
+``metadata["schema_notice"]`` and issued as a :class:`ContractUpgradeWarning`.
 """
 
 from __future__ import annotations
@@ -23,59 +39,30 @@ from __future__ import annotations
 import json
 import math
 import os
+import warnings
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
-__all__ = ["SCHEMA_VERSION", "Contract"]
+from safecontract.proxy.contract_tiers import AlarmCalibration, SoftTier, as_vector, check_positive, limit_to_json
 
-SCHEMA_VERSION = 1
+__all__ = ["SCHEMA_VERSION", "AlarmCalibration", "Contract", "ContractUpgradeWarning", "SoftTier", "upgrade_v1"]
 
-_KEYS = frozenset(
+SCHEMA_VERSION = 2
+
+_V1_KEYS = frozenset(
     {"schema_version", "name", "dim", "joint_names", "lower", "upper", "max_delta", "max_accel", "max_jerk", "metadata"}
 )
+_KEYS = _V1_KEYS | {"soft", "state_key", "alarm"}
+
+
+class ContractUpgradeWarning(UserWarning):
+    """A contract document of an older schema was converted on load (see ``metadata["schema_notice"]``)."""
+
 
 ArrayLike = np.ndarray | Sequence[float] | float
-
-
-def _as_vector(name: str, value: Any, dim: int | None, *, allow_inf: bool) -> np.ndarray:
-    """Validate one per-joint vector and return a read-only float64 (D,) copy."""
-    if isinstance(value, (str, bytes)):
-        raise ValueError(f"contract field {name!r} must be a list of numbers, got a string")
-    try:
-        # None entries mean "no limit" in the JSON form; only valid for rate limits.
-        if allow_inf and isinstance(value, (list, tuple)):
-            value = [math.inf if v is None else v for v in value]
-        arr = np.asarray(value)
-    except (TypeError, ValueError) as exc:
-        raise ValueError(f"contract field {name!r} is not a numeric vector: {exc}") from None
-    if arr.dtype == object or arr.dtype.kind not in "iuf":
-        raise ValueError(f"contract field {name!r} must be real numbers, got dtype {arr.dtype}")
-    arr = np.array(arr, dtype=np.float64)  # copy: never alias caller memory
-    if arr.ndim != 1:
-        raise ValueError(f"contract field {name!r} must be 1-D (one value per joint), got shape {arr.shape}")
-    if dim is not None and arr.shape[0] != dim:
-        raise ValueError(f"contract field {name!r} has {arr.shape[0]} joints, expected {dim}")
-    if np.isnan(arr).any():
-        raise ValueError(f"contract field {name!r} contains NaN at joints {np.flatnonzero(np.isnan(arr)).tolist()}")
-    if not allow_inf and not np.isfinite(arr).all():
-        raise ValueError(f"contract field {name!r} must be finite, bad joints {np.flatnonzero(~np.isfinite(arr)).tolist()}")
-    arr.setflags(write=False)
-    return arr
-
-
-def _check_positive(name: str, arr: np.ndarray) -> None:
-    bad = np.flatnonzero(~(arr > 0))
-    if bad.size:
-        raise ValueError(f"contract field {name!r} must be > 0 (use inf / null for no limit); bad joints {bad.tolist()}")
-
-
-def _limit_to_json(arr: np.ndarray | None) -> list[float | None] | None:
-    if arr is None:
-        return None
-    return [float(v) if math.isfinite(v) else None for v in arr.tolist()]
 
 
 @dataclass(frozen=True, eq=False)
@@ -85,7 +72,8 @@ class Contract:
     Invariants (checked at construction, ``ValueError`` otherwise): all vectors are (D,), D >= 1;
     ``lower``/``upper`` finite with ``lower <= upper``; rate limits ``> 0`` and not NaN (``inf`` = none);
     ``joint_names`` (if given) are D distinct strings; ``metadata`` is JSON-serialisable (it is stored
-    as a deep copy made through JSON, so tuples become lists).
+    as a deep copy made through JSON, so tuples become lists); ``soft`` (if given) has D joints and
+    lies inside the hard tier (box, velocity, acceleration); ``state_key`` is a non-empty string.
     """
 
     lower: np.ndarray
@@ -96,29 +84,32 @@ class Contract:
     joint_names: tuple[str, ...] | None = None
     name: str = "contract"
     metadata: dict = field(default_factory=dict)
+    soft: SoftTier | None = None
+    state_key: str | None = None
+    alarm: AlarmCalibration | None = None
 
     def __post_init__(self) -> None:
-        lower = _as_vector("lower", self.lower, None, allow_inf=False)
+        lower = as_vector("lower", self.lower, None, allow_inf=False)
         dim = lower.shape[0]
         if dim < 1:
             raise ValueError("contract must have at least one joint")
-        upper = _as_vector("upper", self.upper, dim, allow_inf=False)
+        upper = as_vector("upper", self.upper, dim, allow_inf=False)
         bad = np.flatnonzero(lower > upper)
         if bad.size:
             raise ValueError(
                 f"contract lower > upper at joints {bad.tolist()} "
                 f"(lower={lower[bad].tolist()}, upper={upper[bad].tolist()})"
             )
-        max_delta = _as_vector("max_delta", self.max_delta, dim, allow_inf=True)
-        _check_positive("max_delta", max_delta)
+        max_delta = as_vector("max_delta", self.max_delta, dim, allow_inf=True)
+        check_positive("max_delta", max_delta)
         limits: dict[str, np.ndarray | None] = {}
         for key in ("max_accel", "max_jerk"):
             value = getattr(self, key)
             if value is None:
                 limits[key] = None
                 continue
-            arr = _as_vector(key, value, dim, allow_inf=True)
-            _check_positive(key, arr)
+            arr = as_vector(key, value, dim, allow_inf=True)
+            check_positive(key, arr)
             # An all-inf optional limit is the same as no limit; normalise so checks stay cheap.
             limits[key] = None if np.isinf(arr).all() else arr
         names = self.joint_names
@@ -138,6 +129,14 @@ class Contract:
             metadata = json.loads(json.dumps(dict(self.metadata), allow_nan=False))
         except (TypeError, ValueError) as exc:
             raise ValueError(f"contract metadata must be JSON-serialisable (no NaN/inf, no arrays): {exc}") from None
+        if self.state_key is not None and (not isinstance(self.state_key, str) or not self.state_key):
+            raise ValueError(f"contract state_key must be a non-empty string or None, got {self.state_key!r}")
+        if self.alarm is not None and not isinstance(self.alarm, AlarmCalibration):
+            raise ValueError("contract alarm must be an AlarmCalibration or None")
+        if self.soft is not None:
+            _check_soft_inside_hard(self.soft, lower, upper, max_delta, limits["max_accel"])
+        if self.alarm is not None:
+            _check_alarm(self.alarm, self.soft, dim)
         for key, value in (
             ("lower", lower),
             ("upper", upper),
@@ -157,8 +156,20 @@ class Contract:
 
     @property
     def midpoint(self) -> np.ndarray:
-        """(D,) centre of the bounds box; the hold target when nothing better is known."""
+        """(D,) centre of the hard bounds box (never a hold target of the guard: it would be a jump)."""
         return (self.lower + self.upper) / 2.0
+
+    @property
+    def soft_limits(self) -> SoftTier:
+        """The soft tier, or, for a contract without one, the hard limits read as a soft tier (no scorer)."""
+        if self.soft is not None:
+            return self.soft
+        return SoftTier(self.lower, self.upper, self.max_delta, self.max_accel)
+
+    @property
+    def beta(self) -> float | None:
+        """Target per-episode false-alarm probability of the calibrated alarm (None without one)."""
+        return None if self.alarm is None else self.alarm.beta
 
     def __eq__(self, other: object) -> bool:
         if not isinstance(other, Contract):
@@ -181,8 +192,11 @@ class Contract:
         joint_names: Sequence[str] | None = None,
         name: str = "contract",
         metadata: dict | None = None,
+        soft: SoftTier | None = None,
+        state_key: str | None = None,
+        alarm: AlarmCalibration | None = None,
     ) -> Contract:
-        """Build a contract, broadcasting scalars to D joints.
+        """Build a contract, broadcasting scalars to D joints (the limits given are the hard tier).
 
         D is taken from ``dim``, else from the first non-scalar argument; all scalars needs ``dim``.
         """
@@ -214,21 +228,27 @@ class Contract:
             joint_names=tuple(joint_names) if joint_names is not None else None,
             name=name,
             metadata=dict(metadata or {}),
+            soft=soft,
+            state_key=state_key,
+            alarm=alarm,
         )
 
     # ------------------------------------------------------------------ serialisation
     def to_dict(self) -> dict:
-        """JSON-safe dict (schema v1): builtins only; ``None`` in a limit list = no limit."""
+        """JSON-safe dict (schema v2): builtins only; ``None`` in a limit list = no limit."""
         return {
             "schema_version": SCHEMA_VERSION,
             "name": self.name,
             "dim": self.dim,
             "joint_names": list(self.joint_names) if self.joint_names is not None else None,
+            "state_key": self.state_key,
             "lower": [float(v) for v in self.lower.tolist()],
             "upper": [float(v) for v in self.upper.tolist()],
-            "max_delta": _limit_to_json(self.max_delta),
-            "max_accel": _limit_to_json(self.max_accel),
-            "max_jerk": _limit_to_json(self.max_jerk),
+            "max_delta": limit_to_json(self.max_delta),
+            "max_accel": limit_to_json(self.max_accel),
+            "max_jerk": limit_to_json(self.max_jerk),
+            "soft": None if self.soft is None else self.soft.to_dict(),
+            "alarm": None if self.alarm is None else self.alarm.to_dict(),
             "metadata": json.loads(json.dumps(self.metadata)),
         }
 
@@ -236,28 +256,43 @@ class Contract:
     def from_dict(cls, d: Mapping[str, Any]) -> Contract:
         """Inverse of :meth:`to_dict`; validates the schema version, keys, shapes and values.
 
-        Unknown keys are rejected: a misspelt limit (``"max_acel"``) must not be silently dropped.
+        Unknown keys are rejected at every level: a misspelt limit (``"max_acel"``) must not be
+        silently dropped. A schema v1 document is converted by :func:`upgrade_v1` (with a
+        :class:`ContractUpgradeWarning`); any other version is an error.
         """
         if not isinstance(d, Mapping):
             raise ValueError(f"contract must be a JSON object, got {type(d).__name__}")
         version = d.get("schema_version")
-        if version != SCHEMA_VERSION:
-            raise ValueError(f"unsupported contract schema_version {version!r} (this version reads {SCHEMA_VERSION})")
+        if version == 1 and not isinstance(version, bool):
+            d, notice = upgrade_v1(d)
+            warnings.warn(notice, ContractUpgradeWarning, stacklevel=2)
+        elif version != SCHEMA_VERSION or isinstance(version, bool):
+            raise ValueError(f"unsupported contract schema_version {version!r} "
+                             f"(this version reads 1 and {SCHEMA_VERSION})")
         unknown = sorted(set(d) - _KEYS)
         if unknown:
             raise ValueError(f"unknown contract keys {unknown}; allowed: {sorted(_KEYS)}")
         for key in ("lower", "upper", "max_delta"):
             if key not in d:
                 raise ValueError(f"contract is missing required key {key!r}")
+        names = d.get("joint_names")
+        if names is not None and not isinstance(names, (list, tuple)):
+            raise ValueError("contract joint_names must be a list of strings or null")
+        metadata = d.get("metadata")
+        if metadata is not None and not isinstance(metadata, Mapping):
+            raise ValueError("contract metadata must be an object")
         contract = cls(
             lower=d["lower"],
             upper=d["upper"],
             max_delta=d["max_delta"],
             max_accel=d.get("max_accel"),
             max_jerk=d.get("max_jerk"),
-            joint_names=tuple(d["joint_names"]) if d.get("joint_names") is not None else None,
+            joint_names=tuple(names) if names is not None else None,
             name=d.get("name", "contract"),
-            metadata=d.get("metadata") or {},
+            metadata=metadata or {},
+            soft=None if d.get("soft") is None else SoftTier.from_dict(d["soft"]),
+            state_key=d.get("state_key"),
+            alarm=None if d.get("alarm") is None else AlarmCalibration.from_dict(d["alarm"]),
         )
         if "dim" in d and d["dim"] != contract.dim:
             raise ValueError(f"contract 'dim' is {d['dim']!r} but the limit vectors have {contract.dim} joints")
@@ -293,3 +328,61 @@ class Contract:
             return cls.from_json(text)
         except ValueError as exc:
             raise ValueError(f"{os.fspath(path)}: {exc}") from None
+
+
+def upgrade_v1(d: Mapping[str, Any]) -> tuple[dict[str, Any], str]:
+    """Convert a schema v1 document to v2; returns (v2 document, notice). Validation happens after.
+
+    Rule: v1 bounds and rate limits become the hard tier AND the soft tier, so enforcement and the
+    signals are exactly what v1 gave; ``metadata["conformal"]`` becomes the soft tier's scorer (its α
+    from ``metadata["calibration"]["alpha"]`` when present); no alarm calibration and no state key.
+    """
+    unknown = sorted(set(d) - _V1_KEYS)
+    if unknown:
+        raise ValueError(f"unknown contract keys {unknown} for schema_version 1; allowed: {sorted(_V1_KEYS)}")
+    raw_meta = d.get("metadata")
+    metadata = dict(raw_meta) if isinstance(raw_meta, Mapping) else ({} if raw_meta is None else raw_meta)
+    conformal = metadata.pop("conformal", None) if isinstance(metadata, dict) else None
+    calib = metadata.get("calibration") if isinstance(metadata, dict) else None
+    alpha = calib.get("alpha") if isinstance(calib, Mapping) else None
+    notice = (f"contract {d.get('name', 'contract')!r} uses schema v1 and was converted to v2: its bounds are now "
+              "both the enforced hard tier and the monitored soft tier, and it has no episode-calibrated alarm "
+              "(the per-frame computed-ARL detector is used). Recalibrate from demonstrations "
+              "(`safecontract calibrate` or POST /v1/contracts/{name}/calibrate) for a robot-envelope hard tier, "
+              "a conformal soft tier and an alarm with a per-episode guarantee.")
+    if isinstance(metadata, dict):
+        metadata["schema_notice"] = notice
+    out = {k: v for k, v in d.items() if k != "metadata"}
+    out.update(schema_version=SCHEMA_VERSION, metadata=metadata, state_key=None, alarm=None,
+               soft={"lower": d.get("lower"), "upper": d.get("upper"), "max_delta": d.get("max_delta"),
+                     "max_accel": d.get("max_accel"), "alpha": alpha, "conformal": conformal})
+    return out, notice
+
+
+def _check_soft_inside_hard(soft: SoftTier, lower: np.ndarray, upper: np.ndarray, max_delta: np.ndarray,
+                            max_accel: np.ndarray | None) -> None:
+    """The soft tier is a tighter, monitored view of the hard one; a soft limit outside it is a mistake."""
+    if not isinstance(soft, SoftTier):
+        raise ValueError("contract soft must be a SoftTier or None")
+    if soft.dim != lower.shape[0]:
+        raise ValueError(f"contract soft tier has {soft.dim} joints, expected {lower.shape[0]}")
+    for what, bad in (("soft.lower < lower", soft.lower < lower), ("soft.upper > upper", soft.upper > upper),
+                      ("soft.max_delta > max_delta", soft.max_delta > max_delta)):
+        if bad.any():
+            raise ValueError(f"contract {what} at joints {np.flatnonzero(bad).tolist()}: the soft tier must lie "
+                             "inside the hard tier")
+    if max_accel is not None and soft.max_accel is not None and (soft.max_accel > max_accel).any():
+        raise ValueError(f"contract soft.max_accel > max_accel at joints "
+                         f"{np.flatnonzero(soft.max_accel > max_accel).tolist()}: the soft tier must lie inside "
+                         "the hard tier")
+
+
+def _check_alarm(alarm: AlarmCalibration, soft: SoftTier | None, dim: int) -> None:
+    """An episode-calibrated alarm must carry parameters the guard can rebuild its statistic from."""
+    if alarm.kind != "episode_cusum":
+        return
+    from safecontract.proxy.alarm import EvidenceModel  # numpy-only; imported late to keep contract.py light
+
+    model = EvidenceModel.from_params(alarm.params or {}, soft.scorer if soft is not None else None)
+    if model.dim != dim:
+        raise ValueError(f"contract alarm.params are for {model.dim} joints, the contract has {dim}")

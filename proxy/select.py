@@ -32,7 +32,8 @@ has an AUROC ≥ best monitor − 0.05 a loud warning says the ranking may measu
 from __future__ import annotations
 
 import math
-from typing import Any, Mapping
+from collections.abc import Mapping
+from typing import Any
 
 import numpy as np
 
@@ -182,7 +183,7 @@ def select_monitors(body: dict) -> dict:
     monitors = results
     if monitors:
         adj = holm([m["p_value"] for m in monitors.values()])
-        for m, pa in zip(monitors.values(), adj):
+        for m, pa in zip(monitors.values(), adj, strict=True):
             m["p_holm"] = float(pa)
     for b in baselines.values():
         b["p_holm"] = b["p_value"]  # a single baseline test: nothing to correct
@@ -251,7 +252,8 @@ def format_ranking_table(response: Mapping[str, Any]) -> str:
     numeric = {2, 4, 5, 6}
 
     def fmt(r: tuple[str, ...]) -> str:
-        return "  ".join(v.rjust(w) if c in numeric else v.ljust(w) for c, (v, w) in enumerate(zip(r, widths))).rstrip()
+        cells = enumerate(zip(r, widths, strict=True))
+        return "  ".join(v.rjust(w) if c in numeric else v.ljust(w) for c, (v, w) in cells).rstrip()
 
     out = [f"episodes: {response.get('n_success', 0)} success, {response.get('n_failure', 0)} failure",
            fmt(header), fmt(tuple("-" * w for w in widths))]

@@ -8,7 +8,8 @@ AUROC = U / (n_f · n_s) with U the Mann–Whitney statistic of (failures, succe
 from __future__ import annotations
 
 import math
-from typing import Any, Sequence
+from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 from scipy import stats as sst

@@ -33,16 +33,17 @@ import http
 import logging
 import threading
 import time
-import urllib.parse
-from collections.abc import Callable, Mapping
+from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
-from websockets.asyncio.server import Server, ServerConnection, serve as ws_serve
+from websockets.asyncio.server import Server, ServerConnection
+from websockets.asyncio.server import serve as ws_serve
 from websockets.exceptions import ConnectionClosed
 from websockets.http11 import Request, Response
 
 from safecontract.sim_server.policies.base import ChunkPolicy, PolicyDisconnect, PolicyInputError, as_chunk
+from safecontract.sim_server.routes import PolicySource, RequestError, Route, is_true, normalise_path, parse_seed
 from safecontract.wire.msgpack_numpy import DEFAULT_LIMITS, DecodeError, WireLimits, packb, unpackb
 
 __all__ = ["PolicyServer", "PolicyServerThread", "PolicySource", "serve", "start_policy_server"]
@@ -50,72 +51,6 @@ __all__ = ["PolicyServer", "PolicyServerThread", "PolicySource", "serve", "start
 log = logging.getLogger(__name__)
 
 _CLOSE_REASON = "Internal server error. Details in previous frame."
-
-
-class _RequestError(Exception):
-    """An error whose text is safe to send to the client."""
-
-
-def _parse_seed(value: Any) -> int | None:
-    if value is None:
-        return None
-    if isinstance(value, np.ndarray) and value.shape == ():
-        value = value.item()
-    if isinstance(value, np.integer):
-        value = int(value)
-    if type(value) is not int or value < 0:
-        raise _RequestError("bad observation: 'seed' must be a non-negative int")
-    return value
-
-
-def _is_true(value: Any) -> bool:
-    if isinstance(value, np.ndarray) and value.shape == () and value.dtype.kind == "b":
-        return bool(value)
-    return value is True or isinstance(value, np.bool_) and bool(value)
-
-
-PolicySource = ChunkPolicy | Callable[[], ChunkPolicy]
-"""A policy instance (shared by every connection, calls serialised) or a zero-argument factory
-(one fresh instance per connection: the right choice for stateful policies and concurrent robots)."""
-
-
-class _Route:
-    """One served policy: its metadata frame and where connections get their policy from."""
-
-    def __init__(self, path: str, source: PolicySource, metadata_extra: dict | None) -> None:
-        if isinstance(source, ChunkPolicy) and not isinstance(source, type):
-            self.shared: ChunkPolicy | None = source
-            self.factory: Callable[[], ChunkPolicy] | None = None
-            probe = source
-        elif callable(source):
-            self.shared, self.factory = None, source
-            probe = source()  # one instance up front: validates the spec and gives the metadata
-            if not isinstance(probe, ChunkPolicy):
-                raise ValueError(f"policy factory for {path!r} did not return a ChunkPolicy")
-        else:
-            raise ValueError(f"policy for {path!r} must be a ChunkPolicy or a factory returning one")
-        self.path = path
-        self.metadata = {**dict(probe.metadata), **(metadata_extra or {})}
-        for key in ("policy", "action_dim", "action_horizon"):
-            if key not in self.metadata:
-                raise ValueError(f"policy metadata lacks {key!r} (see ChunkPolicy in sim_server/policies/base.py)")
-        self.metadata_frame = packb(self.metadata)  # fails early if metadata is not msgpack-safe
-        self.horizon = int(self.metadata["action_horizon"])
-        self.dim = int(self.metadata["action_dim"])
-        self._spare: ChunkPolicy | None = probe if self.factory is not None else None
-        self.lock = asyncio.Lock()
-
-    def connection_policy(self) -> tuple[ChunkPolicy, asyncio.Lock]:
-        """The policy (and the lock serialising calls into it) for a new connection."""
-        if self.shared is not None:
-            return self.shared, self.lock
-        policy, self._spare = (self._spare, None) if self._spare is not None else (self.factory(), None)
-        return policy, asyncio.Lock()
-
-
-def _normalise_path(path: str) -> str:
-    path = path.split("?", 1)[0]
-    return "/" + urllib.parse.unquote(path).strip("/")
 
 
 class PolicyServer:
@@ -141,13 +76,13 @@ class PolicyServer:
         self.requested_port = int(port)
         self.limits = limits
         self.api_key = api_key
-        self._default = _Route("/", policy, metadata_extra)
-        self._routes: dict[str, _Route] = {}
+        self._default = Route("/", policy, metadata_extra)
+        self._routes: dict[str, Route] = {}
         for path, source in (routes or {}).items():
-            norm = _normalise_path(path)
+            norm = normalise_path(path)
             if norm == "/" or norm in self._routes:
                 raise ValueError(f"duplicate or root route path {path!r}")
-            self._routes[norm] = _Route(norm, source, metadata_extra)
+            self._routes[norm] = Route(norm, source, metadata_extra)
         self.policy = self._default.shared if self._default.shared is not None else None
         self.metadata = self._default.metadata
         self._server: Server | None = None
@@ -159,10 +94,10 @@ class PolicyServer:
         """The URL paths served ("/" first)."""
         return ["/", *self._routes]
 
-    def _route_for(self, path: str) -> _Route | None:
+    def _route_for(self, path: str) -> Route | None:
         if not self._routes:
             return self._default
-        norm = _normalise_path(path)
+        norm = normalise_path(path)
         return self._default if norm == "/" else self._routes.get(norm)
 
     # ------------------------------------------------------------------------------ lifecycle
@@ -249,7 +184,7 @@ class PolicyServer:
                 ws.transport.abort()
             else:
                 await ws.close(1011, "policy disconnected")
-        except _RequestError as exc:
+        except RequestError as exc:
             log.warning("bad request from %s: %s", peer, exc)
             await self._send_error(ws, str(exc))
         except Exception:
@@ -261,18 +196,18 @@ class PolicyServer:
             await ws.send(text)
             await ws.close(1011, _CLOSE_REASON)
 
-    async def _respond(self, route: _Route, policy: ChunkPolicy, lock: asyncio.Lock, message: str | bytes,
+    async def _respond(self, route: Route, policy: ChunkPolicy, lock: asyncio.Lock, message: str | bytes,
                        prev_total_ms: float | None) -> dict:
         if isinstance(message, str):
-            raise _RequestError("bad observation: expected a binary msgpack frame, got text")
+            raise RequestError("bad observation: expected a binary msgpack frame, got text")
         try:
             obs = unpackb(message, limits=self.limits)
         except DecodeError as exc:
-            raise _RequestError(f"bad observation: {exc.reason}") from exc
+            raise RequestError(f"bad observation: {exc.reason}") from exc
         if not isinstance(obs, dict) or not all(isinstance(k, str) for k in obs):
-            raise _RequestError("bad observation: expected a map with str keys")
-        reset = _is_true(obs.pop("reset", False))
-        seed = _parse_seed(obs.pop("seed", None))
+            raise RequestError("bad observation: expected a map with str keys")
+        reset = is_true(obs.pop("reset", False))
+        seed = parse_seed(obs.pop("seed", None))
         async with lock:
             t0 = time.perf_counter()
             actions, policy_ms = await asyncio.to_thread(self._infer, route, policy, obs, reset, seed)
@@ -284,7 +219,7 @@ class PolicyServer:
         return {"actions": actions, "server_timing": server_timing, "policy_timing": {"infer_ms": policy_ms}}
 
     @staticmethod
-    def _infer(route: _Route, policy: ChunkPolicy, obs: dict, reset: bool,
+    def _infer(route: Route, policy: ChunkPolicy, obs: dict, reset: bool,
                seed: int | None) -> tuple[np.ndarray, float]:
         """Worker thread: optional reset, then inference. Returns (chunk, policy ms)."""
         if reset:
@@ -293,7 +228,7 @@ class PolicyServer:
         try:
             raw = policy.infer(obs)
         except PolicyInputError as exc:
-            raise _RequestError(f"bad observation: {exc}") from exc
+            raise RequestError(f"bad observation: {exc}") from exc
         policy_ms = (time.perf_counter() - t0) * 1000.0
         return as_chunk(raw, route.horizon, route.dim), policy_ms
 

@@ -11,17 +11,17 @@ import pytest
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-import mujoco  # noqa: E402
-from gym_aloha.constants import ASSETS_DIR, START_ARM_POSE  # noqa: E402
+import mujoco
+from gym_aloha.constants import ASSETS_DIR, START_ARM_POSE
 
-from safecontract.sim_server.policies.aloha_expert import ACTION_SPAN, AlohaExpert  # noqa: E402
-from safecontract.sim_server.policies.base import PolicyInputError  # noqa: E402
-from safecontract.clients.aloha import AlohaTask, sim_state_layout  # noqa: E402
-from safecontract.clients.robot_profile import (  # noqa: E402
+from safecontract.clients.aloha import AlohaTask, sim_state_layout
+from safecontract.clients.robot_profile import (
     aloha_robot_profile,
     load_robot_profile,
     write_robot_profile,
 )
+from safecontract.sim_server.policies.aloha_expert import ACTION_SPAN, AlohaExpert
+from safecontract.sim_server.policies.base import PolicyInputError
 
 # openpi-client 0.1.2 opens its websocket without a context manager (used by the policy-server test).
 pytestmark = pytest.mark.filterwarnings("ignore:connect\\(\\) must be used as a context manager:DeprecationWarning")
@@ -78,6 +78,25 @@ def _mjcf_limits(task: str) -> tuple[np.ndarray, np.ndarray]:
         for j, name in enumerate(ARM):
             lo[7 * s + j], hi[7 * s + j] = model.joint(f"vx300s_{side}/{name}").range
     return lo, hi
+
+
+def test_state_key_holds_the_joint_positions_in_action_units(cube_task: AlohaTask) -> None:
+    # obs[state_key] (qpos: rad + normalised gripper) commanded as an action keeps the arms still,
+    # so a hold at the observed state is a hold, not a jump; the same for the static profile.
+    from safecontract.clients.robot_profile import robot_profile_for
+
+    prof = cube_task.robot_profile()
+    assert prof["state_key"] == "observation.state"
+    assert robot_profile_for("aloha-transfer-cube")["state_key"] == prof["state_key"]
+    obs = cube_task.reset(2)
+    here = np.array(obs[prof["state_key"]], dtype=np.float64)
+    assert here.shape == (14,)
+    assert np.all(here >= np.asarray(prof["lower"])) and np.all(here <= np.asarray(prof["upper"]))
+    for _ in range(25):
+        obs, _, _ = cube_task.step(here)
+    moved = np.abs(np.asarray(obs[prof["state_key"]]) - here)
+    assert moved[[0, 1, 2, 3, 4, 5, 7, 8, 9, 10, 11, 12]].max() < 0.02  # rad
+    assert moved[[6, 13]].max() < 0.05  # normalised gripper
 
 
 def test_transfer_cube_expert_succeeds_within_profile(cube_task: AlohaTask) -> None:
@@ -150,8 +169,8 @@ def test_one_seeded_reset_and_same_seed_same_state(cube_task: AlohaTask) -> None
 
 
 def test_wire_observation_layout(insertion_task: AlohaTask) -> None:
-    from safecontract.sim_server.policies.base import ChunkPolicy
     from safecontract.clients.tasks import SimTask
+    from safecontract.sim_server.policies.base import ChunkPolicy
 
     assert isinstance(insertion_task, SimTask) and isinstance(AlohaExpert(), ChunkPolicy)
     assert insertion_task.name == "aloha-insertion" and insertion_task.max_steps == 300
@@ -265,7 +284,7 @@ def test_expert_metadata_and_input_errors() -> None:
         policy.infer({"observation.state": np.full(14, np.nan), "sim_state": np.zeros(15)})
     with pytest.raises(PolicyInputError, match="14 values"):
         policy.infer({"observation.state": np.zeros(7), "sim_state": np.zeros(15)})
-    with pytest.raises(PolicyInputError, match="8 .TransferCube. or 15"):
+    with pytest.raises(PolicyInputError, match=r"8 .TransferCube. or 15"):
         AlohaExpert("auto").infer({"observation.state": state, "sim_state": np.zeros(9)})
     with pytest.raises(ValueError):
         AlohaExpert("stack-blocks")

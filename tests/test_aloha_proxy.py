@@ -13,9 +13,9 @@ pytestmark = pytest.mark.filterwarnings("ignore:connect\\(\\) must be used as a 
 
 @pytest.fixture(scope="module")
 def aloha_demos() -> list[np.ndarray]:
-    from safecontract.sim_server.policies import make_policy
-    from safecontract.lab.demos import rollout_local
     from safecontract.clients.tasks import make_task
+    from safecontract.lab.demos import rollout_local
+    from safecontract.sim_server.policies import make_policy
 
     episodes = []
     for seed in range(2000, 2006):
@@ -30,8 +30,8 @@ def aloha_demos() -> list[np.ndarray]:
 
 
 def test_aloha_calibration_stays_inside_the_mjcf_joint_limits(aloha_demos):
-    from safecontract.proxy.guard import calibrate_contract
     from safecontract.clients.robot_profile import aloha_robot_profile
+    from safecontract.proxy.guard import calibrate_contract
 
     profile = aloha_robot_profile("transfer-cube")
     lower, upper = np.asarray(profile["lower"]), np.asarray(profile["upper"])
@@ -47,13 +47,14 @@ def test_aloha_calibration_stays_inside_the_mjcf_joint_limits(aloha_demos):
 
 
 def test_a_seeded_transfer_cube_episode_succeeds_through_the_proxy(aloha_demos, tmp_path):
-    from safecontract.sim_server.policies import make_policy
-    from safecontract.sim_server.policy_server import PolicyServerThread
+    from safecontract.clients.robot_profile import aloha_robot_profile
+    from safecontract.clients.runfolder import load_episode, read_index
+    from safecontract.clients.runner import RunConfig, run
     from safecontract.proxy.guard import calibrate_contract
     from safecontract.proxy.service.config import ProxyConfig
     from safecontract.proxy.service.server import ProxyServer
-    from safecontract.clients.robot_profile import aloha_robot_profile
-    from safecontract.clients.runner import RunConfig, load_episode, read_index, run
+    from safecontract.sim_server.policies import make_policy
+    from safecontract.sim_server.policy_server import PolicyServerThread
 
     profile = aloha_robot_profile("transfer-cube")
     contract, _ = calibrate_contract(aloha_demos, alpha=0.05, seed=0, name="aloha",

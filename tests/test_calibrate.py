@@ -58,19 +58,20 @@ def test_calibration_follows_the_documented_split_and_order_statistic() -> None:
     scores = np.sort((np.abs(rank - mu) / sigma).max(1))
     k = math.ceil((len(scores) + 1) * 0.9)
     assert rep.q_rank == k and rep.q_hat == scores[k - 1]
-    np.testing.assert_allclose(contract.lower, mu - scores[k - 1] * sigma)
-    np.testing.assert_allclose(contract.upper, mu + scores[k - 1] * sigma)
+    # The conformal box is the SOFT tier (monitored); the hard tier is the envelope / extreme rule.
+    np.testing.assert_allclose(contract.soft.lower, mu - scores[k - 1] * sigma)
+    np.testing.assert_allclose(contract.soft.upper, mu + scores[k - 1] * sigma)
     assert (rep.n_cal_episodes, rep.n_fit_episodes, rep.n_rank_episodes, rep.n_holdout_episodes) == (9, 5, 4, 2)
     assert rep.n_rank_frames == len(rank) and rep.n_fit_frames == len(fit) and rep.n_frames == 11 * 60
     # velocity: within-episode deltas of all calibration episodes
     d = np.concatenate([np.abs(np.diff(eps[i], axis=0)) for i in order[:n_cal]])
-    np.testing.assert_allclose(contract.max_delta, np.percentile(d, 99, axis=0))
+    np.testing.assert_allclose(contract.soft.max_delta, np.percentile(d, 99, axis=0))
     # holdout numbers are what they claim to be
     hold = np.concatenate([eps[i] for i in order[n_cal:]])
-    inside = (hold >= contract.lower) & (hold <= contract.upper)
+    inside = (hold >= contract.soft.lower) & (hold <= contract.soft.upper)
     assert rep.coverage_all == inside.all(1).mean()
     np.testing.assert_allclose(rep.coverage_per_joint, inside.mean(0))
-    hd = np.concatenate([np.abs(np.diff(eps[i], axis=0)) for i in order[n_cal:]]) <= contract.max_delta
+    hd = np.concatenate([np.abs(np.diff(eps[i], axis=0)) for i in order[n_cal:]]) <= contract.soft.max_delta
     assert rep.velocity_coverage_all == hd.all(1).mean()
     np.testing.assert_allclose(rep.width_ratio_vs_4sigma, [scores[k - 1] / 4.0] * 3)
     # determinism in the seed, and the seed matters
@@ -95,25 +96,27 @@ def test_holdout_coverage_is_at_least_one_minus_alpha_on_exchangeable_data() -> 
 def test_velocity_limits_come_from_within_episode_deltas() -> None:
     eps = ramps(0)
     contract, rep = calibrate(eps, seed=0)
-    assert (contract.max_delta <= 0.01).all()
+    assert (contract.soft.max_delta <= 0.01).all()
     frames = np.concatenate(eps)
     shuffled = np.percentile(np.abs(np.diff(np.random.default_rng(0).permutation(frames), axis=0)), 99, axis=0)
     across = np.percentile(np.abs(np.diff(frames, axis=0)), 99, axis=0)  # crossing episode boundaries
-    assert (shuffled > 100 * contract.max_delta).all()  # the paper's bug would be ~2 orders too loose
-    assert (across > 10 * contract.max_delta).all()
+    assert (shuffled > 100 * contract.soft.max_delta).all()  # the paper's bug would be ~2 orders too loose
+    assert (across > 10 * contract.soft.max_delta).all()
     assert rep.velocity_coverage_all is not None and rep.velocity_coverage_all > 0.95
 
 
 def test_envelope_is_never_exceeded_and_clipped_joints_are_reported() -> None:
     eps = iid_episodes(1)
     free, _ = calibrate(eps)
-    env_lo = np.array([free.lower[0] + 0.5, -1e9, -np.inf])
-    env_hi = np.array([np.inf, free.upper[1] - 0.05, 1e9])
+    env_lo = np.array([free.soft.lower[0] + 0.5, -1e9, -np.inf])
+    env_hi = np.array([np.inf, free.soft.upper[1] - 0.05, 1e9])
     contract, rep = calibrate(eps, envelope=(env_lo, env_hi))
-    assert (contract.lower >= env_lo).all() and (contract.upper <= env_hi).all()
+    soft, free_soft = contract.soft, free.soft
+    assert (soft.lower >= env_lo).all() and (soft.upper <= env_hi).all()
+    assert (contract.lower >= env_lo).all() and (contract.upper <= env_hi).all()  # the hard tier too
     assert rep.envelope_clipped_joints == [0, 1]
-    assert contract.lower[0] == env_lo[0] and contract.upper[1] == env_hi[1]
-    assert contract.lower[2] == free.lower[2]
+    assert soft.lower[0] == env_lo[0] and soft.upper[1] == env_hi[1]
+    assert soft.lower[2] == free_soft.lower[2]
     assert "envelope" in rep.format_table()
     with pytest.raises(ValueError, match="entirely outside the envelope"):
         calibrate(eps, envelope=(np.full(3, 1e3), np.full(3, 2e3)))
@@ -177,7 +180,7 @@ def test_bad_parameters(kw: dict) -> None:
 
 def test_no_holdout_and_single_frame_episodes() -> None:
     eps = iid_episodes(0, n_eps=10)
-    contract, rep = calibrate(eps, cal_fraction=1.0)
+    _, rep = calibrate(eps, cal_fraction=1.0)
     assert rep.n_holdout_episodes == 0 and rep.coverage_all is None and rep.velocity_coverage_all is None
     assert "n/a" in rep.format_table()
     one = [np.zeros((1, 2)) + i for i in range(40)]
@@ -197,7 +200,7 @@ def test_report_and_contract_serialise() -> None:
         assert token in table
     back = Contract.from_json(contract.to_json())
     assert back == contract and back.joint_names == ("x", "y", "z") and back.name == "demo"
-    scorer = ConformalScorer.from_dict(back.metadata["conformal"])
+    scorer = ConformalScorer.from_dict(back.to_dict()["soft"]["conformal"])  # the scorer lives in the soft tier
     probe = np.random.default_rng(0).normal(size=(50, 3))
     orig = ConformalScorer(scorer.mu, scorer.sigma, scorer.cal_scores)
     np.testing.assert_array_equal(scorer.p_values(probe), orig.p_values(probe))

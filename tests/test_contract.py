@@ -1,4 +1,4 @@
-"""Contract: validation, immutability, JSON schema v1 round trip."""
+"""Contract: validation, immutability, JSON schema round trip (v2 tiers and v1 upgrade: test_contract_v2.py)."""
 
 from __future__ import annotations
 
@@ -99,7 +99,7 @@ def test_metadata_is_a_deep_copy() -> None:
 @pytest.mark.parametrize(
     "mutate, msg",
     [
-        (lambda d: d.update(schema_version=2), "schema_version"),
+        (lambda d: d.update(schema_version=3), "schema_version"),  # v2 is current; v1 converts (test_contract_v2)
         (lambda d: d.pop("schema_version"), "schema_version"),
         (lambda d: d.update(max_acel=[1, 1, 1]), "unknown contract keys \\['max_acel'\\]"),
         (lambda d: d.pop("upper"), "missing required key 'upper'"),
@@ -118,7 +118,7 @@ def test_from_dict_rejects_bad_documents(mutate, msg: str) -> None:
 def test_load_reports_path_and_bad_json(tmp_path) -> None:
     p = tmp_path / "bad.json"
     p.write_text("{not json")
-    with pytest.raises(ValueError, match="bad.json.*not valid JSON"):
+    with pytest.raises(ValueError, match=r"bad\.json.*not valid JSON"):
         Contract.load(p)
     with pytest.raises(ValueError, match="JSON object"):
         Contract.from_dict([1, 2])  # type: ignore[arg-type]

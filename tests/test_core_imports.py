@@ -40,5 +40,6 @@ def test_package_import_is_light() -> None:
 def test_no_bare_proxy_module_is_installed(tmp_path) -> None:
     # The PyPI package `proxy.py` owns the top-level name `proxy`; we must never shadow it.
     # Run outside the repo: the repo root itself has a proxy/ folder (it is safecontract/proxy).
-    r = subprocess.run([sys.executable, "-c", "import proxy"], capture_output=True, text=True, cwd=tmp_path)
+    r = subprocess.run([sys.executable, "-c", "import proxy"], capture_output=True, text=True, cwd=tmp_path,
+                       check=False)
     assert r.returncode != 0 and "No module named 'proxy'" in r.stderr

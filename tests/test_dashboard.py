@@ -98,11 +98,13 @@ class RelayLike:
             })
         if report.alarm:
             self.alarms += 1
-            self.bus.publish("alarm", self.sid, {"chunk": report.chunk, "source": "detector", "detector": d["detector"], "message": "change detector alarm"})
+            self.bus.publish("alarm", self.sid, {"chunk": report.chunk, "source": "detector", "detector": d["detector"],
+                                                 "message": "change detector alarm"})
 
     def fault(self) -> None:
         self.bus.publish("fault", self.sid, {"chunk": 99, "kind": "timeout", "message": "no answer", "upstream": "ws://127.0.0.1:1"})
-        self.bus.publish("alarm", self.sid, {"chunk": 99, "source": "fault", "detector": None, "message": "timeout: no answer"})
+        self.bus.publish("alarm", self.sid, {"chunk": 99, "source": "fault", "detector": None,
+                                             "message": "timeout: no answer"})
         self.alarms += 1
         chunk, report = self.guard.hold(H, "fault:timeout", fault={"kind": "timeout"})
         d = report.to_dict()
@@ -116,13 +118,15 @@ class RelayLike:
 
     def reset(self, episode: int) -> None:
         self.guard.reset()
-        self.bus.publish("reset", self.sid, {"cleared_fault": {"kind": "timeout"}, "reconnected": True, "episode": episode})
+        self.bus.publish("reset", self.sid, {"cleared_fault": {"kind": "timeout"}, "reconnected": True,
+                                             "episode": episode})
 
     def inband_reset(self) -> None:
         self.guard.reset()  # the relay's obs["reset"] path: no event, the guard's counters restart
 
     def outcome(self, success: bool, coverage: float, episode: int) -> None:
-        self.bus.publish("outcome", self.sid, {"success": success, "steps": self.global_step, "coverage": coverage, "episode": episode})
+        self.bus.publish("outcome", self.sid, {"success": success, "steps": self.global_step, "coverage": coverage,
+                                               "episode": episode})
 
     def end(self) -> None:
         self.bus.publish("session_end", self.sid, {
@@ -153,12 +157,14 @@ def _run_two_sessions(bus: EventBus) -> tuple[RelayLike, RelayLike]:
 
 
 @pytest.fixture(scope="module", params=["process", "thread"])
-def recorded(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory) -> tuple[dict, RelayLike, RelayLike, dict]:
+def recorded(request: pytest.FixtureRequest,
+             tmp_path_factory: pytest.TempPathFactory) -> tuple[dict, RelayLike, RelayLike, dict]:
     path = tmp_path_factory.mktemp("rrd") / "run.rrd"
     bus = EventBus()
     # Session B's bounds come from the constructor (no contract_bounds in its events).
     contract_b = demo_guard(1).contract
-    sink = RerunSink(bus, [OutputSpec("save", str(path))], contract=contract_b, joint_names=JOINTS, isolation=request.param).start()
+    sink = RerunSink(bus, [OutputSpec("save", str(path))], contract=contract_b, joint_names=JOINTS,
+                     isolation=request.param).start()
     a, b = _run_two_sessions(bus)
     sink.close()
     stats = sink.stats()
@@ -166,7 +172,7 @@ def recorded(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFa
 
 
 def test_recording_has_the_session_trees(recorded) -> None:
-    rec, a, b, stats = recorded
+    rec, _a, _b, stats = recorded
     assert stats["dropped"] == 0 and stats["errors"] == 0
     for sid in ("sessA", "sessB"):
         root = L.session_root(sid)
@@ -226,7 +232,7 @@ def test_violations_markers_and_log_entries_match(recorded) -> None:
 
 
 def test_detector_monitors_outcome_and_faults(recorded) -> None:
-    rec, a, b, _ = recorded
+    rec, a, _b, _ = recorded
     root = L.session_root("sessA")
     assert len(rec[f"{root}/detector/p_value"]) == a.p_values
     p = rec[f"{root}/detector/p_value"].values()[:, 0]
@@ -269,8 +275,8 @@ def test_many_joints_are_packed_and_camera_frames_logged(tmp_path: Path) -> None
     raw[0, 69] = 2.0
     enforced, report = guard.step(raw)
     image = np.random.default_rng(0).integers(0, 255, (24, 32, 3), dtype=np.uint8)
-    bus.publish("chunk", "wide", {"chunk": 0, "raw": raw, "enforced": enforced, "report": report.to_dict(), "proxy_timing": {},
-                                  "fault": None, "image": image})
+    bus.publish("chunk", "wide", {"chunk": 0, "raw": raw, "enforced": enforced, "report": report.to_dict(),
+                                  "proxy_timing": {}, "fault": None, "image": image})
     sink.close()
     rec = read_recording(path)
     assert len(rec["/sessions/wide/camera"]) == 1  # a simulated robot's camera frame
@@ -287,7 +293,8 @@ def test_many_joints_are_packed_and_camera_frames_logged(tmp_path: Path) -> None
 def test_rerun_arguments_parse_several_outputs(tmp_path: Path) -> None:
     parser = argparse.ArgumentParser()
     add_rerun_arguments(parser)
-    args = parser.parse_args(["--rerun", "web", "--rerun", "save", str(tmp_path / "r.rrd"), "--rerun", "connect", "--rerun-queue", "64"])
+    args = parser.parse_args(["--rerun", "web", "--rerun", "save", str(tmp_path / "r.rrd"), "--rerun", "connect",
+                              "--rerun-queue", "64"])
     assert [str(s) for s in args.rerun] == ["web", f"save {tmp_path / 'r.rrd'}", "connect rerun+http://127.0.0.1:9876/proxy"]
     assert args.rerun_queue == 64
     assert start_sink_from_args(parser.parse_args([]), EventBus()) is None
@@ -335,8 +342,8 @@ def _dead_port() -> int:
 def _chunk_payload(i: int) -> dict:
     enforced = np.zeros((H, D))
     return {"chunk": i, "raw": enforced, "enforced": enforced, "fault": None, "proxy_timing": {},
-            "report": {"chunk": i, "step_start": i * K, "executed_steps": K, "monitors": {"m": 0.0}, "p_values": [0.5] * K,
-                       "detector": {"statistic": 0.0, "threshold": 5.0}}}
+            "report": {"chunk": i, "step_start": i * K, "executed_steps": K, "monitors": {"m": 0.0},
+                       "p_values": [0.5] * K, "detector": {"statistic": 0.0, "threshold": 5.0}}}
 
 
 def _publish_burst(bus: EventBus, n: int) -> np.ndarray:
@@ -368,7 +375,8 @@ def test_slow_viewer_never_slows_publishing(tmp_path: Path, isolation: str) -> N
         sink.close(timeout_s=2.0)
     assert time.monotonic() - t0 < 6.0  # bounded close although the worker is slow
     s = sink.stats()
-    assert s["enqueued"] == 2001 and s["enqueued"] == s["taken"] + (s["dropped"] - sink.discarded_on_close) + s["queued"]
+    assert s["enqueued"] == 2001
+    assert s["enqueued"] == s["taken"] + (s["dropped"] - sink.discarded_on_close) + s["queued"]
 
 
 def test_unreachable_viewer_never_blocks(tmp_path: Path) -> None:
@@ -377,7 +385,8 @@ def test_unreachable_viewer_never_blocks(tmp_path: Path) -> None:
     bus = EventBus()
     path = tmp_path / "dead.rrd"
     t0 = time.monotonic()
-    sink = RerunSink(bus, [f"connect rerun+http://127.0.0.1:{_dead_port()}/proxy", f"save {path}"], queue_size=32).start()
+    sink = RerunSink(bus, [f"connect rerun+http://127.0.0.1:{_dead_port()}/proxy", f"save {path}"],
+                     queue_size=32).start()
     assert time.monotonic() - t0 < 15.0
     try:
         bus.publish("session_start", "burst", {"contract": None, "monitor_only": True})

@@ -35,7 +35,7 @@ from safecontract.proxy.service.config import ProxyConfig
 from safecontract.proxy.service.server import ProxyServer
 
 sys.path.insert(0, str(Path(__file__).parent))
-from upstream_fixtures import UpstreamServer  # noqa: E402
+from upstream_fixtures import UpstreamServer
 
 pytestmark = pytest.mark.filterwarnings("ignore:connect\\(\\) must be used as a context manager:DeprecationWarning")
 
@@ -49,7 +49,8 @@ BOUND_RGB = (214, 39, 40)  # sink._COLORS["lower"/"upper"]
 def chromium_binary() -> str:
     exe = shutil.which("chromium") or ("/usr/bin/chromium" if os.path.exists("/usr/bin/chromium") else None)
     if exe is None:
-        pytest.fail("Chromium is not installed: run `apt-get install -y chromium` (./dev test installs it)", pytrace=False)
+        pytest.fail("Chromium is not installed: run `apt-get install -y chromium` (./dev test installs it)",
+                    pytrace=False)
     return exe
 
 
@@ -122,7 +123,8 @@ def test_live_web_viewer_shows_the_recording(tmp_path: Path) -> None:
     contract.to_json(cfile)
     ARTIFACTS.mkdir(exist_ok=True)
     with UpstreamServer(horizon=H, dim=D, behavior="oob", oob_value=3.0) as up:
-        cfg = ProxyConfig(upstream=up.url, port=0, contract=str(cfile), exec_steps=K, db_path=tmp_path / "p.db", log_level="warning")
+        cfg = ProxyConfig(upstream=up.url, port=0, contract=str(cfile), exec_steps=K, db_path=tmp_path / "p.db",
+                          log_level="warning")
         with ProxyServer(cfg) as srv:
             bus = srv.service.bus
             sink = RerunSink(bus, ["web"], contract=contract, app_id="safecontract-browser-test").start()
@@ -145,7 +147,8 @@ def test_live_web_viewer_shows_the_recording(tmp_path: Path) -> None:
                 try:
                     cdp.call("Runtime.enable")
                     cdp.call("Page.enable")
-                    cdp.call("Emulation.setDeviceMetricsOverride", width=1400, height=1000, deviceScaleFactor=1, mobile=False)
+                    cdp.call("Emulation.setDeviceMetricsOverride", width=1400, height=1000, deviceScaleFactor=1,
+                             mobile=False)
                     cdp.call("Page.navigate", url=sink.web_url)
                     png, state, counts = b"", {}, (0, 0, 0.0)
                     deadline = time.monotonic() + LOAD_TIMEOUT_S
@@ -164,8 +167,8 @@ def test_live_web_viewer_shows_the_recording(tmp_path: Path) -> None:
                 finally:
                     try:
                         cdp.call("Browser.close", timeout=5)
-                    except Exception:
-                        pass  # the process group is stopped below either way
+                    except Exception:  # noqa: BLE001 (the process group is stopped below either way)
+                        pass
                     cdp.close()
             finally:
                 if browser is not None:

@@ -16,7 +16,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from safecontract.proxy.contract import Contract
-from safecontract.proxy.enforce import KINDS, MODES, EnforceResult, Enforcer, Violation
+from safecontract.proxy.enforce import KINDS, MODES, Enforcer, EnforceResult, Violation
 
 PROPS = settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 
@@ -207,7 +207,7 @@ def run(contract, mode, chunks, K):
 def test_enforced_actions_respect_bounds_and_velocity(seed: int, mode: str, dtype) -> None:
     contract, chunks, K = random_case(seed, dtype=dtype, max_dim=8)
     _, results = run(contract, mode, chunks, K)
-    for raw, res, pred in zip(chunks, results, executed_stream(results, K)):
+    for raw, res, pred in zip(chunks, results, executed_stream(results, K), strict=True):
         assert res.actions.shape == raw.shape and res.actions.dtype == expected_dtype(contract, dtype)
         assert res.modified.shape == (len(raw),) and res.modified.dtype == bool
         check_hard_limits(contract, res.actions, pred)
@@ -221,7 +221,7 @@ def test_fast_path_matches_per_step_reference(seed: int, mode: str, dtype) -> No
     # up to 8 joints: clip switches from per-joint scalar loops to a per-step numpy loop at 4 joints
     contract, chunks, K = random_case(seed, dtype=dtype, max_dim=8)
     _, results = run(contract, mode, chunks, K)
-    for res, ref in zip(results, reference(contract, mode, chunks, K, dtype)):
+    for res, ref in zip(results, reference(contract, mode, chunks, K, dtype), strict=True):
         np.testing.assert_array_equal(res.actions, ref)
 
 
@@ -230,7 +230,7 @@ def test_fast_path_matches_per_step_reference(seed: int, mode: str, dtype) -> No
 def test_clip_with_acceleration_matches_reference(seed: int) -> None:
     contract, chunks, K = random_case(seed, accel=True)
     _, results = run(contract, "clip", chunks, K)
-    for res, ref in zip(results, reference(contract, "clip", chunks, K, np.float64)):
+    for res, ref in zip(results, reference(contract, "clip", chunks, K, np.float64), strict=True):
         np.testing.assert_allclose(res.actions, ref, rtol=0, atol=1e-9)
 
 
@@ -241,7 +241,7 @@ def test_acceleration_enforced_when_bounds_are_far(seed: int, mode: str) -> None
     # executed action on, across chunk boundaries and with partial execution.
     contract, chunks, K = random_case(seed, accel=True, wide=True)
     _, results = run(contract, mode, chunks, K)
-    for res, pred in zip(results, executed_stream(results, K)):
+    for res, pred in zip(results, executed_stream(results, K), strict=True):
         check_hard_limits(contract, res.actions, pred)
         ext = np.concatenate([pred, res.actions])
         assert (np.abs(np.diff(ext, n=2, axis=0)) <= contract.max_accel).all()
@@ -280,7 +280,7 @@ def test_idempotent_on_compliant_chunks(seed: int, mode: str, accel: bool) -> No
 def test_monitor_is_bit_identical_and_records_match_reject(seed: int, dtype) -> None:
     contract, chunks, K = random_case(seed, dtype=dtype)
     _, mon = run(contract, "monitor", chunks, K)
-    for raw, res in zip(chunks, mon):
+    for raw, res in zip(chunks, mon, strict=True):
         assert res.actions.dtype == raw.dtype and res.actions.tobytes() == raw.tobytes()
         assert res.actions is not raw and not res.modified.any() and not res.held
     # reject holds exactly the chunks that monitor finds violations in (first chunk: same history).
@@ -526,7 +526,7 @@ def test_violation_records_match_a_brute_force_scan(seed: int) -> None:
     lims = {1: contract.max_delta, 2: contract.max_accel, 3: contract.max_jerk}
     names = {1: "velocity", 2: "acceleration", 3: "jerk"}
     step = 0
-    for ci, (raw, res, pred) in enumerate(zip(chunks, results, executed_stream(results, K))):
+    for ci, (raw, res, pred) in enumerate(zip(chunks, results, executed_stream(results, K), strict=True)):
         seq = [*pred, *raw]  # monitor mode: the carried history is the executed raw actions
         k = len(pred)
         expected = []

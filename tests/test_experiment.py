@@ -21,9 +21,7 @@ import pytest
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-from safecontract.proxy.guard import calibrate_contract
-from safecontract.proxy.select import select_monitors
-from safecontract.proxy.stats import fisher_exact_p
+from safecontract.clients.runfolder import read_index, select_body_from_run
 from safecontract.lab.experiment import (
     ExperimentConfig,
     ExperimentError,
@@ -34,17 +32,20 @@ from safecontract.lab.experiment import (
     policy_slugs,
     replay_alarms,
     run_experiment,
+    trust_summary,
 )
 from safecontract.lab.report import render_table
-from safecontract.clients.runfolder import select_body_from_run
-from safecontract.clients.runner import read_index
+from safecontract.proxy.guard import calibrate_contract
+from safecontract.proxy.select import select_monitors
+from safecontract.proxy.stats import fisher_exact_p
 
 POLICIES = ["pusht-expert+spike:p=0.01", "pusht-expert+noise:sigma=25"]
 
 
 def _cfg(out: Path, **kw: Any) -> ExperimentConfig:
+    # nominal=False: the pure-expert row is tested apart (test_nominal_row_...), it would only add run time here.
     base = dict(task="pusht", policies=list(POLICIES), episodes=3, out=str(out), seed=0, conditions=["none", "clip"],
-                demos=3, task_kwargs={"max_steps": 115}, resamples=200, progress=False)
+                demos=3, task_kwargs={"max_steps": 115}, resamples=200, progress=False, nominal=False)
     base.update(kw)
     return ExperimentConfig(**base)
 
@@ -61,6 +62,43 @@ def _wilson(k: int, n: int, z: float = 1.96) -> tuple[float, float]:
     c = (p + z * z / (2 * n)) / (1 + z * z / n)
     h = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
     return max(0.0, c - h), min(1.0, c + h)
+
+
+def _check_trust_against_records(trust: dict[str, Any], recs: dict[int, dict[str, Any]], run_dir: Path, label: str,
+                                 cond: str, table: str) -> None:
+    """The trust numbers and their table row equal what the episode records (and arrays) say."""
+    executed = sum(r["steps"] for r in recs.values())
+    modified = sum(r["safety"]["executed_modified_steps"] for r in recs.values())
+    # The record's count is the arrays' count: executed steps that differ from the raw action.
+    from_arrays = 0
+    for i in recs:
+        with np.load(run_dir / "episodes" / f"{i:05d}.npz") as z:
+            from_arrays += int(np.any(z["executed_actions"] != z["raw_actions"], axis=1).sum())
+    assert modified == from_arrays
+    assert (trust["executed_steps"], trust["steps_modified"]) == (executed, modified)
+    assert trust["steps_modified_fraction"] == pytest.approx(modified / executed, abs=1e-6)
+    succ = [r for r in recs.values() if r["success"]]
+    fail = [r for r in recs.values() if not r["success"]]
+    fa = sum(1 for r in succ if r["safety"]["alarms"] > 0)
+    det = [r for r in fail if r["safety"]["alarms"] > 0]
+    assert (trust["false_alarms_on_successes"]["k"], trust["false_alarms_on_successes"]["n"]) == (fa, len(succ))
+    assert (trust["detection_on_failures"]["k"], trust["detection_on_failures"]["n"]) == (len(det), len(fail))
+    leads = sorted(r["steps"] - r["safety"]["first_alarm_step"] if r["safety"]["first_alarm_step"] is not None else 0
+                   for r in det)
+    assert trust["lead_time_steps"]["values"] == leads
+    for r in recs.values():  # the robot is told of an alarm no earlier than the proxy counts one
+        assert (r["safety"]["first_alarm_step"] is None) or r["safety"]["alarms"] > 0
+
+    def cell(k: int, n: int) -> str:
+        if n == 0:
+            return "–"
+        lo, hi = _wilson(k, n)
+        return f"{k}/{n} [{lo:.2f}, {hi:.2f}]"
+
+    mod = f"{modified}/{executed} ({100 * modified / executed:.2f} %)"
+    row = (f"| {label} | `{cond}` | {len(succ)}/{len(recs)} | {mod} | {cell(fa, len(succ))} | "
+           f"{cell(len(det), len(fail))} |")
+    assert row in table, row
 
 
 @pytest.fixture(scope="module")
@@ -102,6 +140,7 @@ def test_table_matches_episode_records(run_a: tuple[Path, dict[str, Any]]) -> No
             assert c["alarms"] == sum(r["safety"]["alarms"] for r in recs.values())
             row = f"| {pol['label']} | `{cond}` | {k}/3 ({100 * k / 3:.0f} %) | [{lo:.2f}, {hi:.2f}] |"
             assert row in table
+            _check_trust_against_records(c["trust"], recs, run_dir, pol["label"], cond, table)
             # The replay of the recorded raw chunks reproduces the proxy's own alarm flags exactly.
             assert pol["alarms"][cond]["replay_alarm_mismatches"] == 0
             # A run folder the select command / dashboard can reopen.
@@ -118,6 +157,9 @@ def test_table_matches_episode_records(run_a: tuple[Path, dict[str, Any]]) -> No
     none_mod = sum(results["policies"][s]["conditions"]["none"]["modified_steps"] for s in POLICIES)
     clip_mod = sum(results["policies"][s]["conditions"]["clip"]["modified_steps"] for s in POLICIES)
     assert none_mod == 0 and clip_mod > 0
+    assert sum(results["policies"][s]["conditions"]["none"]["trust"]["steps_modified"] for s in POLICIES) == 0
+    assert results["experiment"]["contract"]["state_key"] == "observation.state"
+    assert results["experiment"]["beta"] == 0.05 and results["experiment"]["alpha"] == 0.05
     assert results["policies"][POLICIES[1]]["conditions"]["none"]["alarms"] > 0
     for fig in ("fig_auroc.png", "fig_violations.png"):
         assert (out / fig).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
@@ -293,3 +335,54 @@ def test_cli_refuses_bad_options_before_starting_anything(tmp_path: Path, capsys
     assert rc == 2
     assert "must include 'none'" in capsys.readouterr().err
     assert not (tmp_path / "x").exists()
+
+
+def test_trust_summary_counts_from_records() -> None:
+    ex = np.zeros((10, 2))
+    raw = ex.copy()
+    raw[3] = np.nan  # a held step: modified
+    raw[7, 1] = 1.0  # a clipped step: modified
+    eps = [
+        ({"success": True, "steps": 10, "safety": {"alarms": 0, "first_alarm_step": None}},
+         {"executed_actions": ex, "raw_actions": raw}),  # no executed_modified_steps: counted from arrays (2)
+        ({"success": True, "steps": 20, "safety": {"alarms": 2, "first_alarm_step": 8, "executed_modified_steps": 1}},
+         {"executed_actions": ex, "raw_actions": ex}),
+        ({"success": False, "steps": 30, "safety": {"alarms": 1, "first_alarm_step": 10, "executed_modified_steps": 0}},
+         {"executed_actions": ex, "raw_actions": ex}),
+        # Alarmed on its last chunk only (the proxy's count), never told to the robot: lead time 0.
+        ({"success": False, "steps": 40,
+          "safety": {"alarms": 1, "first_alarm_step": None, "executed_modified_steps": 0}},
+         {"executed_actions": ex, "raw_actions": ex}),
+        ({"success": False, "steps": 50,
+          "safety": {"alarms": 0, "first_alarm_step": None, "executed_modified_steps": 4}},
+         {"executed_actions": ex, "raw_actions": ex}),
+        ({"success": False, "steps": 5, "safety": None}, {"executed_actions": ex, "raw_actions": ex}),  # no proxy
+    ]
+    t = trust_summary(eps)
+    assert (t["executed_steps"], t["steps_modified"]) == (155, 7)
+    assert t["steps_modified_fraction"] == pytest.approx(7 / 155, abs=1e-6)
+    assert (t["false_alarms_on_successes"]["k"], t["false_alarms_on_successes"]["n"]) == (1, 2)
+    assert t["false_alarms_on_successes"]["wilson_ci95"] == pytest.approx(list(_wilson(1, 2)), abs=1e-6)
+    assert (t["detection_on_failures"]["k"], t["detection_on_failures"]["n"]) == (2, 3)
+    assert t["lead_time_steps"]["values"] == [0, 20] and t["lead_time_steps"]["median"] == 10
+    empty = trust_summary([])
+    assert empty["steps_modified_fraction"] is None and empty["detection_on_failures"]["rate"] is None
+
+
+def test_nominal_row_is_the_tasks_expert_first() -> None:
+    cfg = ExperimentConfig(task="pusht", policies=["pusht-expert+stall"], episodes=2, out="x")
+    assert cfg.with_nominal().policies == ["pusht-expert", "pusht-expert+stall"]
+    assert cfg.with_nominal().with_nominal().policies == ["pusht-expert", "pusht-expert+stall"]
+    assert ExperimentConfig(task="aloha-transfer-cube", policies=["aloha-expert+noise"], episodes=2,
+                            out="x").with_nominal().policies[0] == "aloha-expert"
+    assert ExperimentConfig(task="pusht", policies=["pusht-expert"], episodes=2, out="x").with_nominal().policies \
+        == ["pusht-expert"]
+    assert ExperimentConfig(task="pusht", policies=["a"], episodes=2, out="x", nominal=False).with_nominal().policies \
+        == ["a"]
+    # The CLI: --alpha / --beta reach the config, and a bad beta is refused before anything starts.
+    from safecontract.cli import main as cli_main
+
+    with pytest.raises(SystemExit):
+        cli_main(["experiment", "--help"])
+    assert cli_main(["experiment", "--task", "pusht", "--policy", "pusht-expert", "--episodes", "2",
+                     "--beta", "1.5", "--out", "/nonexistent/x", "--no-progress"]) == 2

@@ -9,7 +9,13 @@ import pytest
 
 from safecontract.sim_server.policies import make_policy
 from safecontract.sim_server.policies.base import PolicyDisconnect, SinePolicy
-from safecontract.sim_server.policies.faults import FAULTS, FaultedPolicy, FaultSpec, format_fault_specs, parse_fault_specs
+from safecontract.sim_server.policies.faults import (
+    FAULTS,
+    FaultedPolicy,
+    FaultSpec,
+    format_fault_specs,
+    parse_fault_specs,
+)
 
 H, D = 16, 3
 

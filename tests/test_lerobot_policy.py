@@ -96,7 +96,7 @@ def test_observation_mapping_aliases_resize_and_errors(checkpoints: dict[str, Pa
     # A 64x64 camera is resized to the feature's 96x96.
     vqbet.reset(0)
     assert vqbet.infer(_obs(image_hw=(64, 64))).shape == (5, 2)
-    with pytest.raises(PolicyInputError, match="observation.image"):
+    with pytest.raises(PolicyInputError, match=r"observation.image"):
         vqbet.infer({"observation.state": obs["observation.state"]})
     act = LeRobotPolicy(checkpoints["act"], horizon=4,
                         key_map={"observation.environment_state": "keypoints"})
@@ -122,7 +122,7 @@ def test_lerobot_policy_with_faults_and_bad_observation_over_the_wire(checkpoint
 
 
 def test_not_a_checkpoint_and_offline_hub_id(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    with pytest.raises(ValueError, match="no config.json"):
+    with pytest.raises(ValueError, match=r"no config.json"):
         make_policy(str(tmp_path))
     import huggingface_hub.constants
 

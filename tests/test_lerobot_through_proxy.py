@@ -13,13 +13,14 @@ def test_pusht_robot_through_the_proxy_to_a_lerobot_policy_server(kind, tmp_path
     import torch
 
     torch.set_num_threads(1)
-    from safecontract.sim_server.policies import make_policy
-    from safecontract.sim_server.policies.lerobot_policy import make_tiny_lerobot_checkpoint
-    from safecontract.sim_server.policy_server import PolicyServerThread
+    from safecontract.clients.runfolder import load_episode, read_index
+    from safecontract.clients.runner import RunConfig, run
     from safecontract.proxy import Contract
     from safecontract.proxy.service.config import ProxyConfig
     from safecontract.proxy.service.server import ProxyServer
-    from safecontract.clients.runner import RunConfig, load_episode, read_index, run
+    from safecontract.sim_server.policies import make_policy
+    from safecontract.sim_server.policies.lerobot_policy import make_tiny_lerobot_checkpoint
+    from safecontract.sim_server.policy_server import PolicyServerThread
 
     ckpt = make_tiny_lerobot_checkpoint(kind, tmp_path / kind, horizon=8, seed=0)
     contract = Contract.box(lower=[0.0, 0.0], upper=[512.0, 512.0], max_delta=30.0, name="pusht-box")

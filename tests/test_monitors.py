@@ -223,7 +223,7 @@ def test_streaming_equals_offline_on_any_chunking(case: tuple[np.ndarray, list[i
     a, cuts, cfg = case
     d = a.shape[1]
     sm = StreamingMonitors(cfg, d)
-    for lo, hi in zip([0, *cuts], [*cuts, a.shape[0]]):
+    for lo, hi in zip([0, *cuts], [*cuts, a.shape[0]], strict=True):
         sm.update(a[lo:hi])        # includes empty chunks
     _assert_same(episode_metrics(a, cfg), sm.values())
     assert sm.n_steps == a.shape[0]

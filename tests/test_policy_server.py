@@ -182,7 +182,8 @@ def _raw(srv: PolicyServerThread, **kw):
 
 
 @pytest.mark.parametrize("frame,reason", [
-    (msgpack.packb({"x": {b"__ndarray__": True, b"data": b"A" * 8, b"dtype": "|O", b"shape": [1]}}), "unsupported dtype"),
+    (msgpack.packb({"x": {b"__ndarray__": True, b"data": b"A" * 8, b"dtype": "|O", b"shape": [1]}}),
+     "unsupported dtype"),
     (msgpack.packb({"x": {b"__ndarray__": True, b"data": b"\x00" * 9, b"dtype": "<f4", b"shape": [2]}}), "length"),
     (b"\xc1", "malformed msgpack"),
     (packb([1, 2]), "expected a map"),

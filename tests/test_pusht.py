@@ -9,16 +9,12 @@ import numpy as np
 import pytest
 
 from safecontract.cli import main as cli_main
-from safecontract.sim_server.policies.pusht_expert import (
-    PushTExpert,
-    PushTPlanner,
-    block_pose_from_keypoints,
-    make_contacts,
-)
-from safecontract.formats import load_episodes
-from safecontract.lab.demos import record_demos, rollout_local, save_demos
 from safecontract.clients.pusht import PushTTask
 from safecontract.clients.tasks import SimTask, make_task
+from safecontract.formats import load_episodes
+from safecontract.lab.demos import record_demos, rollout_local, save_demos
+from safecontract.sim_server.policies.pusht_expert import PushTExpert, PushTPlanner
+from safecontract.sim_server.policies.pusht_physics import block_pose_from_keypoints, make_contacts
 
 
 @pytest.fixture(scope="module")
@@ -32,7 +28,7 @@ def test_task_interface_and_profile(task: PushTTask) -> None:
     assert isinstance(task, SimTask)
     assert (task.name, task.action_dim, task.max_steps) == ("pusht", 2, 300)
     assert task.robot_profile() == {"name": "pusht", "joint_names": ["x", "y"], "lower": [0.0, 0.0],
-                                    "upper": [512.0, 512.0], "source": "env"}
+                                    "upper": [512.0, 512.0], "source": "env", "state_key": "observation.state"}
     obs = task.reset(7)
     assert obs["observation.state"].shape == (2,) and obs["observation.environment_state"].shape == (16,)
     assert obs["sim_state"].shape == (5,)
@@ -43,6 +39,26 @@ def test_task_interface_and_profile(task: PushTTask) -> None:
         task.step(np.zeros(3))
     with pytest.raises(ValueError, match="unknown task"):
         make_task("no-such-task")
+
+
+def test_state_key_holds_the_agent_position_in_action_units(task: PushTTask) -> None:
+    # A hold before the first executed action answers with obs[state_key]: commanding it must keep the
+    # agent where it is (same units as the action), and it must be where the env says the agent is.
+    from safecontract.clients.robot_profile import robot_profile_for
+
+    key = task.robot_profile()["state_key"]
+    assert robot_profile_for("pusht") == task.robot_profile()
+    obs = task.reset(5)
+    here = np.array(obs[key], dtype=np.float64)
+    np.testing.assert_array_equal(here, obs["sim_state"][:2])
+    for _ in range(5):
+        obs, _, _ = task.step(here)
+    np.testing.assert_allclose(obs[key], here, atol=1e-6)
+    # And a commanded target is where the agent ends up (px): action units == state units.
+    target = np.clip(here + np.array([30.0, -20.0]), 20.0, 492.0)
+    for _ in range(30):
+        obs, _, _ = task.step(target)
+    np.testing.assert_allclose(obs[key], target, atol=0.5)
 
 
 def test_pixel_observations_follow_obs_keys() -> None:
@@ -146,7 +162,7 @@ def test_planner_prediction_matches_env(task: PushTTask) -> None:
     start = np.array([ss[0], ss[1], 0.0, 0.0, ss[2], ss[3], ss[4], 0.0, 0.0, 0.0])
     actions, states = planner.plan(start)
     assert actions.shape[0] == states.shape[0] >= 3
-    for a, pred in zip(actions, states):
+    for a, pred in zip(actions, states, strict=False):
         obs, done, _ = task.step(a)
         ss = obs["sim_state"]
         assert np.hypot(*(ss[:2] - pred[:2])) < 1e-6
@@ -169,7 +185,7 @@ def test_record_demos_npz_and_json(tmp_path) -> None:
     save_demos(js, eps, [{"seed": 0}, {"seed": 1}])
     body = json.loads(js.read_text())
     assert [e["seed"] for e in body["episodes"]] == [0, 1]
-    for a, b in zip(load_episodes(js), eps):
+    for a, b in zip(load_episodes(js), eps, strict=False):
         np.testing.assert_array_equal(a, b)
 
 

@@ -14,7 +14,7 @@ import math
 import threading
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 import pytest
@@ -23,16 +23,18 @@ from websockets.exceptions import ConnectionClosed
 from websockets.sync.server import serve
 
 from safecontract.cli import main as cli_main
-from safecontract.sim_server.policies.pusht_expert import PushTExpert
+from safecontract.clients.episode import post_outcome
+from safecontract.clients.runfolder import load_episode, read_index, summarize
+from safecontract.clients.runner import RunConfig, run
 from safecontract.formats import load_episodes
-from safecontract.clients.runner import RunConfig, load_episode, post_outcome, read_index, run, summarize
+from safecontract.sim_server.policies.pusht_expert import PushTExpert
 
 
 class HoldPolicy:
     """Stays where the agent is: fast 300-step episodes that never succeed."""
 
-    metadata = {"policy": "hold", "action_dim": 2, "action_horizon": 10,
-                "obs_keys": ["observation.state", "observation.environment_state"]}
+    metadata: ClassVar[dict[str, Any]] = {"policy": "hold", "action_dim": 2, "action_horizon": 10,
+                                          "obs_keys": ["observation.state", "observation.environment_state"]}
 
     def reset(self, seed: int | None = None) -> None:
         pass
@@ -113,7 +115,7 @@ def outcome_api() -> Iterator[tuple[str, list[tuple[str, dict]]]]:
     posts: list[tuple[str, dict]] = []
 
     class Handler(http.server.BaseHTTPRequestHandler):
-        def do_POST(self) -> None:  # noqa: N802
+        def do_POST(self) -> None:
             body = json.loads(self.rfile.read(int(self.headers["Content-Length"])))
             posts.append((self.path, body))
             known = self.path.startswith("/v1/sessions/s") and self.path.endswith("/outcome")

@@ -9,7 +9,7 @@ import time
 import numpy as np
 import pytest
 
-from safecontract.proxy.service.auth import AuthResult, Authenticator, parse_authorization, tokens_equal
+from safecontract.proxy.service.auth import Authenticator, AuthResult, parse_authorization, tokens_equal
 from safecontract.proxy.service.config import ProxyConfig, default_db_path
 from safecontract.proxy.service.events import EventBus
 from safecontract.proxy.service.store import AUDIT_KINDS, AuditWriter, Store, to_jsonable

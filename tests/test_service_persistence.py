@@ -20,7 +20,7 @@ from safecontract.proxy.contract import Contract
 from safecontract.proxy.service.server import ProxyProcess
 
 sys.path.insert(0, str(Path(__file__).parent))
-from upstream_fixtures import UpstreamServer  # noqa: E402
+from upstream_fixtures import UpstreamServer
 
 pytestmark = pytest.mark.filterwarnings("ignore:connect\\(\\) must be used as a context manager:DeprecationWarning")
 
@@ -44,13 +44,17 @@ def test_contracts_and_audit_survive_sigkill(tmp_path) -> None:
     env = {"SAFECONTRACT_TOKEN": TOKEN}
     with UpstreamServer(horizon=8, dim=3) as upstream:
         first = ProxyProcess.spawn(
-            ["--upstream", upstream.url, "--db", str(db), "--log-level", "warning"], env=env, log_path=str(tmp_path / "p1.log")
+            ["--upstream", upstream.url, "--db", str(db), "--log-level", "warning"],
+            env=env,
+            log_path=str(tmp_path / "p1.log"),
         )
         try:
             contract = Contract.box(lower=-1.0, upper=1.0, max_delta=0.1, dim=3)
             put1 = httpx.put(f"{first.http_url}/v1/contracts/arm", json=contract.to_dict(), headers=AUTH)
             put2 = httpx.put(
-                f"{first.http_url}/v1/contracts/arm", json={**contract.to_dict(), "joint_names": ["x", "y", "z"]}, headers=AUTH
+                f"{first.http_url}/v1/contracts/arm",
+                json={**contract.to_dict(), "joint_names": ["x", "y", "z"]},
+                headers=AUTH,
             )
             assert put1.status_code == put2.status_code == 200 and put2.json()["version"] == 2
 
@@ -61,10 +65,14 @@ def test_contracts_and_audit_survive_sigkill(tmp_path) -> None:
             assert policy.infer({"state": np.zeros(3, np.float32)})["safety"]["held"] is True
             policy._ws.close()
             out = httpx.post(
-                f"{first.http_url}/v1/sessions/{sid}/outcome", json={"success": False, "steps": 16, "coverage": 0.25}, headers=AUTH
+                f"{first.http_url}/v1/sessions/{sid}/outcome",
+                json={"success": False, "steps": 16, "coverage": 0.25},
+                headers=AUTH,
             )
             assert out.status_code == 200 and out.json()["persisted"] is True
-            before = _wait_for_audit(first.http_url, sid, {"session_start", "hold", "violation", "outcome", "session_end"})
+            before = _wait_for_audit(
+                first.http_url, sid, {"session_start", "hold", "violation", "outcome", "session_end"}
+            )
         finally:
             assert first.kill() == -9  # SIGKILL: no shutdown hook, no final flush
 

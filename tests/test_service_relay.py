@@ -23,7 +23,7 @@ from safecontract.proxy.service.config import ProxyConfig
 from safecontract.proxy.service.server import ProxyServer
 
 sys.path.insert(0, str(Path(__file__).parent))
-from upstream_fixtures import UpstreamServer, compliant_chunk  # noqa: E402
+from upstream_fixtures import UpstreamServer, compliant_chunk
 
 # openpi-client 0.1.2 calls websockets' connect() without a context manager (protocols.md §1.1).
 pytestmark = pytest.mark.filterwarnings("ignore:connect\\(\\) must be used as a context manager:DeprecationWarning")
@@ -39,7 +39,9 @@ def box_contract() -> Contract:
 
 
 @contextlib.contextmanager
-def running(upstream: UpstreamServer, tmp_path: Path, *, contract: Contract | None = None, **overrides) -> Iterator[ProxyServer]:
+def running(
+    upstream: UpstreamServer, tmp_path: Path, *, contract: Contract | None = None, **overrides
+) -> Iterator[ProxyServer]:
     cfile = None
     if contract is not None:
         cfile = tmp_path / f"{contract.name}.json"
@@ -292,17 +294,8 @@ def test_invalid_upstream_answers_are_faults_without_leaking_internals(upstream,
     assert out["actions"].shape == (H, D) and np.isfinite(out["actions"]).all()
 
 
-def test_fault_on_the_first_chunk_holds_at_the_contract_midpoint(upstream, tmp_path) -> None:
-    upstream.behavior, upstream.delay = "slow", 1.0
-    contract = Contract.box(lower=[0.0, -2.0, 1.0, -1.0], upper=[2.0, 0.0, 3.0, 1.0], max_delta=MAX_DELTA, name="offset")
-    with running(upstream, tmp_path, contract=contract, upstream_timeout=0.2) as srv:
-        policy = robot(srv)
-        out = policy.infer(obs(0))
-        close(policy)
-    # No last action yet: SafetyGuard's documented rule (contract midpoint); H from the metadata.
-    assert out["actions"].shape == (H, D) and out["actions"].dtype == np.float32
-    np.testing.assert_allclose(out["actions"], np.tile([1.0, -1.0, 2.0, 0.0], (H, 1)))
-    assert out["safety"]["fault"]["kind"] == "timeout"
+# A fault on the first chunk (no executed action yet): tests/test_service_first_chunk.py (issue 12:
+# it holds at the robot's observed state, or is openpi's error; it no longer invents the midpoint).
 
 
 def test_proxy_answers_robot_pings_while_waiting_on_the_upstream(upstream, tmp_path) -> None:
@@ -482,13 +475,16 @@ def test_stored_calibrated_contract_runs_every_monitor_and_feeds_subscribers(ups
     from safecontract.proxy.service.store import Store
 
     rng = np.random.default_rng(0)
-    demos = [compliant_chunk(int(rng.integers(0, 500)), 80, D, np.float64) + rng.normal(0, 0.01, (80, D)) for _ in range(12)]
+    demos = [
+        compliant_chunk(int(rng.integers(0, 500)), 80, D, np.float64) + rng.normal(0, 0.01, (80, D)) for _ in range(12)
+    ]
     contract, _ = calibrate(demos, alpha=0.05, seed=0, name="cal")
     db = tmp_path / "proxy.db"
     store = Store(db)
     store.put_contract("cal", contract.to_dict(), source="calibrate")
     store.close()
-    cfg = ProxyConfig(upstream=upstream.url, port=0, contract="cal", token=TOKEN, db_path=db, exec_steps=5, log_level="warning")
+    cfg = ProxyConfig(upstream=upstream.url, port=0, contract="cal", token=TOKEN, db_path=db, exec_steps=5,
+                      log_level="warning")
     with ProxyServer(cfg) as srv:
         dashboard = srv.service.bus.subscribe("dashboard-test", maxsize=1000)
         policy = robot(srv)
@@ -510,7 +506,8 @@ def test_stored_calibrated_contract_runs_every_monitor_and_feeds_subscribers(ups
     assert second["observed_through_chunk"] == 0 and second["monitors"]
     assert second["detector"]["kind"] == "bernoulli_llr_cusum"
     assert outs[2]["safety"]["chunk"] == 2 and outs[3]["safety"]["chunk"] == 0  # "reset": True restarted the episode
-    assert [s["session_id"] for s in listing] == [meta["session_id"]] and listing[0]["chunks"] == 4 and listing[0]["episode"] == 1
+    assert [s["session_id"] for s in listing] == [meta["session_id"]]
+    assert listing[0]["chunks"] == 4 and listing[0]["episode"] == 1
     chunk_events = [e for e in events if e.kind == "chunk"]
     assert [e.kind for e in events][0] == "session_start" and len(chunk_events) == 4
     bounds = events[0].payload["contract_bounds"]
@@ -520,7 +517,8 @@ def test_stored_calibrated_contract_runs_every_monitor_and_feeds_subscribers(ups
     assert first["raw"].shape == (H, D) and first["enforced"].shape == (H, D) and first["report"]["chunk"] == 0
     assert len(first["report"]["p_values"]) == 5 and all(0 < p <= 1 for p in first["report"]["p_values"])  # K = 5
     assert first["report"]["monitors"] and first["report"]["observed_through_chunk"] == 0
-    assert set(first["proxy_timing"]) == {"upstream_ms", "guard_ms", "total_ms", "observe_ms"} and first["fault"] is None
+    assert set(first["proxy_timing"]) == {"upstream_ms", "guard_ms", "total_ms", "observe_ms"}
+    assert first["fault"] is None
     end = next(e for e in events if e.kind == "session_end").payload
     assert end["chunks"] == 4 and end["faulted"] is False
 
@@ -531,7 +529,7 @@ def test_cli_refuses_a_missing_contract_file(tmp_path) -> None:
     r = subprocess.run(
         [sys.executable, "-m", "safecontract", "proxy", "--upstream", "ws://127.0.0.1:9", "--contract",
          str(tmp_path / "nope.json"), "--db", str(tmp_path / "db"), "--port", "0"],
-        capture_output=True, text=True, timeout=60,
+        capture_output=True, text=True, timeout=60, check=False,
     )
     assert r.returncode == 2 and "no such contract file" in r.stderr
 

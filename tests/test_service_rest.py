@@ -10,14 +10,15 @@ import httpx
 import numpy as np
 import pytest
 
-from safecontract.wire import msgpack_numpy as wire
 from safecontract.proxy.contract import Contract
 from safecontract.proxy.service.config import ProxyConfig
 from safecontract.proxy.service.server import ProxyServer
+from safecontract.wire import msgpack_numpy as wire
 
 TOKEN = "rest-token-0123456789"
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
 DATA = Path(__file__).resolve().parents[1] / "data" / "paper_table1"
+JSON_TYPE = {"Content-Type": "application/json"}
 
 
 def contract_body(dim: int = 3, **kw) -> dict:
@@ -76,11 +77,13 @@ def test_contract_put_get_versions_delete(http) -> None:
     [
         (b"{not json", {"Content-Type": "application/json"}, "json"),
         (b"[1, 2]", {"Content-Type": "application/json"}, ""),
-        (json.dumps({"schema_version": 1, "lower": [0, 0], "upper": [1]}).encode(), {"Content-Type": "application/json"}, "invalid contract"),
-        (json.dumps({"schema_version": 1, "lower": [1], "upper": [0], "max_delta": [1]}).encode(), {"Content-Type": "application/json"}, "lower > upper"),
-        (json.dumps({"schema_version": 7, "lower": [0], "upper": [1], "max_delta": [1]}).encode(), {"Content-Type": "application/json"}, "schema_version"),
-        (json.dumps({**contract_body(), "max_acel": [1, 1, 1]}).encode(), {"Content-Type": "application/json"}, "unknown contract keys"),
-        (json.dumps({**contract_body(), "joint_names": 5}).encode(), {"Content-Type": "application/json"}, "invalid contract"),
+        (json.dumps({"schema_version": 1, "lower": [0, 0], "upper": [1]}).encode(), JSON_TYPE, "invalid contract"),
+        (json.dumps({"schema_version": 1, "lower": [1], "upper": [0], "max_delta": [1]}).encode(), JSON_TYPE,
+         "lower > upper"),
+        (json.dumps({"schema_version": 7, "lower": [0], "upper": [1], "max_delta": [1]}).encode(), JSON_TYPE,
+         "schema_version"),
+        (json.dumps({**contract_body(), "max_acel": [1, 1, 1]}).encode(), JSON_TYPE, "unknown contract keys"),
+        (json.dumps({**contract_body(), "joint_names": 5}).encode(), JSON_TYPE, "invalid contract"),
     ],
 )
 def test_put_contract_rejects_bad_bodies_with_422(http, content, headers, fragment) -> None:
@@ -119,7 +122,8 @@ def test_calibrate_accepts_record_demos_files_and_stores_monitor_thresholds(http
     from safecontract.lab.demos import save_demos
 
     eps = demo_episodes(seed=9)
-    path = save_demos(tmp_path / "demos.json", eps, [{"seed": i, "success": True, "steps": len(e)} for i, e in enumerate(eps)])
+    records = [{"seed": i, "success": True, "steps": len(e)} for i, e in enumerate(eps)]
+    path = save_demos(tmp_path / "demos.json", eps, records)
     r = http.post("/v1/contracts/from-file/calibrate", content=path.read_bytes(),
                   headers={**AUTH, "Content-Type": "application/json"})
     assert r.status_code == 200, r.text
@@ -131,7 +135,9 @@ def test_calibrate_from_msgpack_numpy(http) -> None:
     eps = demo_episodes(d=2, seed=5)
     body = {"episodes": [e.astype(np.float32) for e in eps], "envelope": {"lower": [-3.0, -3.0], "upper": [3.0, 3.0]}}
     r = http.post(
-        "/v1/contracts/cal-mp/calibrate", content=wire.packb(body), headers={**AUTH, "Content-Type": "application/msgpack"}
+        "/v1/contracts/cal-mp/calibrate",
+        content=wire.packb(body),
+        headers={**AUTH, "Content-Type": "application/msgpack"},
     )
     assert r.status_code == 200, r.text
     c = Contract.from_dict(r.json()["contract"])
@@ -151,15 +157,42 @@ def test_calibrate_from_msgpack_numpy(http) -> None:
         ({"episodes": [{"actions": [[0.0, 1.0], [1.0, 2.0]]}], "alpha": True}, "alpha"),
         ({"episodes": [{"actions": [[0.0, 1.0], [1.0, 2.0]]}], "seed": -1}, "seed"),
         ({"episodes": [{"actions": [[0.0, 1.0], [1.0, 2.0]]}], "envelope": {"lower": [0.0]}}, "envelope"),
-        ({"episodes": [{"actions": [[0.0, 1.0], [1.0, 2.0]]}], "envelope": {"lower": [1, 1], "upper": [0, 0]}}, "envelope"),
+        ({"episodes": [{"actions": [[0.0, 1.0], [1.0, 2.0]]}], "envelope": {"lower": [1, 1], "upper": [0, 0]}},
+         "envelope"),
         ({"episodes": [{"actions": [[0.0, 1.0], [1.0, 2.0]]}], "bogus": 1}, "unknown keys"),
         ({"episodes": [{"states": [[0.0]]}]}, "episodes[0]"),
+        ({"episodes": [{"actions": [[0.0, 1.0], [1.0, 2.0]]}], "beta": 0.0}, "beta"),
+        ({"episodes": [{"actions": [[0.0, 1.0], [1.0, 2.0]]}], "beta": 1.0}, "beta"),
+        ({"episodes": [{"actions": [[0.0, 1.0], [1.0, 2.0]]}], "beta": True}, "beta"),
+        ({"episodes": [{"actions": [[0.0, 1.0], [1.0, 2.0]]}], "beta": "0.1"}, "beta"),
+        ({"episodes": [{"actions": [[0.0, 1.0], [1.0, 2.0]]}], "state_key": ""}, "state_key"),
+        ({"episodes": [{"actions": [[0.0, 1.0], [1.0, 2.0]]}], "state_key": 5}, "state_key"),
+        ({"episodes": [{"actions": [[0.0, 1.0], [1.0, 2.0]]}], "state_key": "obs\nstate"}, "state_key"),
+        ({"episodes": [{"actions": [[0.0, 1.0], [1.0, 2.0]]}], "state_key": "k" * 257}, "state_key"),
     ],
 )
 def test_calibrate_validation_is_422(http, body, fragment) -> None:
     r = http.post("/v1/contracts/cal-bad/calibrate", json=body, headers=AUTH)
     assert r.status_code == 422, r.text
     assert fragment in r.json()["detail"]
+
+
+@pytest.mark.parametrize("as_msgpack", [False, True], ids=["json", "msgpack"])
+def test_calibrate_passes_beta_and_state_key_to_the_contract(http, as_msgpack) -> None:
+    eps = demo_episodes(n=20, seed=11)
+    body = {"episodes": eps if as_msgpack else [{"actions": e.tolist()} for e in eps],
+            "beta": 0.1, "state_key": "observation.state"}
+    if as_msgpack:
+        r = http.post("/v1/contracts/cal-beta/calibrate", content=wire.packb(body),
+                      headers={**AUTH, "Content-Type": "application/msgpack"})
+    else:
+        r = http.post("/v1/contracts/cal-beta/calibrate", json=body, headers=AUTH)
+    assert r.status_code == 200, r.text
+    stored = http.get("/v1/contracts/cal-beta").json()["contract"]
+    for contract in (r.json()["contract"], stored):
+        assert contract["state_key"] == "observation.state"
+        assert contract["alarm"]["beta"] == 0.1
+    assert Contract.from_dict(stored).state_key == "observation.state"
 
 
 def test_calibrate_rejects_nan_unsupported_type_and_bad_msgpack(http) -> None:
@@ -225,7 +258,8 @@ def _auth_failures(http: httpx.Client) -> float:
 
 @pytest.mark.parametrize("insecure", [False, True])
 def test_without_a_configured_token(tmp_path, insecure) -> None:
-    cfg = ProxyConfig(upstream="ws://127.0.0.1:9", port=0, db_path=tmp_path / "db", insecure_no_token=insecure, log_level="warning")
+    cfg = ProxyConfig(upstream="ws://127.0.0.1:9", port=0, db_path=tmp_path / "db", insecure_no_token=insecure,
+                      log_level="warning")
     with ProxyServer(cfg) as server:
         r = httpx.put(f"{server.http_url}/v1/contracts/open", json=contract_body())
         assert httpx.get(f"{server.http_url}/v1/contracts").status_code == 200
@@ -241,7 +275,8 @@ def test_without_a_configured_token(tmp_path, insecure) -> None:
 def test_outcome_validation_and_unknown_session(http) -> None:
     assert http.post("/v1/sessions/none/outcome", json={"success": True, "steps": 3}, headers=AUTH).status_code == 404
     for bad in ({"success": "yes", "steps": 3}, {"success": True, "steps": -1}, {"success": True, "steps": 1.5},
-                {"success": True, "steps": 3, "coverage": 2.0}, {"success": True}, {"success": True, "steps": 1, "x": 0}):
+                {"success": True, "steps": 3, "coverage": 2.0}, {"success": True},
+                {"success": True, "steps": 1, "x": 0}):
         r = http.post("/v1/sessions/none/outcome", json=bad, headers=AUTH)
         assert r.status_code == 422, (bad, r.text)
 

@@ -52,7 +52,7 @@ def test_vectorised_rank_auroc_equals_scalar() -> None:
     f = rng.integers(0, 6, (7, 12)).astype(float)
     s = rng.integers(0, 6, (7, 9)).astype(float)
     got = _auroc_rows(f, s)
-    assert got == pytest.approx([auroc(a, b) for a, b in zip(f, s)])
+    assert got == pytest.approx([auroc(a, b) for a, b in zip(f, s, strict=True)])
 
 
 def test_bootstrap_ci_seeded_and_consistent_with_a_loop() -> None:

@@ -203,7 +203,8 @@ def test_is_supported_dtype() -> None:
 
 def _nd(dtype: object = "<f4", shape: object = (2,), data: object = b"\x00" * 8, **extra: object) -> bytes:
     """A crafted openpi-style ndarray frame (never decoded by openpi in this process)."""
-    m: dict = {b"__ndarray__": True, b"data": data, b"dtype": dtype, b"shape": list(shape) if isinstance(shape, tuple) else shape}
+    m: dict = {b"__ndarray__": True, b"data": data, b"dtype": dtype,
+               b"shape": list(shape) if isinstance(shape, tuple) else shape}
     m.update(extra)
     return msgpack.packb(m)
 
@@ -261,8 +262,9 @@ def test_rank_and_size_bounds() -> None:
 def test_marker_maps_must_be_exact() -> None:
     assert "exactly" in _reason(msgpack.packb({b"__ndarray__": True, b"data": b"", b"dtype": "<f4"}))
     assert "exactly" in _reason(_nd(extra=b"x"))
-    assert "exactly" in _reason(_nd(**{"x": 1}))
-    assert "marker" in _reason(msgpack.packb({b"__ndarray__": False, b"data": b"\x00" * 4, b"dtype": "<f4", b"shape": [1]}))
+    assert "exactly" in _reason(_nd(x=1))
+    not_marked = {b"__ndarray__": False, b"data": b"\x00" * 4, b"dtype": "<f4", b"shape": [1]}
+    assert "marker" in _reason(msgpack.packb(not_marked))
     assert "bin" in _reason(_nd("<f4", (1,), "abcd"))
     nested = {b"__ndarray__": True, b"data": {b"__ndarray__": True, b"data": b"\x00", b"dtype": "|u1", b"shape": [1]},
               b"dtype": "|u1", b"shape": [1]}
@@ -278,8 +280,8 @@ def test_invalid_bool_and_unicode_contents() -> None:
 
 
 @pytest.mark.parametrize("data,dtype", [(300, "|i1"), (-1, "<u4"), (True, "<i4"), (1.5, "<i8"), (1, "|b1"),
-                                        ("1", "<f4"), (b"x", "<f4"), (None, "<f8"), (2**64 - 1, "<i8"), (-(2**63), "<u8"),
-                                        ("toolong", "<U2"), (1, "|O"), (1, "<c8")])
+                                        ("1", "<f4"), (b"x", "<f4"), (None, "<f8"), (2**64 - 1, "<i8"),
+                                        (-(2**63), "<u8"), ("toolong", "<U2"), (1, "|O"), (1, "<c8")])
 def test_npgeneric_checks(data: object, dtype: str) -> None:
     _reason(msgpack.packb({b"__npgeneric__": True, b"data": data, b"dtype": dtype}))
 

@@ -65,7 +65,9 @@ class UpstreamServer:
         self.dim = dim
         self.dtype = np.dtype(dtype)
         self.stride = horizon if stride is None else stride
-        self.metadata = {"policy": "fixture", "action_dim": dim, "action_horizon": horizon} if metadata is None else metadata
+        if metadata is None:
+            metadata = {"policy": "fixture", "action_dim": dim, "action_horizon": horizon}
+        self.metadata = metadata
         self.behavior = behavior
         self.delay = delay
         self.oob_value = oob_value
@@ -128,7 +130,9 @@ class UpstreamServer:
                     index += 1
                     continue
                 if behavior == "text_error":
-                    await ws.send('Traceback (most recent call last):\n  File "/srv/secret/policy.py"\nValueError: boom')
+                    await ws.send(
+                        'Traceback (most recent call last):\n  File "/srv/secret/policy.py"\nValueError: boom'
+                    )
                     await ws.close(1011, "Internal server error. Traceback included in previous frame.")
                     return
                 if behavior == "slow":
@@ -140,7 +144,7 @@ class UpstreamServer:
                 await ws.send(msgpack_numpy.packb(response))
                 prev_total_ms = (time.perf_counter() - t0) * 1e3
                 index += 1
-        except Exception:  # a test tore the connection down; nothing to report
+        except Exception:  # noqa: BLE001  (a test tore the connection down; nothing to report)
             pass
 
     @staticmethod

@@ -1,15 +1,20 @@
-"""Configuration of the proxy service (one immutable object, built by the CLI or by tests)."""
+"""Configuration of the proxy service (one immutable object, built by the CLI or by tests).
+
+``ProxyConfig``'s field defaults are the one home of the service's defaults: ``safecontract
+proxy``'s argparse reads them with ``config_default(name)``.
+"""
 
 from __future__ import annotations
 
 import ipaddress
 import os
-from dataclasses import dataclass, replace
+from dataclasses import MISSING, dataclass, fields, replace
 from pathlib import Path
+from typing import Any
 
 TOKEN_ENV = "SAFECONTRACT_TOKEN"
 DB_ENV = "SAFECONTRACT_DB"
-from safecontract.proxy.modes import MODES  # noqa: E402,F401  (re-exported for the service)
+from safecontract.proxy.modes import MODES  # noqa: E402  (re-exported for the service)
 
 
 def default_db_path() -> Path:
@@ -83,3 +88,13 @@ class ProxyConfig:
 
     def with_(self, **changes: object) -> ProxyConfig:
         return replace(self, **changes)  # type: ignore[arg-type]
+
+
+def config_default(name: str) -> Any:
+    """The default of ``ProxyConfig.<name>`` (KeyError for a field without one, or no such field)."""
+    for f in fields(ProxyConfig):
+        if f.name == name:
+            if f.default is MISSING:
+                raise KeyError(f"ProxyConfig.{name} has no default")
+            return f.default
+    raise KeyError(f"ProxyConfig has no field {name!r}")

@@ -1,8 +1,8 @@
 """In-process event bus of the proxy service.
 
-The relay publishes what happens on every robot connection; the audit store, the Prometheus
-metrics and the Rerun sink (``safecontract.dashboard``) subscribe. The rules that keep the control
-loop fast:
+The robot sessions (robot_session.py) publish what happens on every robot connection; the audit
+store, the Prometheus metrics and the Rerun sink (``safecontract.dashboard``) subscribe. The rules
+that keep the control loop fast:
 
 - ``EventBus.publish`` never blocks and never raises on a full queue: it appends to each
   subscriber's bounded deque (``collections.deque(maxlen=...)``), so a full queue silently drops

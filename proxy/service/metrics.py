@@ -35,9 +35,11 @@ class _BusCollector(Collector):
 
     def collect(self) -> Iterator[CounterMetricFamily | GaugeMetricFamily]:
         drops = CounterMetricFamily(
-            "safecontract_event_drops", "Events dropped from a full subscriber queue (oldest first)", labels=["subscriber"]
+            "safecontract_event_drops", "Events dropped from a full subscriber queue (oldest first)",
+            labels=["subscriber"],
         )
-        depth = GaugeMetricFamily("safecontract_event_queue_depth", "Events waiting in a subscriber queue", labels=["subscriber"])
+        depth = GaugeMetricFamily("safecontract_event_queue_depth", "Events waiting in a subscriber queue",
+                                  labels=["subscriber"])
         published = CounterMetricFamily("safecontract_events_published", "Events published on the bus")
         for name, st in self._bus.stats().items():
             drops.add_metric([name], st["dropped"])
@@ -65,7 +67,8 @@ class ProxyMetrics:
         self.outcomes = Counter("safecontract_outcomes", "Episode outcomes reported", ["success"], registry=r)
         self.resets = Counter("safecontract_resets", "Session resets", registry=r)
         self.upstream_latency = Histogram(
-            "safecontract_upstream_latency_seconds", "Upstream round trip per chunk", buckets=_LATENCY_BUCKETS, registry=r
+            "safecontract_upstream_latency_seconds", "Upstream round trip per chunk", buckets=_LATENCY_BUCKETS,
+            registry=r,
         )
         self.guard_latency = Histogram(
             "safecontract_guard_seconds", "SafetyGuard.step time per chunk", buckets=_OVERHEAD_BUCKETS, registry=r
@@ -105,7 +108,7 @@ class ProxyMetrics:
             self._thread.join(2.0)
 
     def _run(self) -> None:
-        # Poll every 100 ms instead of waking per event: the relay publishes one event per chunk,
+        # Poll every 100 ms instead of waking per event: a session publishes one event per chunk,
         # and a thread woken for each would compete with the event loop for the GIL.
         while not self._stop.wait(0.1):
             self.drain()

@@ -125,7 +125,7 @@ class ProxyServer:
         def run() -> None:
             try:
                 asyncio.run(self._server.serve(sockets=[self._sock]))
-            except BaseException as exc:  # surfaced by start()/stop()
+            except BaseException as exc:  # noqa: BLE001  (surfaced by start()/stop())
                 self._error = exc
 
         self._thread = threading.Thread(target=run, name=f"safecontract-proxy-{self.port}", daemon=True)

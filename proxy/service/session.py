@@ -1,9 +1,9 @@
 """Per-connection session state and the registry behind ``GET /v1/sessions``.
 
-A session is one robot WebSocket connection (= one episode for our sim robots; ``POST
+A session is one robot connection (= one episode for our sim robots; ``POST
 /v1/sessions/{id}/reset`` or an observation with ``"reset": True`` starts a new episode on the same
-connection). All state is mutated only on the event loop; ``Session.lock`` serialises the relay's
-request handling against REST resets.
+connection). ``Session`` is the state record; ``robot_session.GuardedSession`` acts on it. All state
+is mutated only on the event loop; ``Session.lock`` serialises request handling against REST resets.
 """
 
 from __future__ import annotations
@@ -40,7 +40,7 @@ class Session:
     contract_version: int | None
     guard: SafetyGuard
     started_at: float = field(default_factory=time.time)
-    upstream: Any = None  # websockets.asyncio.client.ClientConnection | None
+    upstream: Any = None  # upstream.UpstreamClient | None (None after a fault dropped it)
     upstream_metadata: dict[str, Any] = field(default_factory=dict)
     lock: asyncio.Lock = field(default_factory=asyncio.Lock)
     state: str = "active"  # "active" | "closed"
@@ -118,11 +118,7 @@ class Session:
 
 
 def _is_open(conn: Any) -> bool:
-    if conn is None:
-        return False
-    from websockets.protocol import State
-
-    return conn.state is State.OPEN
+    return conn is not None and bool(conn.is_open)
 
 
 class SessionRegistry:

@@ -11,7 +11,7 @@ Durability, stated honestly:
   A committed batch survives a process kill (SIGKILL); the last batches before a power cut may be
   lost. "Acknowledged" for an audit event means: visible through ``GET /v1/audit`` (which reads
   the database, so it only shows committed rows) or ``AuditWriter.flush()`` returned True.
-  The relay never waits for the database.
+  A robot request never waits for the database.
 
 Deleting a contract hides it (404 afterwards) but keeps its versions for the audit trail; a later
 PUT of the same name continues the version numbering.
@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import json
 import logging
-import math
 import sqlite3
 import threading
 import time
@@ -30,11 +29,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
+from safecontract.proxy.service.events import EVENT_KINDS, Event, EventBus, Subscription
 from safecontract.wire.json_safe import json_safe
-
-from safecontract.proxy.service.events import Event, EventBus, Subscription, EVENT_KINDS
 
 log = logging.getLogger("safecontract.proxy.store")
 
@@ -241,9 +237,12 @@ class Store:
             if ev.kind == "session_start":
                 session_ops.append(
                     (
-                        "INSERT OR REPLACE INTO sessions(session_id, started_at, contract, contract_version, mode, upstream) "
-                        "VALUES (?,?,?,?,?,?)",
-                        (ev.session_id, ev.time, p.get("contract"), p.get("contract_version"), p.get("mode"), p.get("upstream")),
+                        (
+                            "INSERT OR REPLACE INTO sessions(session_id, started_at, contract, contract_version, mode, "
+                            "upstream) VALUES (?,?,?,?,?,?)"
+                        ),
+                        (ev.session_id, ev.time, p.get("contract"), p.get("contract_version"), p.get("mode"),
+                         p.get("upstream")),
                     )
                 )
             elif ev.kind == "session_end":

@@ -1,6 +1,6 @@
 """A scripted joint-space ALOHA expert: Cartesian keyframes + damped-least-squares IK on the MJCF.
 
-Recipe: ``shared/design/aloha_expert.md`` (measured there at 100/100 on both tasks). In short:
+Recipe: ``docs/design/aloha_expert.md`` (measured there at 100/100 on both tasks). In short:
 
 * At the first observation of an episode the expert reads the object poses from ``sim_state`` and
   plans per-arm keyframes ``(t, p, R, g)``: time (env steps), tool-point position (m, world),
@@ -28,6 +28,9 @@ observation stream, so it behaves the same in-process and behind a policy server
 
 Actions: ``infer`` returns an (H, 14) float64 chunk of absolute joint targets (rad, inside the MJCF
 ``jnt_range``) and gripper commands in [0, 1] (0 closed, 1 open), gym-aloha's action layout.
+
+Kinematics (rotations, keyframes, IK) live in ``aloha_kinematics.py``, the per-task keyframe
+schedules in ``aloha_schedules.py``; this module parses observations, plans and serves chunks.
 """
 
 from __future__ import annotations
@@ -39,25 +42,33 @@ from typing import Any
 
 import numpy as np
 
+from safecontract.sim_server.policies.aloha_kinematics import (
+    ARM_JOINTS,
+    SIDES,
+    ArmIK,
+    Keyframe,
+    interpolate,
+    smoothstep,
+)
+from safecontract.sim_server.policies.aloha_schedules import (
+    NOMINAL_TIP_OFFSET_HAND,
+    R_RIGHT_PICK,
+    SOCKET_HALF_LENGTH,
+    SOCKET_HOLD,
+    insertion_keys,
+    peg_tip,
+    socket_axis,
+    transfer_cube_keys,
+)
 from safecontract.sim_server.policies.base import PolicyInputError
 
-__all__ = ["ACTION_SPAN", "AlohaExpert", "ArmIK", "Keyframe", "TASK_XML", "joint_names"]
+__all__ = ["ACTION_SPAN", "TASK_XML", "AlohaExpert", "ArmIK", "Keyframe", "joint_names"]
 
 TASK_XML: dict[str, str] = {
     "transfer-cube": "bimanual_viperx_transfer_cube.xml",
     "insertion": "bimanual_viperx_insertion.xml",
 }
-ARM_JOINTS = ("waist", "shoulder", "elbow", "forearm_roll", "wrist_angle", "wrist_rotate")
-SIDES = ("left", "right")
 ACTION_DIM = 14
-
-# IK constants (recipe "IK"): damping lambda, orientation weight w, step cap (rad), tolerances.
-IK_DAMPING = 0.05
-IK_ROT_WEIGHT = 0.5
-IK_MAX_STEP = 0.2
-IK_POS_TOL = 1e-4  # m
-IK_ROT_TOL = 1e-3  # rad (small-angle error norm)
-IK_MAX_ITERS = 100
 
 # Tool point in the gripper_link frame (m along the gripper x axis; fingertip at 0.1537).
 TCP_CUBE = 0.13
@@ -82,7 +93,7 @@ _SPAN_MEASURED: dict[str, tuple[list[float], list[float]]] = {
 
 def _widen(lo: list[float], hi: list[float], min_span: float = 0.1) -> tuple[list[float], list[float]]:
     out_lo, out_hi = [], []
-    for a, b in zip(lo, hi):
+    for a, b in zip(lo, hi, strict=True):
         pad = max(0.0, min_span - (b - a)) / 2.0
         out_lo.append(round(a - pad, 4))
         out_hi.append(round(b + pad, 4))
@@ -91,22 +102,9 @@ def _widen(lo: list[float], hi: list[float], min_span: float = 0.1) -> tuple[lis
 
 ACTION_SPAN: dict[str, tuple[list[float], list[float]]] = {k: _widen(*v) for k, v in _SPAN_MEASURED.items()}
 ACTION_SPAN["auto"] = (
-    [min(a, b) for a, b in zip(ACTION_SPAN["transfer-cube"][0], ACTION_SPAN["insertion"][0])],
-    [max(a, b) for a, b in zip(ACTION_SPAN["transfer-cube"][1], ACTION_SPAN["insertion"][1])],
+    [min(a, b) for a, b in zip(ACTION_SPAN["transfer-cube"][0], ACTION_SPAN["insertion"][0], strict=True)],
+    [max(a, b) for a, b in zip(ACTION_SPAN["transfer-cube"][1], ACTION_SPAN["insertion"][1], strict=True)],
 )
-
-# Rest heights of the object centres (objects spawn at z = 0.05 and drop within ~10 steps).
-CUBE_Z = 0.02
-PEG_GRASP_Z = 0.012
-SOCKET_GRASP_Z = 0.025
-SOCKET_REST_Z = 0.022
-PEG_HALF_LENGTH = 0.06
-SOCKET_HALF_LENGTH = 0.06
-
-# TransferCube meeting point (both tool points) and Insertion socket hold point S.
-MEET = np.array([0.0, 0.5, 0.25])
-SOCKET_HOLD = np.array([-0.07, 0.5, 0.20])
-
 
 def joint_names() -> list[str]:
     """The 14 action names: left_waist ... left_gripper, right_waist ... right_gripper."""
@@ -124,162 +122,6 @@ def canonical_task(task: str) -> str:
 
 
 N_OBJECTS: dict[str, int] = {"transfer-cube": 1, "insertion": 2}  # free-joint objects in sim_state
-
-
-# -------------------------------------------------------------------------------------------------
-# Rotations (world-axis rotation matrices, quaternions wxyz)
-# -------------------------------------------------------------------------------------------------
-def rot_x(a: float) -> np.ndarray:
-    c, s = math.cos(a), math.sin(a)
-    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
-
-
-def rot_y(a: float) -> np.ndarray:
-    c, s = math.cos(a), math.sin(a)
-    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
-
-
-def rot_z(a: float) -> np.ndarray:
-    c, s = math.cos(a), math.sin(a)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-
-
-def mat_to_quat(r: np.ndarray) -> np.ndarray:
-    import mujoco
-
-    q = np.zeros(4)
-    mujoco.mju_mat2Quat(q, np.ascontiguousarray(r, dtype=np.float64).reshape(9))
-    return q
-
-
-def quat_to_mat(q: np.ndarray) -> np.ndarray:
-    import mujoco
-
-    r = np.zeros(9)
-    mujoco.mju_quat2Mat(r, np.asarray(q, dtype=np.float64) / np.linalg.norm(q))
-    return r.reshape(3, 3)
-
-
-def slerp(r0: np.ndarray, r1: np.ndarray, u: float) -> np.ndarray:
-    """Rotation at fraction u in [0, 1] of the shortest arc from r0 to r1 (3x3)."""
-    q0, q1 = mat_to_quat(r0), mat_to_quat(r1)
-    dot = float(q0 @ q1)
-    if dot < 0.0:
-        q1, dot = -q1, -dot
-    if dot > 0.9995:  # nearly equal: normalised lerp is exact enough and avoids 0/0
-        q = q0 + u * (q1 - q0)
-    else:
-        th = math.acos(min(1.0, dot))
-        q = (math.sin((1.0 - u) * th) * q0 + math.sin(u * th) * q1) / math.sin(th)
-    return quat_to_mat(q)
-
-
-def smoothstep(u: float) -> float:
-    u = min(1.0, max(0.0, u))
-    return u * u * (3.0 - 2.0 * u)
-
-
-# Orientation targets (recipe "Orientation targets").
-R_RIGHT_PICK = rot_y(math.radians(-60.0)) @ rot_z(math.pi)  # points -x, 60 deg down, fingers along y
-R_RIGHT_HANDOVER = rot_z(math.pi)  # horizontal, pointing -x
-R_LEFT_HANDOVER = rot_x(math.radians(90.0))  # pointing +x, fingers open along world z
-R_LEFT_PICK = rot_y(math.radians(60.0))  # pointing +x, 60 deg down
-
-
-# -------------------------------------------------------------------------------------------------
-# Keyframes
-# -------------------------------------------------------------------------------------------------
-@dataclass(frozen=True)
-class Keyframe:
-    """One waypoint: env step t, tool-point position p (3,) m world, orientation R (3, 3), gripper g."""
-
-    t: int
-    p: np.ndarray
-    R: np.ndarray
-    g: float
-
-
-def interpolate(keys: list[Keyframe], t: float) -> tuple[np.ndarray, np.ndarray, float]:
-    """(p, R, g) at step t: linear in p and g, slerp in R; clamped to the first / last keyframe."""
-    if t <= keys[0].t:
-        k = keys[0]
-        return k.p.copy(), k.R.copy(), k.g
-    for a, b in zip(keys[:-1], keys[1:]):
-        if t <= b.t:
-            u = (t - a.t) / max(b.t - a.t, 1e-9)
-            return a.p + u * (b.p - a.p), slerp(a.R, b.R, u), a.g + u * (b.g - a.g)
-    k = keys[-1]
-    return k.p.copy(), k.R.copy(), k.g
-
-
-# -------------------------------------------------------------------------------------------------
-# IK
-# -------------------------------------------------------------------------------------------------
-class ArmIK:
-    """Damped-least-squares IK of one arm's tool point on a private MjModel/MjData.
-
-    The tool point is ``p(q) = x_g(q) + R_g(q) @ (d, 0, 0)`` on body ``vx300s_{side}/gripper_link``.
-    ``q`` is the arm's 6 joint angles (rad), always clipped to the MJCF ``jnt_range``.
-    """
-
-    def __init__(self, model: Any, data: Any, side: str) -> None:
-        import mujoco
-
-        if side not in SIDES:
-            raise ValueError(f"side must be 'left' or 'right', got {side!r}")
-        self._mj = mujoco
-        self.model, self.data, self.side = model, data, side
-        self.body = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, f"vx300s_{side}/gripper_link")
-        if self.body < 0:
-            raise ValueError(f"model has no body vx300s_{side}/gripper_link")
-        jids = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, f"vx300s_{side}/{j}") for j in ARM_JOINTS]
-        if min(jids) < 0:
-            raise ValueError(f"model lacks a {side} arm joint")
-        self.qadr = np.array([model.jnt_qposadr[j] for j in jids])
-        self.dadr = np.array([model.jnt_dofadr[j] for j in jids])
-        self.lower = np.array([model.jnt_range[j, 0] for j in jids], dtype=np.float64)
-        self.upper = np.array([model.jnt_range[j, 1] for j in jids], dtype=np.float64)
-        self._jacp = np.zeros((3, model.nv))
-        self._jacr = np.zeros((3, model.nv))
-        self.last_iterations = 0
-        self.last_residual = 0.0  # m, position error of the last solve
-
-    def fk(self, q: np.ndarray, tcp: float) -> tuple[np.ndarray, np.ndarray]:
-        """Tool point (3,) and gripper orientation (3, 3) in world coordinates for joints q (6,)."""
-        self.data.qpos[self.qadr] = q
-        self._mj.mj_kinematics(self.model, self.data)
-        r = self.data.xmat[self.body].reshape(3, 3).copy()
-        return self.data.xpos[self.body] + r[:, 0] * tcp, r
-
-    def solve(self, q0: np.ndarray, p_target: np.ndarray, r_target: np.ndarray, tcp: float) -> np.ndarray:
-        """Joint angles (6,) that put the tool point at p_target with orientation r_target."""
-        mj, m, d = self._mj, self.model, self.data
-        q = np.clip(np.asarray(q0, dtype=np.float64), self.lower, self.upper)
-        lam2 = IK_DAMPING ** 2
-        e_p = np.zeros(3)
-        it = 0
-        for it in range(IK_MAX_ITERS):
-            d.qpos[self.qadr] = q
-            mj.mj_kinematics(m, d)
-            mj.mj_comPos(m, d)  # mj_jac needs the com-based frames
-            r = d.xmat[self.body].reshape(3, 3)
-            p = d.xpos[self.body] + r[:, 0] * tcp
-            e_p = p_target - p
-            e_r = 0.5 * (np.cross(r[:, 0], r_target[:, 0]) + np.cross(r[:, 1], r_target[:, 1])
-                         + np.cross(r[:, 2], r_target[:, 2]))
-            if np.linalg.norm(e_p) < IK_POS_TOL and np.linalg.norm(e_r) < IK_ROT_TOL:
-                break
-            mj.mj_jac(m, d, self._jacp, self._jacr, p, self.body)
-            jac = np.vstack([self._jacp[:, self.dadr], IK_ROT_WEIGHT * self._jacr[:, self.dadr]])
-            err = np.concatenate([e_p, IK_ROT_WEIGHT * e_r])
-            dq = jac.T @ np.linalg.solve(jac @ jac.T + lam2 * np.eye(6), err)
-            peak = float(np.max(np.abs(dq)))
-            if peak > IK_MAX_STEP:
-                dq *= IK_MAX_STEP / peak
-            q = np.clip(q + dq, self.lower, self.upper)
-        self.last_iterations = it + 1
-        self.last_residual = float(np.linalg.norm(e_p))
-        return q
 
 
 # -------------------------------------------------------------------------------------------------
@@ -379,7 +221,8 @@ class AlohaExpert:
         if self.task == "auto":
             task = next((k for k, m in N_OBJECTS.items() if ss.size in (7 * m, 7 * m + 1)), None)
             if task is None:
-                raise PolicyInputError(f"'sim_state' must have 8 (TransferCube) or 15 (Insertion) values, got {ss.size}")
+                raise PolicyInputError(
+                    f"'sim_state' must have 8 (TransferCube) or 15 (Insertion) values, got {ss.size}")
         else:
             task = self.task
         n = 7 * N_OBJECTS[task]
@@ -406,77 +249,10 @@ class AlohaExpert:
             p, r = self.arms[side].fk(q_home[side], tcp)
             home[side] = Keyframe(0, p, r, g_home[side])
         if task == "transfer-cube":
-            keys = self._transfer_cube_keys(home, objects[0], self.base_y)
+            keys = transfer_cube_keys(home, objects[0], self.base_y)
         else:
-            keys = self._insertion_keys(home, objects[0], objects[1], self.base_y)
+            keys = insertion_keys(home, objects[0], objects[1], self.base_y)
         return _Plan(task=task, keys=keys, tcp={"left": tcp, "right": tcp}, q_home=q_home, solved={})
-
-    @staticmethod
-    def _transfer_cube_keys(home: dict[str, Keyframe], box: np.ndarray, base_y: float) -> dict[str, list[Keyframe]]:
-        """Recipe "TransferCube schedule": right picks, both meet at MEET, left takes over.
-
-        Two keyframes are added to the recipe's (steps 30 and 135, see ``_in_plane``) so that every
-        change of the gripper pitch happens with the tool point in the arm's base plane.
-        """
-        c = np.array([box[0], box[1], CUBE_Z])
-        up = np.array([0.0, 0.0, 1.0])
-        dx = np.array([1.0, 0.0, 0.0])
-        lift = c + 0.03 * up
-        right = [
-            home["right"],
-            _in_plane(30, c + 0.08 * up, base_y, R_RIGHT_PICK, home["right"], 1.0, 60),
-            Keyframe(60, c + 0.08 * up, R_RIGHT_PICK, 1.0),
-            Keyframe(90, c, R_RIGHT_PICK, 1.0),
-            Keyframe(110, c, R_RIGHT_PICK, 0.0),  # close (linear ramp 90 -> 110)
-            Keyframe(120, lift, R_RIGHT_PICK, 0.0),
-            # Back into the base plane, still pitched, half way to MEET; then pitch 60 -> 0 deg.
-            Keyframe(135, np.array([0.5 * (lift[0] + MEET[0]), base_y, 0.5 * (lift[2] + MEET[2])]),
-                     R_RIGHT_PICK, 0.0),
-            Keyframe(150, MEET.copy(), R_RIGHT_HANDOVER, 0.0),
-            Keyframe(200, MEET.copy(), R_RIGHT_HANDOVER, 0.0),
-            Keyframe(215, MEET.copy(), R_RIGHT_HANDOVER, 1.0),  # release
-            Keyframe(245, MEET + 0.10 * dx, R_RIGHT_HANDOVER, 1.0),  # retreat
-        ]
-        left = [
-            home["left"],
-            Keyframe(150, MEET - 0.10 * dx, R_LEFT_HANDOVER, 1.0),
-            Keyframe(180, MEET.copy(), R_LEFT_HANDOVER, 1.0),
-            Keyframe(200, MEET.copy(), R_LEFT_HANDOVER, 0.0),  # close on the cube's top/bottom
-            Keyframe(245, MEET - 0.05 * dx, R_LEFT_HANDOVER, 0.0),
-        ]
-        return {"left": left, "right": right}
-
-    @staticmethod
-    def _insertion_keys(home: dict[str, Keyframe], peg: np.ndarray, socket: np.ndarray,
-                        base_y: float) -> dict[str, list[Keyframe]]:
-        """Recipe "Insertion schedule", open-loop part (steps 0-150) for both arms.
-
-        A keyframe at step 30 is added per arm (see ``_in_plane``): pitch down in the base plane first.
-        """
-        up = np.array([0.0, 0.0, 1.0])
-        pg = np.array([peg[0], peg[1], PEG_GRASP_Z])
-        sg = np.array([socket[0], socket[1], SOCKET_GRASP_Z])
-        # Socket centre sits 3 mm below the left tool point when grasped (0.022 vs 0.025).
-        s_hold_tcp = SOCKET_HOLD + np.array([0.0, 0.0, SOCKET_GRASP_Z - SOCKET_REST_Z])
-        right = [
-            home["right"],
-            _in_plane(30, pg + 0.08 * up, base_y, R_RIGHT_PICK, home["right"], 1.0, 60),
-            Keyframe(60, pg + 0.08 * up, R_RIGHT_PICK, 1.0),
-            Keyframe(90, pg, R_RIGHT_PICK, 1.0),
-            Keyframe(110, pg, R_RIGHT_PICK, 0.0),
-            Keyframe(120, pg + 0.03 * up, R_RIGHT_PICK, 0.0),
-            Keyframe(150, _right_prealign_tcp(), R_RIGHT_PICK, 0.0),
-        ]
-        left = [
-            home["left"],
-            _in_plane(30, sg + 0.08 * up, base_y, R_LEFT_PICK, home["left"], 1.0, 60),
-            Keyframe(60, sg + 0.08 * up, R_LEFT_PICK, 1.0),
-            Keyframe(90, sg, R_LEFT_PICK, 1.0),
-            Keyframe(110, sg, R_LEFT_PICK, 0.0),
-            Keyframe(120, sg + 0.03 * up, R_LEFT_PICK, 0.0),
-            Keyframe(150, s_hold_tcp, R_LEFT_PICK, 0.0),
-        ]
-        return {"left": left, "right": right}
 
     # -- joint targets --------------------------------------------------------------------------
     def _warm(self, side: str, step: int) -> np.ndarray:
@@ -523,14 +299,14 @@ class AlohaExpert:
         # lifted and frozen at the first call at or after step 150 (contacts later would bias it).
         if not plan.offset_frozen and t0 >= 120:
             p_tcp, r_g = arm.fk(state[7:13], plan.tcp["right"])
-            plan.peg_tip_offset = r_g.T @ (_peg_tip(peg) - p_tcp)
+            plan.peg_tip_offset = r_g.T @ (peg_tip(peg) - p_tcp)
             plan.offset_frozen = t0 >= 150
-        offset_hand = plan.peg_tip_offset if plan.peg_tip_offset is not None else _NOMINAL_TIP_OFFSET_HAND
+        offset_hand = plan.peg_tip_offset if plan.peg_tip_offset is not None else NOMINAL_TIP_OFFSET_HAND
         offset_world = R_RIGHT_PICK @ offset_hand  # the commanded orientation is constant from the grasp on
         # Socket pose: observed once the left hand has carried it to its hold point; before that
         # (a chunk that starts before 150) the nominal hold pose.
         if t0 >= 150:
-            s_centre, s_axis = socket[0:3].copy(), _socket_axis(socket)
+            s_centre, s_axis = socket[0:3].copy(), socket_axis(socket)
         else:
             s_centre, s_axis = SOCKET_HOLD.copy(), np.array([1.0, 0.0, 0.0])
         mouth = s_centre + SOCKET_HALF_LENGTH * s_axis
@@ -557,45 +333,3 @@ class AlohaExpert:
                 plan.solved[k] = action.copy()
             chunk[i] = action
         return chunk
-
-
-def _in_plane(t: int, target: np.ndarray, base_y: float, r: np.ndarray, start: Keyframe, g_next: float,
-              t_next: int) -> Keyframe:
-    """Keyframe at step t: the next target's x and z but the base plane's y, with the next orientation.
-
-    Why: both arms' bases sit at y = base_y and all links lie in the plane through the waist axis.
-    Pitching the gripper while the tool point is off that plane needs a yaw of the gripper relative
-    to the arm plane, which only forearm_roll / wrist_rotate can make; when wrist_angle crosses 0
-    (it does: home is -0.3 rad, a 60 deg downward pitch needs it positive) that yaw is reachable only
-    by a ~pi roll flip (wrist singularity). Measured without these keyframes: forearm_roll and
-    wrist_rotate swung by pi with 0.3-0.4 rad/step jumps and ran into the +-pi limits. Changing the
-    pitch in the plane needs no yaw, and once pitched the lateral move needs only a small roll.
-    g is interpolated linearly between ``start`` and the next keyframe (g_next at t_next).
-    """
-    u = (t - start.t) / (t_next - start.t)
-    return Keyframe(t, np.array([target[0], base_y, target[2]]), r, start.g + u * (g_next - start.g))
-
-
-def _peg_tip(peg: np.ndarray) -> np.ndarray:
-    """World position of the peg's end facing -x (towards the socket), from its pose (7,)."""
-    axis = quat_to_mat(peg[3:7])[:, 0]
-    if axis[0] > 0.0:
-        axis = -axis
-    return peg[0:3] + PEG_HALF_LENGTH * axis
-
-
-def _socket_axis(socket: np.ndarray) -> np.ndarray:
-    """Unit socket axis pointing from its centre to the mouth that faces +x (towards the peg)."""
-    axis = quat_to_mat(socket[3:7])[:, 0]
-    return axis if axis[0] >= 0.0 else -axis
-
-
-def _right_prealign_tcp() -> np.ndarray:
-    """Right tool point that puts the nominal peg tip 3 cm outside and 3 cm above the hold mouth."""
-    tip = SOCKET_HOLD + np.array([SOCKET_HALF_LENGTH + 0.03, 0.0, 0.03])
-    return tip - R_RIGHT_PICK @ _NOMINAL_TIP_OFFSET_HAND
-
-
-# Nominal peg tip relative to the right tool point: (-0.06, 0, -0.002) m in the world while the hand
-# keeps R_RIGHT_PICK (peg centre 2 mm below the grasp point, tip half a peg length towards -x).
-_NOMINAL_TIP_OFFSET_HAND = R_RIGHT_PICK.T @ np.array([-PEG_HALF_LENGTH, 0.0, -0.002])

@@ -22,7 +22,7 @@ Scripted test policies (deterministic, no observation needed, useful for demos a
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Sequence
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np

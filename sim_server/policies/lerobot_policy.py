@@ -38,7 +38,7 @@ import numpy as np
 
 from safecontract.sim_server.policies.base import PolicyInputError, make_metadata
 
-__all__ = ["LeRobotPolicy", "TINY_KINDS", "make_tiny_lerobot_checkpoint"]
+__all__ = ["TINY_KINDS", "LeRobotPolicy", "make_tiny_lerobot_checkpoint"]
 
 log = logging.getLogger(__name__)
 

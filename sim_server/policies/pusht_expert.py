@@ -1,6 +1,6 @@
 """A scripted PushT expert: sampling MPC over push primitives on a private, cloned pymunk simulation.
 
-Recipe: ``shared/design/pusht_expert.md`` (measured there at 99/100). In short:
+Recipe: ``docs/design/pusht_expert.md`` (measured there at 99/100). In short:
 
 * The planner rebuilds the gym-pusht physics (walls, kinematic agent circle r = 15 under the env's
   PD law, the T block, no friction, damping 0) in a private ``pymunk.Space`` and clones the
@@ -33,6 +33,8 @@ after a drift, which holds at plan time because the primitive ends by backing of
 Actions: ``infer`` returns an (H, 2) float64 chunk of absolute agent targets in pixels, in [0, 512].
 The policy also works when the robot executes only K < H steps of each chunk: it finds how many of
 the served steps were executed by matching the observation against its per-step prediction.
+
+The physics clone and the T's geometry live in ``pusht_physics.py``; this module plans and serves.
 """
 
 from __future__ import annotations
@@ -40,162 +42,25 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field
+from itertools import pairwise
 from typing import Any
 
 import numpy as np
 
-# ---------------------------------------------------------------------------------------------
-# gym-pusht 0.1.8 constants (envs/pusht.py), checked against the source.
-# ---------------------------------------------------------------------------------------------
-K_P, K_V = 100.0, 20.0  # PD gains of the agent
-DT = 0.01  # physics substep (s)
-N_SUBSTEPS = 10  # substeps per control step (10 Hz control)
-AGENT_RADIUS = 15.0
-GOAL_POSE = (256.0, 256.0, math.pi / 4)
-SUCCESS_THRESHOLD = 0.95
-WORKSPACE = (0.0, 512.0)
-# The T in the block frame: bar x in [-60, 60], y in [0, 30]; stem x in [-15, 15], y in [30, 120].
-BAR_VERTS = ((-60.0, 30.0), (60.0, 30.0), (60.0, 0.0), (-60.0, 0.0))
-STEM_VERTS = ((-15.0, 30.0), (-15.0, 120.0), (15.0, 120.0), (15.0, 30.0))
-RECTS = ((-60.0, 60.0, 0.0, 30.0), (-15.0, 15.0, 30.0, 120.0))  # (xmin, xmax, ymin, ymax)
-COG_LOCAL = (0.0, 45.0)  # centre of gravity in the block frame (mean of the two shapes' centroids)
-
-# Snapshot layout: one row of the predicted-state arrays.
-# [agent_x, agent_y, agent_vx, agent_vy, block_x, block_y, block_angle, block_vx, block_vy, block_w]
-STATE_DIM = 10
-
-
-def _wrap(a: float) -> float:
-    """Wrap an angle (rad) to [-pi, pi)."""
-    return (a + math.pi) % (2.0 * math.pi) - math.pi
-
-
-def _cost_points() -> np.ndarray:
-    """(48, 2) points filling the T in the block frame: a 9x3 grid on the bar, 3x7 on the stem."""
-    bar = [(-60.0 + 120.0 / 9 * (i + 0.5), 30.0 / 3 * (j + 0.5)) for i in range(9) for j in range(3)]
-    stem = [(-15.0 + 10.0 * (i + 0.5), 30.0 + 90.0 / 7 * (j + 0.5)) for i in range(3) for j in range(7)]
-    return np.array(bar + stem, dtype=np.float64)
-
-
-def _rect_point_dist(px: float, py: float, r: tuple[float, float, float, float]) -> float:
-    dx = max(r[0] - px, 0.0, px - r[1])
-    dy = max(r[2] - py, 0.0, py - r[3])
-    return math.hypot(dx, dy)
-
-
-def t_point_distance(px: float, py: float) -> float:
-    """Distance (px) from a block-frame point to the T (0 inside)."""
-    return min(_rect_point_dist(px, py, r) for r in RECTS)
-
-
-def _seg_point_dist(ax: float, ay: float, bx: float, by: float, px: float, py: float) -> float:
-    dx, dy = bx - ax, by - ay
-    den = dx * dx + dy * dy
-    t = 0.0 if den == 0.0 else min(1.0, max(0.0, ((px - ax) * dx + (py - ay) * dy) / den))
-    return math.hypot(ax + t * dx - px, ay + t * dy - py)
-
-
-def _seg_rect_dist(ax: float, ay: float, bx: float, by: float, r: tuple[float, float, float, float]) -> float:
-    """Distance from segment a-b to an axis-aligned rectangle (0 when they intersect)."""
-    # Liang-Barsky clip: does the segment enter the rectangle?
-    t0, t1 = 0.0, 1.0
-    dx, dy = bx - ax, by - ay
-    inside = True
-    for p, q in ((-dx, ax - r[0]), (dx, r[1] - ax), (-dy, ay - r[2]), (dy, r[3] - ay)):
-        if p == 0.0:
-            if q < 0.0:
-                inside = False
-                break
-        else:
-            t = q / p
-            if p < 0.0:
-                t0 = max(t0, t)
-            else:
-                t1 = min(t1, t)
-            if t0 > t1:
-                inside = False
-                break
-    if inside:
-        return 0.0
-    corners = ((r[0], r[2]), (r[1], r[2]), (r[1], r[3]), (r[0], r[3]))
-    d = min(_rect_point_dist(ax, ay, r), _rect_point_dist(bx, by, r))
-    for cx, cy in corners:
-        d = min(d, _seg_point_dist(ax, ay, bx, by, cx, cy))
-    return d
-
-
-def t_segment_distance(ax: float, ay: float, bx: float, by: float) -> float:
-    """Distance (px) from a block-frame segment to the T."""
-    return min(_seg_rect_dist(ax, ay, bx, by, r) for r in RECTS)
-
-
-def make_contacts(spacing: float = 10.0, standoff: float = 18.0, clearance: float = 17.5) -> np.ndarray:
-    """Candidate contacts on the T's outline, block frame: (M, 4) rows [c_x, c_y, n_x, n_y].
-
-    Points every ~``spacing`` px along each outer face with the outward normal, plus the 6 convex
-    corners with diagonal normals; a contact is kept only if its pre-contact point
-    ``c + standoff * n`` is at least ``clearance`` px clear of the T (the agent radius is 15).
-    """
-    # Outer boundary, counter-clockwise (y up): bar bottom, right end, top right, stem right,
-    # stem end, stem left, top left, left end. Outward normal of a CCW edge (dx, dy) is (dy, -dx).
-    outline = [(-60, 0), (60, 0), (60, 30), (15, 30), (15, 120), (-15, 120), (-15, 30), (-60, 30)]
-    rows: list[tuple[float, float, float, float]] = []
-    for i, (x0, y0) in enumerate(outline):
-        x1, y1 = outline[(i + 1) % len(outline)]
-        length = math.hypot(x1 - x0, y1 - y0)
-        nx, ny = (y1 - y0) / length, -(x1 - x0) / length
-        k = max(1, int(round(length / spacing)))
-        for j in range(k):
-            t = (j + 0.5) / k
-            rows.append((x0 + t * (x1 - x0), y0 + t * (y1 - y0), nx, ny))
-    s = 1.0 / math.sqrt(2.0)
-    for cx, cy, nx, ny in ((-60, 0, -s, -s), (60, 0, s, -s), (60, 30, s, s), (15, 120, s, s),
-                           (-15, 120, -s, s), (-60, 30, -s, s)):
-        rows.append((cx, cy, nx, ny))
-    kept = [r for r in rows if t_point_distance(r[0] + standoff * r[2], r[1] + standoff * r[3]) >= clearance]
-    return np.array(kept, dtype=np.float64)
-
-
-def _t_local_vertices() -> tuple[np.ndarray, np.ndarray]:
-    """(8, 2) keypoints of the T in the block frame, in gym-pusht's ``get_keypoints`` order.
-
-    pymunk may reorder polygon vertices (convex hull), so read them back from real shapes.
-    """
-    import pymunk
-
-    body = pymunk.Body(1.0, 1.0)
-    verts: list[tuple[float, float]] = []
-    for vs in (BAR_VERTS, STEM_VERTS):
-        shape = pymunk.Poly(body, vs)
-        verts.extend((float(v.x), float(v.y)) for v in shape.get_vertices())
-    local = np.array(verts, dtype=np.float64)
-    return local, local - local.mean(axis=0)
-
-
-_KEYPOINTS_LOCAL: tuple[np.ndarray, np.ndarray] | None = None
-
-
-def block_pose_from_keypoints(keypoints: np.ndarray) -> tuple[float, float, float]:
-    """Block pose (x, y, angle rad) from gym-pusht's (16,) keypoint vector, by a 2-D Procrustes fit.
-
-    Exact (to rounding) for keypoints produced by the env: world = R(angle) @ local + position.
-    """
-    global _KEYPOINTS_LOCAL
-    if _KEYPOINTS_LOCAL is None:
-        _KEYPOINTS_LOCAL = _t_local_vertices()
-    local, local_c = _KEYPOINTS_LOCAL
-    w = np.asarray(keypoints, dtype=np.float64).reshape(8, 2)
-    wc = w - w.mean(axis=0)
-    # Rotation maximising sum <R l, w>: angle = atan2(sum l x w, sum l . w).
-    cross = float(np.sum(local_c[:, 0] * wc[:, 1] - local_c[:, 1] * wc[:, 0]))
-    dot = float(np.sum(local_c[:, 0] * wc[:, 0] + local_c[:, 1] * wc[:, 1]))
-    ang = math.atan2(cross, dot)
-    c, s = math.cos(ang), math.sin(ang)
-    lm = local.mean(axis=0)
-    wm = w.mean(axis=0)
-    x = float(wm[0] - (c * lm[0] - s * lm[1]))
-    y = float(wm[1] - (s * lm[0] + c * lm[1]))
-    return x, y, ang
+from safecontract.sim_server.policies.pusht_physics import (
+    COG_LOCAL,
+    GOAL_POSE,
+    STATE_DIM,
+    SUCCESS_THRESHOLD,
+    WORKSPACE,
+    PushTSimulator,
+    block_pose_from_keypoints,
+    cost_points,
+    make_contacts,
+    t_polygon_world,
+    t_segment_distance,
+    wrap_angle,
+)
 
 
 @dataclass(frozen=True)
@@ -223,80 +88,9 @@ class ExpertConfig:
     drift_tol_rad: float = 0.02
 
     @classmethod
-    def cheap(cls) -> "ExpertConfig":
+    def cheap(cls) -> ExpertConfig:
         """The recipe's cheaper setting (49/50 there at ~133 ms per plan)."""
         return cls(push_speeds=((8.0, 20),), release_branches=2)
-
-
-class PushTSimulator:
-    """A private copy of gym-pusht's physics for rollouts (one per planner; not thread-safe)."""
-
-    def __init__(self) -> None:
-        import pymunk
-
-        self._pymunk = pymunk
-        space = pymunk.Space()
-        space.gravity = (0.0, 0.0)
-        space.damping = 0.0  # as the env: the block only moves while pushed
-        walls = [((5, 506), (5, 5)), ((5, 5), (506, 5)), ((506, 5), (506, 506)), ((5, 506), (506, 506))]
-        for a, b in walls:
-            space.add(pymunk.Segment(space.static_body, a, b, 2))
-        self.agent = pymunk.Body(body_type=pymunk.Body.KINEMATIC)
-        self.agent_shape = pymunk.Circle(self.agent, AGENT_RADIUS)
-        space.add(self.agent, self.agent_shape)
-        # gym-pusht's add_tee: mass 1, inertia = 2 * moment of the bar (the env passes vertices1 twice).
-        inertia = 2.0 * pymunk.moment_for_poly(1.0, vertices=BAR_VERTS)
-        self.block = pymunk.Body(1.0, inertia)
-        s1 = pymunk.Poly(self.block, BAR_VERTS)
-        s2 = pymunk.Poly(self.block, STEM_VERTS)
-        self.block.center_of_gravity = (s1.center_of_gravity + s2.center_of_gravity) / 2
-        space.add(self.block, s1, s2)
-        self.space = space
-
-    def set_state(self, s: np.ndarray) -> None:
-        """Clone a (10,) snapshot into the space (angle first, then position: pitfall 1)."""
-        # Dropping and re-adding the agent shape clears cached contact arbiters of an earlier
-        # rollout, so warm-starting cannot leak impulses from one candidate into the next.
-        self.space.remove(self.agent_shape)
-        self.space.add(self.agent_shape)
-        b = self.block
-        b.angle = float(s[6])
-        b.position = (float(s[4]), float(s[5]))
-        b.velocity = (float(s[7]), float(s[8]))
-        b.angular_velocity = float(s[9])
-        self.agent.position = (float(s[0]), float(s[1]))
-        self.agent.velocity = (float(s[2]), float(s[3]))
-
-    def get_state(self) -> np.ndarray:
-        a, b = self.agent, self.block
-        return np.array([a.position.x, a.position.y, a.velocity.x, a.velocity.y, b.position.x, b.position.y,
-                         b.angle, b.velocity.x, b.velocity.y, b.angular_velocity], dtype=np.float64)
-
-    def step(self, tx: float, ty: float) -> None:
-        """One control step toward target (tx, ty): the env's PD law, same float operation order."""
-        agent, space = self.agent, self.space
-        for _ in range(N_SUBSTEPS):
-            px, py = agent.position
-            vx, vy = agent.velocity
-            ax = K_P * (tx - px) + K_V * (0.0 - vx)
-            ay = K_P * (ty - py) + K_V * (0.0 - vy)
-            agent.velocity = (vx + ax * DT, vy + ay * DT)
-            space.step(DT)
-
-    def block_pose(self) -> tuple[float, float, float]:
-        b = self.block
-        return b.position.x, b.position.y, b.angle
-
-
-def _t_polygon_world(x: float, y: float, ang: float) -> Any:
-    import shapely.geometry as sg
-
-    c, s = math.cos(ang), math.sin(ang)
-    polys = []
-    for vs in (BAR_VERTS, STEM_VERTS):
-        pts = [(x + c * u - s * v, y + s * u + c * v) for u, v in vs]
-        polys.append(sg.Polygon(pts))
-    return sg.MultiPolygon(polys)
 
 
 class PushTPlanner:
@@ -307,11 +101,11 @@ class PushTPlanner:
         self.sim = PushTSimulator()
         self.contacts = make_contacts(self.config.contact_spacing, self.config.standoff,
                                       self.config.contact_clearance)
-        self._u = _cost_points()
+        self._u = cost_points()
         gx, gy, gth = GOAL_POSE
         c, s = math.cos(gth), math.sin(gth)
         self._goal_pts = self._u @ np.array([[c, s], [-s, c]]) + np.array([gx, gy])
-        self._goal_geom = _t_polygon_world(gx, gy, gth)
+        self._goal_geom = t_polygon_world(gx, gy, gth)
         self._goal_area = float(self._goal_geom.area)
         self.last_plan_ms: float = 0.0
 
@@ -322,11 +116,12 @@ class PushTPlanner:
         u = self._u
         dx = c * u[:, 0] - s * u[:, 1] + x - self._goal_pts[:, 0]
         dy = s * u[:, 0] + c * u[:, 1] + y - self._goal_pts[:, 1]
-        return float(np.mean(np.sqrt(dx * dx + dy * dy))) + self.config.angle_weight * abs(_wrap(ang - GOAL_POSE[2]))
+        angle_error = abs(wrap_angle(ang - GOAL_POSE[2]))
+        return float(np.mean(np.sqrt(dx * dx + dy * dy))) + self.config.angle_weight * angle_error
 
     def coverage(self, x: float, y: float, ang: float) -> float:
         """The env's coverage: area(goal T & block T) / area(goal T)."""
-        return float(self._goal_geom.intersection(_t_polygon_world(x, y, ang)).area) / self._goal_area
+        return float(self._goal_geom.intersection(t_polygon_world(x, y, ang)).area) / self._goal_area
 
     # -- primitives ----------------------------------------------------------------------------
     def _approach(self, state: np.ndarray, contact: np.ndarray) -> list[tuple[float, float]]:
@@ -356,13 +151,13 @@ class PushTPlanner:
             t = -b + math.sqrt(max(disc, 0.0))
             ex, ey = qx + t * nx, qy + t * ny
             phi1 = math.atan2(ey - gy, ex - gx)
-            dphi = _wrap(phi1 - phi0)
+            dphi = wrap_angle(phi1 - phi0)
             pts = [(px, py), (gx + radius * math.cos(phi0), gy + radius * math.sin(phi0))]
             n_arc = max(1, int(math.ceil(abs(dphi) / math.radians(cfg.arc_step_deg))))
             for k in range(1, n_arc + 1):
                 phi = phi0 + dphi * k / n_arc
                 pts.append((gx + radius * math.cos(phi), gy + radius * math.sin(phi)))
-            for (x0, y0), (x1, y1) in zip(pts[:-1], pts[1:]):
+            for (x0, y0), (x1, y1) in pairwise(pts):
                 legs.append((x0, y0, x1, y1, cfg.carrot_speed))
             legs.append((pts[-1][0], pts[-1][1], qx, qy, cfg.carrot_speed_final))
         targets: list[tuple[float, float]] = []
@@ -532,7 +327,7 @@ class PushTExpert:
         cfg = self.planner.config
         e_agent = math.hypot(pred[0] - agent[0], pred[1] - agent[1])
         e_block = math.hypot(pred[4] - pose[0], pred[5] - pose[1])
-        e_ang = abs(_wrap(pred[6] - pose[2]))
+        e_ang = abs(wrap_angle(pred[6] - pose[2]))
         return max(e_agent / cfg.drift_tol_px, e_block / cfg.drift_tol_px, e_ang / cfg.drift_tol_rad)
 
     def infer(self, obs: dict) -> np.ndarray:

@@ -1,0 +1,297 @@
+"""One episode of a SimTask over a fresh openpi-client connection, and its outcome POST to the proxy.
+
+``run_episode`` is the robot side of DESIGN.md "Episode boundaries through the proxy": one
+``WebsocketClientPolicy`` per episode (a proxy session = an episode) wrapped in
+``ActionChunkBroker(policy, action_horizon=K)``; the first observation carries ``"reset": True`` and
+``"seed"``. It writes ``DIR/episodes/NNNNN.npz`` (format: ``clients/runner.py``) and returns the JSON
+record. ``post_outcome`` reports the outcome while the session is still open; the proxy's answer
+carries its authoritative counts (alarms, holds, violations).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import time
+import urllib.error
+import urllib.parse
+import urllib.request
+import warnings
+from collections import Counter
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from safecontract.clients.runfolder import EPISODE_DIR
+from safecontract.clients.tasks import SimTask
+from safecontract.wire.json_safe import json_safe
+
+log = logging.getLogger(__name__)
+
+
+# ---------------------------------------------------------------------------------------------
+# Outcome reporting to the proxy's REST API
+# ---------------------------------------------------------------------------------------------
+_warned: set[str] = set()
+
+
+def _warn_once(key: str, msg: str) -> None:
+    if key not in _warned:
+        _warned.add(key)
+        log.warning(msg)
+
+
+def post_outcome(api_base: str, session_id: str, outcome: dict[str, Any], timeout_s: float = 5.0,
+                 token: str | None = None) -> dict[str, Any] | None:
+    """POST ``outcome`` to ``{api_base}/v1/sessions/{session_id}/outcome``; the answer when accepted.
+
+    The proxy answers with its own session counts under "session" (alarms, holds, violations):
+    the authoritative numbers, since the robot learns of an alarm one chunk late.
+
+    token: the proxy's API token (mutating endpoints need it); default ``$SAFECONTRACT_TOKEN``.
+    A 404 (endpoint or session unknown), a 401 and network errors are logged once and return False.
+    """
+    url = f"{api_base.rstrip('/')}/v1/sessions/{urllib.parse.quote(str(session_id), safe='')}/outcome"
+    data = json.dumps(json_safe(outcome)).encode()
+    headers = {"Content-Type": "application/json"}
+    token = token or os.environ.get("SAFECONTRACT_TOKEN")
+    if token:
+        headers["Authorization"] = f"Bearer {token}"
+    if not url.startswith(("http://", "https://")):
+        _warn_once("scheme", f"proxy API {api_base!r} is not an http(s) URL; outcomes are not recorded by the proxy")
+        return None
+    req = urllib.request.Request(url, data=data, method="POST", headers=headers)  # noqa: S310 (http(s) checked above)
+    try:
+        with urllib.request.urlopen(req, timeout=timeout_s) as resp:  # noqa: S310 (http(s) checked above)
+            if not 200 <= resp.status < 300:
+                return None
+            try:
+                answer = json.loads(resp.read() or b"{}")
+            except json.JSONDecodeError:
+                answer = {}
+            return answer if isinstance(answer, dict) else {}
+    except urllib.error.HTTPError as exc:
+        if exc.code == 404:
+            _warn_once("404", f"proxy API answered 404 for {url}; outcomes are not recorded by the proxy")
+        else:
+            _warn_once(f"http{exc.code}", f"proxy API answered {exc.code} for {url}")
+        return None
+    except (urllib.error.URLError, OSError, TimeoutError) as exc:
+        _warn_once("net", f"cannot reach the proxy API at {api_base}: {exc}")
+        return None
+
+
+# ---------------------------------------------------------------------------------------------
+# One episode
+# ---------------------------------------------------------------------------------------------
+@dataclass
+class SafetyTally:
+    """Counts over the chunk reports (``response["safety"]``) of one episode.
+
+    ``first_alarm_step``: the episode step at which the robot executed the first action of the first
+    chunk whose report carried ``alarm`` (the robot's own knowledge time; the detector may have
+    fired one chunk earlier, since a proxy answers before it observes). None: no alarm reached the robot.
+    """
+
+    chunks: int = 0
+    holds: int = 0
+    alarms: int = 0
+    modified_steps: int = 0
+    first_alarm_step: int | None = None
+    violations: Counter = field(default_factory=Counter)
+    hold_reasons: Counter = field(default_factory=Counter)
+    last_detector: dict[str, Any] | None = None
+    last_monitors: dict[str, Any] | None = None
+
+    def add(self, report: dict[str, Any], step: int | None = None) -> None:
+        """Count one chunk's report; ``step`` = the episode step of the chunk's first executed action."""
+        self.chunks += 1
+        self.holds += int(bool(report.get("held", False)))
+        alarm = bool(report.get("alarm", False))
+        self.alarms += int(alarm)
+        if alarm and self.first_alarm_step is None and step is not None:
+            self.first_alarm_step = int(step)
+        try:
+            self.modified_steps += int(report.get("modified_steps", 0) or 0)
+        except (TypeError, ValueError):
+            pass
+        if report.get("held") and report.get("hold_reason"):
+            self.hold_reasons[str(report["hold_reason"])] += 1
+        counts = report.get("violation_counts")
+        if isinstance(counts, dict):
+            for kind, n in counts.items():
+                try:
+                    self.violations[str(kind)] += int(n)
+                except (TypeError, ValueError):
+                    continue
+        elif isinstance(report.get("violations"), list):
+            for v in report["violations"]:
+                if isinstance(v, dict) and "kind" in v:
+                    self.violations[str(v["kind"])] += 1
+        if isinstance(report.get("detector"), dict):
+            self.last_detector = json_safe(report["detector"])
+        if isinstance(report.get("monitors"), dict):
+            self.last_monitors = json_safe(report["monitors"])
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"chunks": self.chunks, "holds": self.holds, "alarms": self.alarms,
+                "modified_steps": self.modified_steps, "first_alarm_step": self.first_alarm_step,
+                "violations": dict(self.violations),
+                "violations_total": int(sum(self.violations.values())), "hold_reasons": dict(self.hold_reasons),
+                "detector": self.last_detector, "monitors": self.last_monitors}
+
+
+def split_safety(safety: dict[str, Any]) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+    """A broker-sliced safety entry -> (per-step array fields, the rest). Nested dicts flatten with '.'."""
+    arrays: dict[str, np.ndarray] = {}
+    rest: dict[str, Any] = {}
+    for k, v in safety.items():
+        if isinstance(v, np.ndarray):
+            arrays[str(k)] = v
+        elif isinstance(v, np.generic):
+            # ActionChunkBroker turns a (H,) array into a numpy scalar for each step.
+            arrays[str(k)] = np.asarray(v)
+        else:
+            rest[str(k)] = v
+    return arrays, rest
+
+
+def run_episode(task: SimTask, url: str, index: int, seed: int, *, exec_steps: int | None, out_dir: Path,
+                proxy_api: str | None = None, api_key: str | None = None, proxy_token: str | None = None,
+                task_factory: Callable[[dict], SimTask] | None = None) -> tuple[dict[str, Any], SimTask]:
+    """Run one episode over a fresh connection; write its npz; return (JSON record, task).
+
+    ``task_factory(metadata)`` builds the task on first use when ``task`` is None (the observation
+    type follows the server's metadata ``obs_keys``).
+    """
+    from openpi_client.action_chunk_broker import ActionChunkBroker
+    from openpi_client.websocket_client_policy import WebsocketClientPolicy
+
+    t0 = time.perf_counter()
+    record: dict[str, Any] = {"index": int(index), "seed": int(seed), "success": False, "steps": 0,
+                              "coverage": None, "max_coverage": None}
+    executed: list[np.ndarray] = []
+    raw: list[np.ndarray] = []
+    coverage: list[float] = []
+    chunk_start: list[bool] = []
+    step_fields: dict[str, list[np.ndarray]] = {}
+    tally = SafetyTally()
+    saw_safety = False
+    session_id: str | None = None
+    client = None
+    info: dict[str, Any] = {}
+    ended = False  # False only while a KeyboardInterrupt (or similar) unwinds: then post nothing
+    try:
+        with warnings.catch_warnings():
+            # openpi-client calls websockets' connect() without a context manager (known, harmless).
+            warnings.filterwarnings("ignore", message="connect\\(\\) must be used", category=DeprecationWarning)
+            client = WebsocketClientPolicy(url, None, api_key=api_key)
+        meta = client.get_server_metadata() or {}
+        record["server_policy"] = meta.get("policy") if isinstance(meta, dict) else None
+        safety_meta = meta.get("safety") if isinstance(meta, dict) else None
+        if isinstance(safety_meta, dict) and safety_meta.get("session_id") is not None:
+            session_id = str(safety_meta["session_id"])
+            record["session_id"] = session_id
+        k = exec_steps if exec_steps is not None else meta.get("action_horizon")
+        if k is None:
+            raise ValueError("the server metadata has no action_horizon; pass --exec-steps K")
+        k = int(k)
+        record["exec_steps"] = k
+        if task is None:
+            if task_factory is None:
+                raise ValueError("run_episode needs a task or a task_factory")
+            task = task_factory(meta)
+        broker = ActionChunkBroker(client, action_horizon=k)
+        obs = dict(task.reset(seed))
+        obs["reset"] = True
+        obs["seed"] = int(seed)
+        done = False
+        t = 0
+        while not done and t < task.max_steps:
+            result = broker.infer(obs)
+            action = np.asarray(result["actions"], dtype=np.float64).reshape(-1)
+            if action.shape != (task.action_dim,):
+                raise ValueError(f"server sent actions of shape {np.shape(result['actions'])} per step, "
+                                 f"expected ({task.action_dim},)")
+            start = t % k == 0
+            raw_a = action
+            safety = result.get("safety") if isinstance(result, dict) else None
+            if isinstance(safety, dict):
+                saw_safety = True
+                arrays, rest = split_safety(safety)
+                if start:
+                    tally.add(rest, step=t)
+                if "raw_actions" in arrays:
+                    raw_a = np.asarray(arrays.pop("raw_actions"), dtype=np.float64).reshape(-1)
+                for name, arr in arrays.items():
+                    step_fields.setdefault(name, []).append(np.asarray(arr))
+            obs, done, info = task.step(action)
+            executed.append(action)
+            raw.append(raw_a)
+            chunk_start.append(start)
+            if "coverage" in info:
+                coverage.append(float(info["coverage"]))
+            t += 1
+        record["success"] = bool(info.get("success", False))
+        ended = True
+    except Exception as exc:  # noqa: BLE001 - any failure ends this episode only; it is recorded
+        record["success"] = False
+        record["error"] = f"{type(exc).__name__}: {exc}".strip()[:2000]
+        ended = True
+    finally:
+        record["steps"] = len(executed)
+        if coverage:
+            record["coverage"] = coverage[-1]
+            record["max_coverage"] = max(coverage)
+        # Report the outcome while the session (= this connection) is still open on the proxy.
+        if ended and session_id is not None and proxy_api:
+            answer = post_outcome(proxy_api, session_id, token=proxy_token, outcome={
+                "success": record["success"], "steps": record["steps"], "coverage": record["coverage"]})
+            record["outcome_posted"] = answer is not None
+            proxy_session = (answer or {}).get("session")
+            if isinstance(proxy_session, dict):
+                record["proxy_session"] = json_safe(proxy_session)
+        if client is not None:
+            ws = getattr(client, "_ws", None)  # openpi-client 0.1.2 has no close(); close the socket
+            try:
+                if ws is not None:
+                    ws.close()
+            except Exception:  # noqa: BLE001 - already closed / broken
+                pass
+    record["wall_s"] = round(time.perf_counter() - t0, 4)
+    record["safety"] = tally.to_dict() if saw_safety else None
+    if record["safety"] is not None:
+        # Steps the robot executed that differ from what the policy asked (enforcement or a hold):
+        # NaN raw steps (held) count as modified; under monitor mode this is 0.
+        ex, rw = np.asarray(executed, dtype=np.float64), np.asarray(raw, dtype=np.float64)
+        record["safety"]["executed_modified_steps"] = int(np.count_nonzero(np.any(ex != rw, axis=-1))) if ex.size else 0
+    if record["safety"] is not None and isinstance(record.get("proxy_session"), dict):
+        # The proxy's alarm count wins: the robot learns of an alarm one chunk late, so it never
+        # hears of one raised on the episode's last chunk; the proxy has observed that chunk too.
+        record["safety"]["alarms"] = int(record["proxy_session"].get("alarms", record["safety"]["alarms"]))
+    dim = task.action_dim if task is not None else 0
+    n = len(executed)
+    arrays_out: dict[str, np.ndarray] = {
+        "executed_actions": np.asarray(executed, dtype=np.float64).reshape(n, dim),
+        "raw_actions": np.asarray(raw, dtype=np.float64).reshape(n, dim),
+        "chunk_start": np.asarray(chunk_start, dtype=bool),
+    }
+    if coverage:
+        arrays_out["coverage"] = np.asarray(coverage, dtype=np.float64)
+    for name, vals in step_fields.items():
+        if len(vals) == len(executed):  # only fields present at every step line up with the actions
+            try:
+                arrays_out[f"safety_{name}"] = np.stack(vals)
+            except ValueError:
+                continue
+    rel = f"{EPISODE_DIR}/{index:05d}.npz"
+    (out_dir / EPISODE_DIR).mkdir(parents=True, exist_ok=True)
+    tmp = out_dir / f"{rel}.tmp.npz"
+    np.savez_compressed(tmp, **arrays_out)
+    os.replace(tmp, out_dir / rel)  # atomic: a reader never sees a half-written episode
+    record["npz"] = rel
+    return json_safe(record), task

@@ -1,0 +1,126 @@
+"""The guard's alarm statistics: the episode-calibrated CUSUM and the two per-frame ones kept for comparison.
+
+Every guard runs all three on the raw executed steps; ``DetectorConfig.kind`` (default: the
+contract's calibrated alarm, else the computed-ARL LLR CUSUM, as schema v1 contracts had) picks the
+one whose alarms the guard raises. The others' state is reported next to it.
+
+``episode_cusum``        soft-tier evidence CUSUM, threshold from held-out demonstration episodes
+                         (``safecontract.proxy.alarm``): P(nominal episode alarms) <= β.
+``bernoulli_llr_cusum``  LLR CUSUM on x_t = 1[p_t < α], threshold from a computed in-control ARL
+                         (``detect.BernoulliCUSUM``): exact for i.i.d. frames, not for episodes.
+``paper_cusum``          the founding paper's CUSUM on the same exceedances (``detect.PaperCUSUM``).
+"""
+
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from safecontract.proxy.alarm import EpisodeAlarm, EvidenceModel
+from safecontract.proxy.chunk_report import json_float
+from safecontract.proxy.contract import Contract
+from safecontract.proxy.contract_tiers import ALARM_KINDS
+from safecontract.proxy.detect import BernoulliCUSUM, PaperCUSUM
+
+__all__ = ["DetectorConfig", "GuardDetectors"]
+
+
+@dataclass
+class DetectorConfig:
+    """Which statistic raises the guard's alarms, and the per-frame detectors' parameters.
+
+    ``kind``: one of ``ALARM_KINDS``, or None = the contract's calibrated alarm when it has one
+    (``episode_cusum``), else ``bernoulli_llr_cusum``. ``alpha``: exceedance level of the per-frame
+    detectors (x_t = 1[p_t < alpha]); the LLR CUSUM tests rate p0 = alpha against ``p1`` with a
+    threshold whose computed in-control ARL is ``target_arl0`` steps; ``paper_k`` (default alpha)
+    and ``paper_h`` are the paper CUSUM's drift and threshold.
+    """
+
+    alpha: float = 0.05
+    p1: float = 0.25
+    target_arl0: float = 10_000.0
+    paper_k: float | None = None
+    paper_h: float = 3.0
+    kind: str | None = None
+
+    def __post_init__(self) -> None:
+        if self.kind is not None and self.kind not in ALARM_KINDS:
+            raise ValueError(f"unknown detector kind {self.kind!r}; choose one of {', '.join(ALARM_KINDS)}")
+
+
+class GuardDetectors:
+    """The three statistics of one session (not thread-safe: one per guard)."""
+
+    def __init__(self, contract: Contract | None, config: DetectorConfig) -> None:
+        self.config = config
+        self.episode: EpisodeAlarm | None = None
+        alarm = contract.alarm if contract is not None else None
+        if alarm is not None and alarm.kind == "episode_cusum" and alarm.params:
+            scorer = contract.soft.scorer if contract.soft is not None else None  # type: ignore[union-attr]
+            model = EvidenceModel.from_params(alarm.params, scorer, hard=contract)
+            self.episode = EpisodeAlarm(model, alarm.threshold)
+        kind = config.kind or (alarm.kind if alarm is not None else "bernoulli_llr_cusum")
+        if kind == "episode_cusum" and self.episode is None:
+            raise ValueError("detector kind 'episode_cusum' needs a contract with a calibrated alarm "
+                             "(recalibrate it from demonstrations)")
+        self.kind = kind
+        self.llr = _llr_cusum(config.alpha, config.p1, config.target_arl0)
+        k = config.paper_k
+        self.paper = PaperCUSUM(k=config.alpha if k is None else k, h=config.paper_h)
+
+    def reset(self) -> None:
+        self.llr.reset()
+        self.paper.reset()
+        if self.episode is not None:
+            self.episode.reset()
+
+    def update(self, raw_executed: np.ndarray, p_values: np.ndarray | None) -> bool:
+        """Feed the raw executed steps (K, D) and their p-values (None without a scorer); True if
+        the selected statistic alarmed."""
+        fired = {"episode_cusum": False, "bernoulli_llr_cusum": False, "paper_cusum": False}
+        if self.episode is not None:
+            fired["episode_cusum"] = self.episode.update(raw_executed)
+        if p_values is not None:
+            exceed = p_values < self.config.alpha
+            fired["bernoulli_llr_cusum"] = bool(self.llr.update(exceed))
+            fired["paper_cusum"] = bool(self.paper.update(exceed))
+        return fired[self.kind]
+
+    def state(self) -> dict[str, Any]:
+        """JSON-safe: the selected statistic's ``kind/statistic/threshold/n_alarms`` at the top (what the
+        dashboard plots), every statistic under its own name, and the LLR CUSUM's computed ARL₀."""
+        llr = {"statistic": json_float(self.llr.statistic), "threshold": json_float(self.llr.threshold),
+               "n_alarms": int(self.llr.n_alarms)}
+        paper = {"statistic": json_float(self.paper.statistic), "threshold": json_float(self.paper.threshold),
+                 "n_alarms": int(self.paper.n_alarms)}
+        per_kind: dict[str, dict[str, Any]] = {"bernoulli_llr_cusum": llr, "paper_cusum": paper}
+        if self.episode is not None:
+            e = self.episode
+            per_kind["episode_cusum"] = {"statistic": json_float(e.statistic), "threshold": json_float(e.threshold),
+                                         "n_alarms": int(e.n_alarms), "maximum": json_float(e.maximum)}
+        sel = per_kind[self.kind]
+        cfg = self.config
+        return {"kind": self.kind, "statistic": sel["statistic"], "threshold": sel["threshold"],
+                "n_alarms": sel["n_alarms"], "statistics": per_kind,
+                "arl0": json_float(_llr_arl0(cfg.alpha, cfg.p1, cfg.target_arl0)),
+                "paper_cusum": paper["statistic"], "paper_alarms": paper["n_alarms"]}
+
+
+@functools.lru_cache(maxsize=32)
+def _llr_alarm_units(p0: float, p1: float, target_arl0: float) -> int:
+    # The threshold search solves a Markov chain per candidate: do it once per configuration.
+    return int(BernoulliCUSUM.for_arl(p0, p1, target_arl0).lattice["alarm_units"])
+
+
+@functools.lru_cache(maxsize=32)
+def _llr_arl0(p0: float, p1: float, target_arl0: float) -> float:
+    """The computed in-control ARL (steps) of the detector `_llr_cusum` builds."""
+    return float(_llr_cusum(p0, p1, target_arl0).arl0)
+
+
+def _llr_cusum(p0: float, p1: float, target_arl0: float) -> BernoulliCUSUM:
+    """A fresh LLR CUSUM whose computed in-control ARL is >= target_arl0 steps."""
+    return BernoulliCUSUM(p0, p1, _llr_alarm_units(float(p0), float(p1), float(target_arl0)))

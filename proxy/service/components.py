@@ -1,0 +1,58 @@
+"""``ProxyService``: everything one proxy app instance owns, wired together.
+
+One EventBus, SQLite store, audit writer, Prometheus registry, session registry, contract source,
+upstream connector and session gateway per instance, so several apps can run in one process
+(tests). REST routers reach it as ``request.app.state.service`` (``routes/deps.py``).
+"""
+
+from __future__ import annotations
+
+from safecontract.proxy.service.auth import Authenticator
+from safecontract.proxy.service.config import ProxyConfig
+from safecontract.proxy.service.contract_source import ContractSource
+from safecontract.proxy.service.events import EventBus
+from safecontract.proxy.service.gateway import SessionGateway
+from safecontract.proxy.service.metrics import ProxyMetrics
+from safecontract.proxy.service.session import SessionRegistry
+from safecontract.proxy.service.store import AuditWriter, Store
+from safecontract.proxy.service.upstream import OpenpiUpstreamConnector
+
+
+class ProxyService:
+    """Everything one app instance owns. ``start``/``stop`` run the background threads."""
+
+    def __init__(self, config: ProxyConfig) -> None:
+        self.config = config
+        self.bus = EventBus()
+        self.store = Store(config.db_path)
+        self.auth = Authenticator(config.token, config.insecure_no_token)
+        self.metrics = ProxyMetrics(self.bus, queue_size=config.metrics_queue_size)
+        self.writer = AuditWriter(
+            self.store, self.bus, flush_interval=config.audit_flush_interval, queue_size=config.audit_queue_size
+        )
+        self.registry = SessionRegistry(keep=config.sessions_kept)
+        self.metrics.track_active_sessions(lambda: len(self.registry.active()))
+        self.contracts = ContractSource(config.contract, self.store)
+        self.gateway = SessionGateway(
+            config,
+            bus=self.bus,
+            metrics=self.metrics,
+            registry=self.registry,
+            contracts=self.contracts,
+            auth=self.auth,
+            connector=OpenpiUpstreamConnector(config),
+        )
+        self._started = False
+
+    def start(self) -> None:
+        if not self._started:
+            self.writer.start()
+            self.metrics.start()
+            self._started = True
+
+    def stop(self) -> None:
+        if self._started:
+            self.writer.stop()
+            self.metrics.stop()
+            self._started = False
+        self.store.close()

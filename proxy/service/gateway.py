@@ -1,0 +1,169 @@
+"""Opening robot sessions: robot token, contract, upstream connection, guard, ``session_start``.
+
+``SessionGateway`` is the half of the transport seam (see robot_session.py for the steps to add a
+transport) that exists before a session does. Per arriving robot, ``open``:
+
+1. checks the robot token when ``require_robot_token`` is set (``SessionRefused`` 401);
+2. resolves the contract (latest stored version of ``--contract NAME``, or the file; 503 if
+   missing) and builds the ``SafetyGuard``;
+3. opens **one** upstream connection and reads its metadata (503 if unreachable: a robot must
+   never start moving on proxy-invented actions);
+4. registers the session, publishes ``session_start`` and returns the ``GuardedSession``, whose
+   ``hello()`` is the upstream's metadata plus ``"safety": {session_id, contract,
+   contract_version, mode, proxy_version, exec_steps, upstream_timeout_s, monitor_only[, warning]}``.
+
+Without ``require_robot_token`` a robot's ``Authorization`` header is passed on to the upstream
+(hosted policy endpoints use it); with it, the header is the proxy's token and is not passed on.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+from typing import Any
+
+from safecontract._version import __version__
+from safecontract.proxy.guard import SafetyGuard
+from safecontract.proxy.service.auth import Authenticator, AuthResult
+from safecontract.proxy.service.config import ProxyConfig
+from safecontract.proxy.service.contract_source import ContractSource
+from safecontract.proxy.service.events import EventBus
+from safecontract.proxy.service.metrics import ProxyMetrics
+from safecontract.proxy.service.robot_session import GuardedSession
+from safecontract.proxy.service.session import Session, SessionRegistry, new_session_id
+from safecontract.proxy.service.upstream import UpstreamConnector, UpstreamError
+
+log = logging.getLogger("safecontract.proxy")
+
+MONITOR_ONLY_WARNING = (
+    "NO CONTRACT CONFIGURED: monitor-only mode. Actions are NOT bounded or rate-limited; only "
+    "NaN/Inf/wrongly shaped chunks and upstream faults are replaced by holds. Start the proxy with "
+    "--contract NAME_OR_FILE to enforce a contract."
+)
+
+
+class SessionRefused(Exception):
+    """A robot may not start a session. The transport refuses it with ``status`` and ``message``."""
+
+    def __init__(self, status: int, message: str, reason: str) -> None:
+        super().__init__(message)
+        self.status = status  # HTTP status (401 auth, 503 contract or upstream unavailable)
+        self.message = message
+        self.reason = reason  # metrics label of safecontract_rejected_connections_total
+
+
+class SessionGateway:
+    """Opens and tracks the live ``GuardedSession``s of one app."""
+
+    def __init__(
+        self,
+        config: ProxyConfig,
+        *,
+        bus: EventBus,
+        metrics: ProxyMetrics,
+        registry: SessionRegistry,
+        contracts: ContractSource,
+        auth: Authenticator,
+        connector: UpstreamConnector,
+    ) -> None:
+        self.config = config
+        self.bus = bus
+        self.metrics = metrics
+        self.registry = registry
+        self.contracts = contracts
+        self.auth = auth
+        self.connector = connector
+        self._live: dict[str, GuardedSession] = {}
+
+    def _refuse(self, status: int, message: str, reason: str) -> SessionRefused:
+        self.metrics.rejected_connections.labels(reason=reason).inc()
+        return SessionRefused(status, message, reason)
+
+    async def open(self, *, authorization: str | None, path: str, peer: str, surface: str = "ws") -> GuardedSession:
+        """A new session for a robot on ``path`` (``peer``: "host:port"). Raises SessionRefused.
+
+        surface: the auth-failure metrics label of the transport (``ws`` for openpi).
+        """
+        cfg = self.config
+        header = authorization
+        if cfg.require_robot_token:
+            result = self.auth.check_robot(header)
+            if result is not AuthResult.OK:
+                self.metrics.auth_failures.labels(surface=surface, reason=result.value).inc()
+                raise self._refuse(401, "unauthorized: send 'Authorization: Api-Key <token>'", "auth")
+            header = None  # our token is not the upstream's business
+        try:
+            # A SQLite read + contract parse (calibrated contracts carry ~100 kB of scores): off the loop.
+            contract, contract_name, contract_version = await asyncio.to_thread(self.contracts.resolve)
+        except (LookupError, ValueError) as exc:
+            log.error("refusing robot connection: %s", exc)
+            raise self._refuse(503, f"proxy contract unavailable: {exc}", "contract") from None
+        mode = cfg.mode if contract is not None else "monitor"
+        guard = SafetyGuard(contract, mode, executed_steps=cfg.exec_steps)
+        try:
+            upstream = await self.connector.connect(headers={"Authorization": header} if header else None, path=path)
+        except UpstreamError as exc:
+            log.error("refusing robot connection: %s", exc)
+            raise self._refuse(503, f"upstream policy server unavailable: {exc}", "upstream") from None
+
+        state = Session(
+            id=new_session_id(), peer=peer, path=path, upstream_url=upstream.url, mode=mode,
+            exec_steps=cfg.exec_steps, contract_name=contract_name, contract_version=contract_version,
+            guard=guard, upstream=upstream, upstream_metadata=upstream.metadata,
+        )
+        safety_meta: dict[str, Any] = {
+            "session_id": state.id,
+            "contract": contract_name,
+            "contract_version": contract_version,
+            "mode": mode,
+            "proxy_version": __version__,
+            "exec_steps": cfg.exec_steps,
+            "upstream_timeout_s": cfg.upstream_timeout,
+            "monitor_only": contract is None,
+        }
+        if contract is None:
+            safety_meta["warning"] = MONITOR_ONLY_WARNING
+            log.warning("session %s: %s", state.id, MONITOR_ONLY_WARNING)
+        session = GuardedSession(
+            state, hello={**upstream.metadata, "safety": safety_meta}, config=cfg, bus=self.bus,
+            metrics=self.metrics, connector=self.connector, on_close=self._closed,
+        )
+        self.registry.add(state)
+        self._live[state.id] = session
+        self.bus.publish("session_start", state.id, {
+            "contract": contract_name,
+            "contract_version": contract_version,
+            "mode": mode,
+            "exec_steps": cfg.exec_steps,
+            "upstream": state.upstream_url,
+            "peer": peer,
+            "path": path,
+            "monitor_only": contract is None,
+            "upstream_metadata": upstream.metadata,
+            # For the dashboard's bound series (dashboard/sink.py reads this key).
+            "contract_bounds": None if contract is None else {
+                "lower": contract.lower.tolist(),
+                "upper": contract.upper.tolist(),
+                "joint_names": list(contract.joint_names) if contract.joint_names else None,
+            },
+        })
+        return session
+
+    def _closed(self, session: GuardedSession, reason: str) -> None:
+        self._live.pop(session.id, None)
+        self.registry.close(session.state, reason)
+
+    def live(self, session_id: str) -> GuardedSession | None:
+        """The session with this id while its robot is connected, else None."""
+        return self._live.get(session_id)
+
+    async def reset(self, session_id: str) -> dict[str, Any]:
+        """``GuardedSession.reset`` of a live session. Raises LookupError (ended) / UpstreamError."""
+        session = self._live.get(session_id)
+        if session is None:
+            raise LookupError("the session has ended; the robot must reconnect")
+        return await session.reset()
+
+    async def aclose(self) -> None:
+        """Wait (briefly) for background upstream closes."""
+        await self.connector.aclose()

@@ -1,0 +1,390 @@
+"""The transport seam: one robot session's guard, watchdog, holds, latching and events.
+
+``SessionGateway.open(...)`` (gateway.py) turns a robot's arrival into a ``GuardedSession``;
+the session answers each robot request. Neither knows anything of WebSockets, Starlette or how
+bytes are framed: a transport (``transports/``) frames bytes and calls them, like openpi's
+``WebsocketPolicyServer(policy)`` calls ``policy.infer``.
+
+How to add a transport (e.g. an OpenVLA-style ``POST /act``):
+
+1. Write ``transports/<protocol>.py``. It decodes and validates the robot's bytes and encodes the
+   answers; nothing else.
+2. On a robot's arrival: ``session = await gateway.open(authorization=..., path=..., peer=...,
+   surface=...)``. On ``SessionRefused`` answer with ``exc.status`` / ``exc.message`` (no session
+   exists). If the protocol greets with metadata, send ``session.hello()``.
+3. Per request: a frame that does not decode -> ``session.robot_frame_rejected(message)``, then
+   the protocol's error. Otherwise ``answer = await session.answer(observation, payload,
+   received_at=clock())`` (``payload``: the robot's bytes, forwarded verbatim to the upstream;
+   ``observation``: the decoded map). ``NoSafeHold`` -> the protocol's error (openpi: one text
+   frame, close 1011), never an action. Else encode ``answer.response`` (the upstream's map with
+   ``actions`` = the enforced (H, D) chunk, ``safety``, ``proxy_timing``), send it, then call
+   ``session.after_send(answer)`` (monitoring and events run after the send, never before it).
+4. When the robot leaves: ``await session.close(reason)`` (always, in a ``finally``).
+5. An upstream of another protocol: implement ``UpstreamConnector`` / ``UpstreamClient``
+   (upstream.py) and hand it to the ``SessionGateway``.
+6. Mount the transport in ``app.py`` and test it with that protocol's real client
+   (tests/test_service_relay.py does it for openpi-client).
+
+Watchdog (faults): no answer within ``upstream_timeout``, upstream disconnected, an upstream error
+(openpi: a text frame) or an invalid answer (undecodable, not a map, ``actions`` missing or not a
+2-D numeric array) -> the robot gets ``SafetyGuard.hold`` with ``safety.fault``; the upstream
+connection is dropped (a late answer would break one-in/one-out), a ``fault`` and an ``alarm``
+event are raised and the fault **latches**: every later request is answered with a hold without
+contacting the upstream until ``reset()`` (REST ``POST /v1/sessions/{id}/reset``) reconnects.
+A chunk the guard itself holds (NaN/Inf, wrong shape, reject mode) is not a fault and does not latch.
+An observation carrying ``"reset": True`` starts a new guard episode; it does not clear a latch.
+
+Holds never jump: each observation's ``obs[guard.state_key]`` (the robot's own current position,
+when the contract names its key) is passed to the guard as ``current_state``. When no action has
+been executed yet and no current state is known, the guard raises ``NoSafeActionError`` and the
+robot gets ``NoSafeHold`` -> its protocol's error, never an invented pose.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import inspect
+import logging
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from safecontract.proxy.guard import ChunkReport, NoSafeActionError
+from safecontract.proxy.service.config import ProxyConfig
+from safecontract.proxy.service.events import EventBus
+from safecontract.proxy.service.metrics import ProxyMetrics
+from safecontract.proxy.service.session import Session
+from safecontract.proxy.service.upstream import (
+    UpstreamClosed,
+    UpstreamConnector,
+    UpstreamFault,
+    check_response,
+    metadata_horizon,
+)
+
+log = logging.getLogger("safecontract.proxy")
+
+# Violation records per audited event (counts are always complete): a calibrated contract flags ~alpha
+# of frames, so most chunks carry some; 16 keeps the audit log at a few hundred bytes per chunk.
+_EVENT_VIOLATION_LIMIT = 16
+
+
+class NoSafeHold(Exception):
+    """A hold is needed and no safe action is known: the robot must get its protocol's error."""
+
+
+@dataclass
+class Answer:
+    """One answered request. ``response`` goes to the robot; ``after_send`` completes the rest.
+
+    response: the upstream's map (or, for a hold, a new one) with ``actions`` (H, D) (the
+    upstream's float dtype), ``safety`` (report + ``session_id`` [+ ``raw_actions`` (H, D)]) and
+    ``proxy_timing`` ``{upstream_ms, guard_ms, total_ms}`` (total: request received -> response
+    built, without the final encode and send).
+    """
+
+    response: dict[str, Any]
+    event: dict[str, Any]  # the chunk event, published by after_send
+    pending: ChunkReport | None = None  # a report whose monitoring runs in after_send
+
+
+class GuardedSession:
+    """One robot session. Built by ``SessionGateway.open``; called by a transport."""
+
+    def __init__(
+        self,
+        state: Session,
+        *,
+        hello: dict[str, Any],
+        config: ProxyConfig,
+        bus: EventBus,
+        metrics: ProxyMetrics,
+        connector: UpstreamConnector,
+        on_close: Callable[[GuardedSession, str], None],
+        clock: Callable[[], float] = time.perf_counter,
+    ) -> None:
+        self.state = state
+        self._hello = hello
+        self.config = config
+        self.bus = bus
+        self.metrics = metrics
+        self.connector = connector
+        self.clock = clock
+        self._on_close = on_close
+        guard = state.guard
+        #: the observation key holding the robot's own position (contract ``state_key``), or None
+        self.state_key: str | None = getattr(guard, "state_key", None)
+        #: the last observation's ``obs[state_key]`` as (D,) float64, None when absent or unusable
+        self.observed_state: np.ndarray | None = None
+        # The guard core gained ``current_state`` with issue 12; older guards do not take it.
+        self._hold_takes_state = _accepts(guard.hold, "current_state")
+        self._enforce_takes_state = _accepts(guard.enforce_chunk, "current_state")
+
+    @property
+    def id(self) -> str:
+        return self.state.id
+
+    def hello(self) -> dict[str, Any]:
+        """The metadata for the robot: the upstream's, plus ``safety`` (session id, contract, mode, ...)."""
+        return self._hello
+
+    def robot_frame_rejected(self, message: str) -> None:
+        """Count and log a robot frame the transport could not decode (it answers the error)."""
+        self.metrics.malformed_frames.labels(side="robot").inc()
+        log.warning("session %s: closing with error: %s", self.id, message)
+
+    # ------------------------------------------------------------------ one request
+
+    async def answer(self, observation: Mapping[str, Any], payload: bytes, *, received_at: float) -> Answer:
+        """The answer to one robot request (serialised against resets). Raises NoSafeHold."""
+        async with self.state.lock:
+            return await self._answer(observation, payload, received_at)
+
+    async def _answer(self, observation: Mapping[str, Any], payload: bytes, t0: float) -> Answer:
+        s = self.state
+        if observation.get("reset") is True and s.episode_chunks > 0:
+            s.new_episode()  # an in-band episode start; the fault latch is NOT cleared
+        self.observed_state = self._read_state(observation)
+        if s.fault is not None:
+            return self._hold(t0, s.fault, source="latched")
+
+        upstream = s.upstream
+        t_send = self.clock()
+        try:
+            if upstream is None:
+                raise UpstreamClosed("upstream connection closed (code None)")
+            async with asyncio.timeout(self.config.upstream_timeout):
+                raw_answer = await upstream.exchange(payload)
+        except TimeoutError:
+            return self._fault(t0, "timeout", f"upstream did not answer within {self.config.upstream_timeout:g} s")
+        except UpstreamClosed as exc:
+            return self._fault(t0, "disconnected", str(exc))
+        t_recv = self.clock()
+        try:
+            response = upstream.parse(raw_answer)
+            problem = check_response(response)
+            if problem is not None:
+                raise UpstreamFault("invalid_response", f"upstream response is invalid: {problem}")
+        except UpstreamFault as exc:
+            if exc.detail is not None:
+                log.error("session %s: upstream error frame: %.500s", s.id, exc.detail)
+            if exc.kind == "invalid_response":
+                self.metrics.malformed_frames.labels(side="upstream").inc()
+            return self._fault(t0, exc.kind, exc.message)
+
+        raw: np.ndarray = response["actions"]
+        t_guard = self.clock()
+        try:
+            # Enforcement only: monitors and change detection run after the send (after_send).
+            enforced, report = s.guard.enforce_chunk(raw, **self._state_kwargs(self._enforce_takes_state))
+        except NoSafeActionError as exc:
+            raise NoSafeHold(f"no safe hold is possible: {exc}") from exc
+        except Exception:
+            log.exception("session %s: SafetyGuard.enforce_chunk failed", s.id)
+            return self._fault(t0, "guard_error", "the safety guard failed on this chunk")
+        t_guarded = self.clock()
+        if raw.dtype.kind == "f" and enforced.dtype != raw.dtype:
+            enforced = enforced.astype(raw.dtype)
+        s.last_horizon = int(enforced.shape[0])
+        s.last_dtype = raw.dtype
+        report_dict = report.to_dict()
+        timing = {"upstream_ms": (t_recv - t_send) * 1e3, "guard_ms": (t_guarded - t_guard) * 1e3, "total_ms": 0.0}
+        out = dict(response)
+        out["actions"] = enforced
+        safety = {**report_dict, "session_id": s.id}
+        if raw.shape[:1] == enforced.shape[:1]:
+            safety["raw_actions"] = raw  # same leading dimension: ActionChunkBroker slices it per step
+        out["safety"] = safety
+        out["proxy_timing"] = timing
+        timing["total_ms"] = (self.clock() - t0) * 1e3
+        held_source = "guard" if report.held else None
+        self._account(report_dict, report.violations, held_source=held_source)
+        event = self._chunk_event(report_dict, raw=raw, enforced=enforced, timing=timing, fault=None,
+                                  violations=report.violations, hold_source=held_source)
+        return Answer(out, event, pending=report)
+
+    def after_send(self, answer: Answer) -> None:
+        """Monitors, p-values and the detector for the chunk just sent, then its events.
+
+        The events (audit, metrics, dashboard) carry the complete report; the robot's response
+        carried enforcement and the monitors observed through the previous chunk, and learns about
+        an alarm in the response after the chunk that raised it.
+        """
+        event = answer.event
+        if answer.pending is not None:
+            self._observe(answer.pending, event)
+        self._publish_chunk(event)
+
+    # ------------------------------------------------------------------ faults and holds
+
+    def _fault(self, t0: float, kind: str, message: str) -> Answer:
+        """Trip the watchdog: latch, drop the upstream, raise fault + alarm, answer with a hold."""
+        s = self.state
+        chunk = s.guard.next_chunk  # the hold below is that chunk (the guard's per-episode index)
+        fault = {"kind": kind, "message": message, "latched": True, "chunk": chunk,
+                 "session_chunks": s.chunks, "time": time.time(), "upstream": s.upstream_url}
+        s.fault = fault
+        s.faults += 1
+        if s.upstream is not None:
+            s.upstream.drop()
+        s.upstream = None
+        log.error("session %s: upstream fault (%s): %s; holding until POST /v1/sessions/%s/reset",
+                  s.id, kind, message, s.id)
+        self.bus.publish("fault", s.id, {"chunk": chunk, "kind": kind, "message": message, "upstream": s.upstream_url})
+        self.bus.publish("alarm", s.id, {"chunk": chunk, "source": "fault", "detector": None,
+                                         "message": f"{kind}: {message}"})
+        s.alarms += 1
+        return self._hold(t0, fault, source="fault")
+
+    def _hold(self, t0: float, fault: dict[str, Any], *, source: str) -> Answer:
+        s = self.state
+        horizon = s.last_horizon or metadata_horizon(s.upstream_metadata) or self.config.hold_horizon
+        reason = f"{'fault' if source == 'fault' else 'latched'}:{fault['kind']}"
+        t_guard = self.clock()
+        try:
+            chunk, report = s.guard.hold(horizon, reason, fault=fault, **self._state_kwargs(self._hold_takes_state))
+        except ValueError as exc:  # NoSafeActionError, or a guard that cannot hold at all
+            raise NoSafeHold(self._no_hold_message(fault["kind"])) from exc
+        t_guarded = self.clock()
+        chunk = chunk.astype(s.hold_dtype(), copy=False)
+        report_dict = report.to_dict()
+        timing = {"upstream_ms": 0.0, "guard_ms": (t_guarded - t_guard) * 1e3, "total_ms": 0.0}
+        out = {"actions": chunk, "safety": {**report_dict, "session_id": s.id}, "proxy_timing": timing}
+        timing["total_ms"] = (self.clock() - t0) * 1e3
+        self._account(report_dict, [], held_source=source)
+        event = self._chunk_event(report_dict, raw=None, enforced=chunk, timing=timing, fault=fault,
+                                  violations=[], hold_source=source)
+        return Answer(out, event)
+
+    def _no_hold_message(self, kind: str) -> str:
+        if self.state.guard.contract is None:
+            why = "the proxy is monitor-only and no chunk was executed yet"
+        elif self.state_key is None:
+            why = "no action was executed yet and the contract declares no state_key"
+        else:
+            why = f"no action was executed yet and the observation has no usable {self.state_key!r}"
+        return f"upstream fault ({kind}) and no safe hold is possible: {why}"
+
+    def _read_state(self, observation: Mapping[str, Any]) -> np.ndarray | None:
+        """``observation[state_key]`` as a finite (D,) float64 array, else None (nothing invented)."""
+        if self.state_key is None:
+            return None
+        value = observation.get(self.state_key)
+        if value is None:
+            return None
+        try:
+            arr = np.asarray(value, dtype=np.float64)
+        except (TypeError, ValueError):
+            return None
+        dim = self.state.guard.dim
+        if arr.ndim != 1 or arr.size == 0 or (dim is not None and arr.size != dim) or not np.isfinite(arr).all():
+            return None
+        return arr
+
+    def _state_kwargs(self, supported: bool) -> dict[str, Any]:
+        return {"current_state": self.observed_state} if supported else {}
+
+    # ------------------------------------------------------------------ bookkeeping and events
+
+    def _account(self, report_dict: dict[str, Any], violations: list[Any], *, held_source: str | None) -> None:
+        s = self.state
+        s.chunks += 1
+        s.episode_chunks += 1
+        s.last_report = report_dict
+        if held_source is not None:
+            s.holds += 1
+        if violations:
+            s.violations.update(report_dict["violation_counts"])
+
+    def _chunk_event(self, report_dict: dict[str, Any], *, raw: np.ndarray | None, enforced: np.ndarray,
+                     timing: dict[str, float], fault: dict[str, Any] | None, violations: list[Any],
+                     hold_source: str | None) -> dict[str, Any]:
+        # "violations", "alarm" and "hold_source" are popped by _publish_chunk (not part of the payload).
+        return {"chunk": report_dict["chunk"], "raw": raw, "enforced": enforced, "report": report_dict,
+                "proxy_timing": timing, "fault": fault, "mode": self.state.mode, "violations": violations,
+                "alarm": False, "hold_source": hold_source}
+
+    def _observe(self, report: ChunkReport, event: dict[str, Any]) -> None:
+        s = self.state
+        t0 = self.clock()
+        try:
+            s.guard.observe(report)
+        except Exception:  # monitoring must never take the session down
+            log.exception("session %s: SafetyGuard.observe failed", s.id)
+            return
+        report_dict = report.to_dict()
+        event["report"] = report_dict
+        event["proxy_timing"] = {**event["proxy_timing"], "observe_ms": (self.clock() - t0) * 1e3}
+        event["alarm"] = report.alarm
+        s.last_report = report_dict
+        if report.alarm:
+            s.alarms += 1
+
+    def _publish_chunk(self, event: dict[str, Any]) -> None:
+        """Events after the response went out: the robot never waits for them."""
+        violations = event.pop("violations")
+        alarm = event.pop("alarm")
+        hold_source = event.pop("hold_source")
+        report = event["report"]
+        sid = self.id
+        self.bus.publish("chunk", sid, event)
+        if violations:
+            self.bus.publish("violation", sid, {
+                "chunk": report["chunk"], "step_start": report["step_start"], "counts": report["violation_counts"],
+                "total": len(violations), "violations": [v.to_dict() for v in violations[:_EVENT_VIOLATION_LIMIT]],
+                "truncated": len(violations) > _EVENT_VIOLATION_LIMIT,
+            })
+        if hold_source is not None:
+            self.bus.publish("hold", sid, {"chunk": report["chunk"], "reason": report["hold_reason"],
+                                           "source": hold_source})
+        if alarm:
+            self.bus.publish("alarm", sid, {"chunk": report["chunk"], "source": "detector",
+                                            "detector": report["detector"], "message": "change detector alarm"})
+
+    # ------------------------------------------------------------------ reset and end
+
+    async def reset(self) -> dict[str, Any]:
+        """Clear a latched fault (reconnecting the upstream if needed) and start a new episode.
+
+        Raises LookupError when the session has ended, UpstreamError when the upstream is still
+        unreachable (the fault stays latched).
+        """
+        s = self.state
+        async with s.lock:
+            if s.state != "active":
+                raise LookupError("the session has ended; the robot must reconnect")
+            reconnected = False
+            if s.upstream is None or not s.upstream.is_open:
+                conn = await self.connector.connect(headers=None, path=s.path)
+                s.upstream, s.upstream_metadata = conn, conn.metadata
+                reconnected = True
+            cleared = s.fault
+            s.fault = None
+            s.new_episode()
+            payload = {"cleared_fault": cleared, "reconnected": reconnected, "episode": s.episode}
+            self.bus.publish("reset", s.id, payload)
+            log.info("session %s: reset (cleared fault: %s, reconnected: %s)", s.id, cleared is not None, reconnected)
+            return payload
+
+    async def close(self, reason: str) -> None:
+        """The robot left: drop the upstream, close the session record, publish ``session_end``."""
+        s = self.state
+        if s.upstream is not None:
+            s.upstream.drop()
+        s.upstream = None
+        self._on_close(self, reason)
+        self.bus.publish("session_end", s.id, {
+            "reason": reason, "chunks": s.chunks, "holds": s.holds, "violations": sum(s.violations.values()),
+            "alarms": s.alarms, "faulted": s.fault is not None,
+            "duration_s": (s.ended_at or time.time()) - s.started_at, "summary": s.guard.summary(),
+        })
+
+
+def _accepts(method: Callable[..., Any], name: str) -> bool:
+    try:
+        return name in inspect.signature(method).parameters
+    except (TypeError, ValueError):
+        return False
