@@ -1,84 +1,207 @@
-"""Guard-core benchmark: SafetyGuard.step, calibration and monitor selection (medians).
+"""Guard-core benchmark: SafetyGuard.step against a per-step loop, calibration and monitor selection (medians).
 
     python -m safecontract.bench guard [--quick]
+
+The issue-15 workload: random-walk demonstrations (50 episodes of cumsum(N(0, 0.01)), 400 x 14),
+``SafetyGuard.from_demos(demos)`` with defaults, and chunks (50, 14) that follow a demonstration
+(chunk i of an episode = steps 50i..50i+49 of it), with N(0, 0.02) noise added (``violating``: the
+noise breaks the hard velocity / acceleration limits many times per chunk) or without (``clean``).
+One guard episode per demonstration (reset between them, outside the timing). The baseline is a
+plain per-step loop doing a fraction of the guard's work per action (clip, velocity clamp,
+re-clip, a conformal p-value, a CUSUM, a stall run and a jerk).
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import platform
+import subprocess
+import sys
 import time
+from collections.abc import Callable
 
 import numpy as np
 
 from safecontract.bench._timing import fmt_us, print_table, time_calls
 
 
-def smooth_episodes(n_episodes: int, length: int, dim: int, seed: int) -> list[np.ndarray]:
-    """Smooth random-walk demonstrations: (length, dim) each, unit-ish scale."""
+def walk_demos(n_episodes: int = 50, length: int = 400, dim: int = 14, seed: int = 0) -> list[np.ndarray]:
+    """The issue-15 demonstrations: cumsum(N(0, 0.01)), (length, dim) each."""
     rng = np.random.default_rng(seed)
-    eps = []
-    for _ in range(n_episodes):
-        vel = np.cumsum(rng.normal(0, 0.002, size=(length, dim)), axis=0)
-        eps.append(np.cumsum(vel, axis=0) + rng.normal(0, 0.3, size=dim))
-    return eps
+    return [np.cumsum(rng.normal(0, 0.01, size=(length, dim)), axis=0) for _ in range(n_episodes)]
 
 
-def bench_step(horizon: int, dim: int, repeat: int, part: str = "step") -> tuple[np.ndarray, dict]:
+def demo_chunks(demos: list[np.ndarray], horizon: int, noise: float, seed: int) -> list[list[np.ndarray]]:
+    """Per demonstration, its consecutive (horizon, D) slices plus N(0, noise) (one guard episode each)."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for ep in demos:
+        chunks = [ep[s:s + horizon] for s in range(0, ep.shape[0] - horizon + 1, horizon)]
+        out.append([c + rng.normal(0, noise, size=c.shape) if noise else c.copy() for c in chunks])
+    return out
+
+
+class PerStepLoop:
+    """The baseline: a plain per-action loop (what "no kernels at all" costs for a fraction of the work)."""
+
+    def __init__(self, guard: object) -> None:
+        contract = guard.contract  # type: ignore[attr-defined]
+        self.lo, self.hi, self.v = contract.lower, contract.upper, contract.max_delta
+        self.scorer = guard.scorer  # type: ignore[attr-defined]
+        self.tau = float(contract.metadata["monitors"]["stall_threshold"])
+        self.reset()
+
+    def reset(self) -> None:
+        self.prev: np.ndarray | None = None
+        self.raw: list[np.ndarray] = []
+        self.s = 0.0
+        self.run = 0
+
+    def step(self, chunk: np.ndarray) -> np.ndarray:
+        out = np.empty_like(chunk)
+        for t, a in enumerate(chunk):
+            x = np.clip(a, self.lo, self.hi)
+            if self.prev is not None:
+                x = np.clip(np.clip(x, self.prev - self.v, self.prev + self.v), self.lo, self.hi)
+            out[t] = self.prev = x
+            p = float(self.scorer.p_values(a)[0])
+            self.s = max(0.0, self.s + float(p < 0.05) - 0.05)
+            if self.raw:
+                self.run = self.run + 1 if float(np.linalg.norm(a - self.raw[-1])) < self.tau else 0
+            if len(self.raw) >= 3:
+                _ = float(np.abs(a - 3 * self.raw[-1] + 3 * self.raw[-2] - self.raw[-3]).max())
+            self.raw = [*self.raw[-2:], a]
+        return out
+
+
+def _time_episodes(episodes: list[list[np.ndarray]], reset: Callable[[], None], call: Callable[[np.ndarray], object],
+                   n_calls: int) -> np.ndarray:
+    """Per-call seconds over the episodes' chunks in order (cycled), reset between episodes (not timed)."""
+    times = []
+    while len(times) < n_calls:
+        for chunks in episodes:
+            reset()
+            for c in chunks:
+                t0 = time.perf_counter()
+                call(c)
+                times.append(time.perf_counter() - t0)
+            if len(times) >= n_calls:
+                break
+    return np.asarray(times[:n_calls])
+
+
+def _make_guard(demos: list[np.ndarray], backend: str):
     from safecontract.proxy import SafetyGuard
 
-    demos = smooth_episodes(40, 400, dim, seed=1)
-    guard = SafetyGuard.from_demos(demos, mode="clip")
-    rng = np.random.default_rng(2)
-    # Chunks that continue a demo-like trajectory, with a few violations mixed in.
-    chunks = []
-    start = demos[0][0]
-    for i in range(64):
-        c = start + np.cumsum(rng.normal(0, 0.003, size=(horizon, dim)), axis=0)
-        if i % 8 == 0:
-            c[horizon // 2] += 5.0  # an out-of-bounds spike
-        chunks.append(c)
-        start = c[-1]
-    it = iter(range(10**9))
+    try:
+        return SafetyGuard.from_demos(demos, backend=backend)
+    except TypeError:  # a guard without backends (before issue 15): the numpy path
+        return SafetyGuard.from_demos(demos) if backend == "numpy" else None
 
-    def call() -> None:
-        chunk = chunks[next(it) % len(chunks)]
-        if part == "step":
-            guard.step(chunk)
-        else:  # what the proxy does before it answers: enforcement only (observe runs after the send)
-            guard.enforce_chunk(chunk)
-            guard._pending = None
 
-    times = time_calls(call, repeat=repeat, warmup=50)
-    _, report = guard.step(chunks[0])
-    return times, {"monitors": len(report.monitors), "p_values": len(report.p_values)}
+def bench_issue15(n_calls: int, backends: tuple[str, ...]) -> tuple[list[list[str]], dict]:
+    """Rows of the per-step loop vs SafetyGuard (step, enforce_chunk, observe) on both workloads."""
+    demos = walk_demos()
+    rows: list[list[str]] = []
+    medians: dict = {}
+    for name, noise in (("violating", 0.02), ("clean", 0.0)):
+        episodes = demo_chunks(demos, 50, noise, seed=1)
+        guards = {b: _make_guard(demos, b) for b in backends}
+        base = PerStepLoop(guards[backends[0]])
+        _time_episodes(episodes[:2], base.reset, base.step, 16)  # warm-up
+        t_loop = _time_episodes(episodes, base.reset, base.step, max(80, n_calls // 10))
+        loop_med = float(np.median(t_loop))
+        rows.append([name, "per-step loop (baseline)", fmt_us(loop_med), fmt_us(float(np.percentile(t_loop, 99))),
+                     "1.0x", str(t_loop.size)])
+        medians[(name, "loop")] = loop_med
+        for b, guard in guards.items():
+            if guard is None:
+                continue
+            reports = []
+
+            def enforce_only(c: np.ndarray, g=guard) -> None:
+                g.enforce_chunk(c)
+                g._pending = None  # what the proxy does before it answers; observe runs after the send
+
+            def split(c: np.ndarray, g=guard) -> None:
+                _, r = g.enforce_chunk(c)
+                g.observe(r)
+                reports.append(r)
+
+            for label, call in ((f"SafetyGuard.step [{b}]", lambda c, g=guard: g.step(c)),
+                                (f"enforce_chunk [{b}]", enforce_only)):
+                _time_episodes(episodes[:2], guard.reset, call, 16)
+                t = _time_episodes(episodes, guard.reset, call, n_calls)
+                med = float(np.median(t))
+                medians[(name, label)] = med
+                rows.append([name, label, fmt_us(med), fmt_us(float(np.percentile(t, 99))),
+                             f"{loop_med / med:.1f}x", str(t.size)])
+            _time_episodes(episodes, guard.reset, split, min(n_calls, 400))
+            obs = np.array([r.observe_us for r in reports]) * 1e-6
+            viol = np.mean([len(r.violations) for r in reports])
+            medians[(name, f"observe [{b}]")] = float(np.median(obs))
+            rows.append([name, f"observe [{b}] (violations/chunk {viol:.0f})", fmt_us(float(np.median(obs))),
+                         fmt_us(float(np.percentile(obs, 99))), "", str(obs.size)])
+    return rows, medians
+
+
+def first_call_rows() -> list[list[str]]:
+    """Fresh processes: the CLI's start, and the guard's first chunk with a cold and a warm kernel cache."""
+    import tempfile
+
+    rows = []
+    env = dict(os.environ)
+    t0 = time.perf_counter()
+    subprocess.run([sys.executable, "-m", "safecontract", "--help"], check=True, capture_output=True, env=env)
+    rows.append(["process", "safecontract --help (CLI start)", fmt_us(time.perf_counter() - t0), "", "", "1"])
+    code = ("import time, json; t0 = time.perf_counter(); from safecontract.proxy import jit; "
+            "w = jit.warm_up(); print(json.dumps({'total': time.perf_counter() - t0, **w}))")
+    with tempfile.TemporaryDirectory() as cache:
+        env["NUMBA_CACHE_DIR"] = cache
+        for label in ("cold cache (compile)", "warm cache (load)"):
+            r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, check=False)
+            if r.returncode != 0:
+                rows.append(["process", f"jit.warm_up, {label}", "n/a", "", r.stderr.strip().splitlines()[-1][:60], "1"])
+                break
+            import json
+
+            w = json.loads(r.stdout.strip().splitlines()[-1])
+            rows.append(["process", f"jit.warm_up, {label}", fmt_us(w["total"]), "",
+                         f"backend {w.get('backend')}", "1"])
+    return rows
 
 
 def main(argv: list[str]) -> int:
     ap = argparse.ArgumentParser(prog="python -m safecontract.bench guard", description=__doc__)
     ap.add_argument("--quick", action="store_true", help="fewer repetitions")
+    ap.add_argument("--only-step", action="store_true", help="only the issue-15 step table")
     args = ap.parse_args(argv)
-    rep = 300 if args.quick else 2000
+    n = 400 if args.quick else 2000
+
+    try:
+        from safecontract.proxy import jit
+
+        backends: tuple[str, ...] = ("numpy", "numba") if jit.available() else ("numpy",)
+    except ImportError:
+        backends = ("numpy",)
+    rows, _ = bench_issue15(n, backends)
+    if not args.only_step:
+        rows += first_call_rows() if len(backends) > 1 else []
+    print_table(
+        f"SafetyGuard on (50, 14) chunks, issue-15 workloads ({platform.processor() or platform.machine()}, "
+        f"numpy {np.__version__})",
+        ["workload", "case", "median", "p99", "vs loop", "n"], rows)
+    if args.only_step:
+        return 0
 
     from safecontract.proxy import calibrate, select_monitors
 
-    rows = []
-    for horizon, dim in ((50, 14), (10, 2)):
-        t, info = bench_step(horizon, dim, rep)
-        med = float(np.median(t))
-        rows.append([f"SafetyGuard.step ({horizon}, {dim}), clip, {info['monitors']} monitors + p-values + CUSUM",
-                     fmt_us(med), fmt_us(float(np.percentile(t, 99))), f"{med / horizon * 1e6:.2f} µs", str(rep)])
-    for horizon, dim in ((50, 14), (10, 2)):
-        t, _ = bench_step(horizon, dim, rep, part="enforce")
-        med = float(np.median(t))
-        rows.append([f"SafetyGuard.enforce_chunk ({horizon}, {dim}), clip (the proxy's pre-send part)",
-                     fmt_us(med), fmt_us(float(np.percentile(t, 99))), f"{med / horizon * 1e6:.2f} µs", str(rep)])
-
-    demos = smooth_episodes(50, 400, 14, seed=3)  # 20,000 frames of 14-D demos
+    other = []
+    demos = walk_demos(seed=3)  # 20,000 frames of 14-D demos
     t = time_calls(lambda: calibrate(demos), repeat=5 if args.quick else 15, warmup=1)
-    rows.append(["calibrate: 20,000 frames x 14-D (50 episodes)", fmt_us(float(np.median(t))),
-                 fmt_us(float(np.percentile(t, 99))), "", str(len(t))])
-
+    other.append(["calibrate: 20,000 frames x 14-D (50 episodes)", fmt_us(float(np.median(t))),
+                  fmt_us(float(np.percentile(t, 99))), "", str(len(t))])
     rng = np.random.default_rng(4)
     episodes = []
     for i in range(100):
@@ -90,13 +213,8 @@ def main(argv: list[str]) -> int:
     select_monitors(body)  # warm-up (also parses the body)
     first = time.perf_counter() - t0
     t = time_calls(lambda: select_monitors(body), repeat=3 if args.quick else 7, warmup=0)
-    rows.append(["select_monitors: 100 episodes (raw actions), 2,000 bootstrap resamples",
-                 fmt_us(float(np.median(t))), fmt_us(float(np.percentile(t, 99))), f"first call {fmt_us(first)}",
-                 str(len(t))])
-
-    print_table(
-        f"guard core benchmark ({platform.processor() or platform.machine()}, numpy {np.__version__})",
-        ["case", "median", "p99", "per step / note", "n"],
-        rows,
-    )
+    other.append(["select_monitors: 100 episodes (raw actions), 2,000 bootstrap resamples",
+                  fmt_us(float(np.median(t))), fmt_us(float(np.percentile(t, 99))), f"first call {fmt_us(first)}",
+                  str(len(t))])
+    print_table("calibration and monitor selection", ["case", "median", "p99", "note", "n"], other)
     return 0

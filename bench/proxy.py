@@ -220,7 +220,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         conc_proxy = concurrent(proxy_url, reqs, args.sessions, args.hz, args.duration)
         return {
             "chunk": [H, D],
-            "contract": {"conformal": "conformal" in contract.metadata, "mode": args.mode,
+            "contract": {"conformal": contract.soft is not None and contract.soft.scorer is not None, "mode": args.mode,
                          "exec_steps": args.exec_steps, "n_demo_episodes": len(demos)},
             "sequential": {**seq, "added_median_ms": seq["proxy"]["median_ms"] - seq["direct"]["median_ms"],
                            "added_p99_ms": seq["proxy"]["p99_ms"] - seq["direct"]["p99_ms"]},

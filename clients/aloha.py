@@ -25,6 +25,10 @@ are computed by the task's own methods and the physics is untouched, so the dyna
 ``close()`` (or ``restore_observation()``) undoes the patch. With rendering on, the shadow map is
 switched off (``light_castshadow[:] = 0``, a render-only setting, ~3x faster frames).
 
+Camera (``render_frame()``, asked for by the episode runner's ``camera`` option): the ``top`` camera at
+``camera_size`` (default 240 x 320), rendered only when asked (the observations that start a chunk),
+sent as ``"observation.images.top"`` (``CAMERA_KEY``); a policy that renders every step already has it.
+
 Success: ``is_success`` (reward 4; the env terminates then). Episodes end at 300 steps (TimeLimit).
 ``BOX_POSE`` in gym-aloha is a module global read inside reset: resets of several envs in one process
 must not run concurrently from different threads (each reset sets and reads it immediately).
@@ -47,6 +51,7 @@ GYM_IDS: dict[str, str] = {
 }
 OBJECTS: dict[str, tuple[str, ...]] = {"transfer-cube": ("box",), "insertion": ("peg", "socket")}
 IMAGE_KEY = "observation.images.top"
+CAMERA_KEY = IMAGE_KEY
 STATE_KEY = "observation.state"
 SIM_STATE_KEY = "sim_state"
 ACTION_DIM = 14
@@ -78,10 +83,12 @@ class AlohaTask:
     """
 
     action_dim = ACTION_DIM
+    camera_key = CAMERA_KEY
 
     def __init__(self, task: str = "transfer-cube", render: bool = False, *,
                  obs_keys: Sequence[str] | None = None, image_size: tuple[int, int] = (480, 640),
-                 privileged: bool = True, max_steps: int = 300) -> None:
+                 privileged: bool = True, max_steps: int = 300,
+                 camera_size: tuple[int, int] = (240, 320)) -> None:
         os.environ.setdefault("MUJOCO_GL", "egl")  # headless; must be set before dm_control loads
         import gym_aloha  # noqa: F401  (registers the envs)
         import gymnasium as gym
@@ -97,6 +104,7 @@ class AlohaTask:
         if h < 1 or w < 1:
             raise ValueError(f"image_size must be positive (height, width), got {image_size}")
         self.image_size = (h, w)
+        self.camera_size = (int(camera_size[0]), int(camera_size[1]))
         # disable_env_checker: the passive checker would flag the 1x1 placeholder image (it is only
         # a development aid and never changes data).
         self.env = gym.make(GYM_IDS[self.task], obs_type="pixels_agent_pos", max_episode_steps=self.max_steps,
@@ -185,6 +193,12 @@ class AlohaTask:
             "terminated": bool(terminated),
             "truncated": bool(truncated),
         }
+
+    def render_frame(self) -> np.ndarray:
+        """The ``top`` camera now, (H, W, 3) uint8 at ``camera_size`` (no shadow map: a render-only setting)."""
+        self.physics.model.light_castshadow[:] = 0
+        h, w = self.camera_size
+        return np.ascontiguousarray(self.physics.render(height=h, width=w, camera_id="top"), dtype=np.uint8)
 
     def robot_profile(self) -> dict[str, Any]:
         """Joint limits from this env's compiled MJCF (``physics.model``); see clients/robot_profile.py."""

@@ -162,12 +162,17 @@ def split_safety(safety: dict[str, Any]) -> tuple[dict[str, np.ndarray], dict[st
 
 def run_episode(task: SimTask, url: str, index: int, seed: int, *, exec_steps: int | None, out_dir: Path,
                 proxy_api: str | None = None, api_key: str | None = None, proxy_token: str | None = None,
-                task_factory: Callable[[dict], SimTask] | None = None) -> tuple[dict[str, Any], SimTask]:
+                task_factory: Callable[[dict], SimTask] | None = None,
+                camera: bool = False) -> tuple[dict[str, Any], SimTask]:
     """Run one episode over a fresh connection; write its npz; return (JSON record, task).
 
     ``task_factory(metadata)`` builds the task on first use when ``task`` is None (the observation
-    type follows the server's metadata ``obs_keys``).
+    type follows the server's metadata ``obs_keys``). ``camera``: every observation that starts a
+    chunk (the only ones the broker sends) also carries the task's rendered frame under its
+    ``camera_key`` (``tasks.camera_frame``), for the proxy's dashboard; other steps render nothing.
     """
+    from safecontract.clients.tasks import camera_frame
+
     from openpi_client.action_chunk_broker import ActionChunkBroker
     from openpi_client.websocket_client_policy import WebsocketClientPolicy
 
@@ -212,6 +217,10 @@ def run_episode(task: SimTask, url: str, index: int, seed: int, *, exec_steps: i
         done = False
         t = 0
         while not done and t < task.max_steps:
+            if camera and t % k == 0:
+                frame = camera_frame(task)
+                if frame is not None and frame[0] not in obs:
+                    obs = {**obs, frame[0]: frame[1]}
             result = broker.infer(obs)
             action = np.asarray(result["actions"], dtype=np.float64).reshape(-1)
             if action.shape != (task.action_dim,):

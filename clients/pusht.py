@@ -10,6 +10,11 @@ Observation on the wire (float64 unless noted), chosen from the policy's metadat
 * always, unless ``privileged=False``: ``"sim_state"`` (5,) [agent_x, agent_y, block_x, block_y,
   block_angle (rad, in [0, 2 pi))], privileged state for scripted experts.
 
+Camera (``render_frame()``, asked for by the episode runner's ``camera`` option): the env's own
+rendering (``env.render()``: the T, the goal and the agent's current target) at ``camera_size``
+(default 160 x 160), (H, W, 3) uint8, sent as ``"observation.image"`` (``CAMERA_KEY``) in the
+observations that start a chunk. ~2 ms per frame, so it is rendered only when asked.
+
 Actions: (2,) absolute agent target in px, clipped to [0, 512] (the env's action box).
 Success: coverage > 0.95 (the env terminates then). Episodes are capped at 300 steps.
 """
@@ -26,6 +31,7 @@ import numpy as np
 
 MAX_STEPS = 300
 SUCCESS_THRESHOLD = 0.95
+CAMERA_KEY = "observation.image"
 
 
 class PushTTask:
@@ -34,9 +40,10 @@ class PushTTask:
     name = "pusht"
     action_dim = 2
     max_steps = MAX_STEPS
+    camera_key = CAMERA_KEY
 
     def __init__(self, obs_keys: Sequence[str] | None = None, *, privileged: bool = True,
-                 max_steps: int = MAX_STEPS) -> None:
+                 max_steps: int = MAX_STEPS, camera_size: tuple[int, int] = (160, 160)) -> None:
         os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")  # pygame's import banner
         import gymnasium as gym
 
@@ -50,7 +57,9 @@ class PushTTask:
             warnings.filterwarnings("ignore", message="pkg_resources is deprecated", category=UserWarning)
             import gym_pusht  # noqa: F401  (registers gym_pusht/PushT-v0)
 
-            self.env = gym.make("gym_pusht/PushT-v0", obs_type=obs_type, max_episode_steps=self.max_steps)
+            h, w = (int(v) for v in camera_size)
+            self.env = gym.make("gym_pusht/PushT-v0", obs_type=obs_type, max_episode_steps=self.max_steps,
+                                visualization_height=h, visualization_width=w)
         self.reset_count = 0  # env resets done through this task (tests check one per episode)
         self._steps = 0
         self._max_coverage = 0.0
@@ -99,6 +108,10 @@ class PushTTask:
             "max_coverage": self._max_coverage,
             "steps": self._steps,
         }
+
+    def render_frame(self) -> np.ndarray:
+        """The current scene as (H, W, 3) uint8 (``camera_size``), the env's own rendering."""
+        return np.ascontiguousarray(self.env.render(), dtype=np.uint8)
 
     def robot_profile(self) -> dict[str, Any]:
         """Workspace [0, 512]^2 px; ``state_key`` "observation.state" (agent px, the action's units)."""

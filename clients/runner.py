@@ -60,6 +60,7 @@ class RunConfig:
     proxy_token: str | None = None  # REST token for the outcome POST (default $SAFECONTRACT_TOKEN);
     # kept apart from api_key: a proxy passes a robot's Api-Key header on to the upstream.
     task_kwargs: dict[str, Any] = field(default_factory=dict)
+    camera: bool = False  # send the task's rendered frame with each chunk's observation (dashboard)
 
     def validate(self) -> None:
         if self.episodes < 0:
@@ -107,7 +108,7 @@ def _worker_episode(cfg: RunConfig, index: int) -> dict[str, Any]:
     rec, _WORKER_TASK = run_episode(_WORKER_TASK, normalize_ws_url(cfg.server), index, cfg.seed + index,
                                     exec_steps=cfg.exec_steps, out_dir=out, proxy_api=cfg.proxy_api,
                                     api_key=cfg.api_key, proxy_token=cfg.proxy_token,
-                                    task_factory=task_factory(cfg.task, cfg.task_kwargs))
+                                    task_factory=task_factory(cfg.task, cfg.task_kwargs), camera=cfg.camera)
     return rec
 
 
@@ -185,7 +186,7 @@ def run(cfg: RunConfig, *, progress: bool = True) -> list[dict[str, Any]]:
                 for i in todo:
                     rec, task = run_episode(task, url, i, cfg.seed + i, exec_steps=cfg.exec_steps, out_dir=out,
                                             proxy_api=cfg.proxy_api, api_key=cfg.api_key,
-                                            proxy_token=cfg.proxy_token, task_factory=factory)
+                                            proxy_token=cfg.proxy_token, task_factory=factory, camera=cfg.camera)
                     if not first_meta_written and task is not None:
                         write_run_json(cfg, out, {"robot_profile": task.robot_profile()})
                         first_meta_written = True

@@ -43,6 +43,19 @@ class SimTask(Protocol):
         ...
 
 
+def camera_frame(task: SimTask) -> tuple[str, np.ndarray] | None:
+    """(observation key, (H, W, 3) uint8 frame) of a task that can render itself, else None.
+
+    Optional part of a SimTask: ``camera_key`` (str) and ``render_frame()``; PushT and ALOHA have both.
+    The episode runner asks for a frame only for the observations that start a chunk (``camera``).
+    """
+    render = getattr(task, "render_frame", None)
+    key = getattr(task, "camera_key", None)
+    if not callable(render) or not isinstance(key, str):
+        return None
+    return key, render()
+
+
 # The one home of the task names: name -> (module, class, fixed constructor kwargs).
 TASKS: dict[str, tuple[str, str, dict[str, Any]]] = {
     "pusht": ("safecontract.clients.pusht", "PushTTask", {}),

@@ -12,13 +12,17 @@ _DESCRIPTION = """\
 The main job, end to end, with nothing to configure: records PushT demonstrations with the scripted
 expert (cached after the first run), starts a policy server and the safety proxy as local processes on
 free loopback ports, calibrates a contract through the proxy's REST API, runs seeded PushT episodes of
-several synthetic fault profiles through the proxy with the real openpi client, ranks the health
-monitors by how well they predict failure (POST /v1/monitors/select), prints a summary, and writes a
-run folder (episodes, contract, calibration report, Rerun recording). Every process is stopped at
-the end, also on Ctrl-C.
+each failure source through the proxy with the real openpi client (the robot sends its camera frames,
+so the Rerun recording shows what it saw), ranks the health monitors per source by how well they
+predict failure (POST /v1/monitors/select), and prints the finding (each source's best monitor, with
+its AUROC and CI, and what it means), the length-confound check and the trust numbers (steps modified,
+alarms on successes and on failures). Writes a run folder (episodes, contract, calibration report,
+summary.json, fig_auroc_heatmap.png, rerun.rrd). Every process is stopped at the end, also on Ctrl-C.
 
-The fault profiles are synthetic transformations of the expert's action chunks that imitate failure
-signatures (jitter, discrete jumps, stalls); they are not models of real policy architectures.
+Sources: learned LeRobot checkpoints when at least two are found under $SAFECONTRACT_CHECKPOINTS/TASK
+(default: checkpoints/TASK in the repository), otherwise synthetic fault profiles of the scripted expert
+(seeded transformations of its action chunks that imitate failure signatures: jitter, stalls). The
+synthetic profiles are not models of real policy architectures, and the demo says which it used.
 """
 
 _EPILOG = """\
@@ -33,7 +37,7 @@ examples:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    from safecontract.lab.demo import DEFAULT_PROFILES
+    from safecontract.lab.demo import DEFAULT_EPISODES, DEFAULT_PROFILES
     from safecontract.lab.demos import DEFAULT_DEMOS
 
     p = sub.add_parser("demo", help="the main job: demos, calibration, proxy, episodes, monitor ranking",
@@ -42,11 +46,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--task", default="pusht", choices=tuple(TASKS),
                    help="simulated task (default pusht). ALOHA calibrates a 14-D contract inside the MJCF "
                    "joint limits from scripted-expert demonstrations")
-    p.add_argument("--episodes", type=int, default=12, help="episodes per profile (default 12)")
+    p.add_argument("--episodes", type=int, default=DEFAULT_EPISODES,
+                   help=f"episodes per source (default {DEFAULT_EPISODES})")
     p.add_argument("--seed", type=int, default=0, help="seed of the first episode (episode i uses seed+i; default 0)")
     p.add_argument("--profile", action="append", dest="profiles", metavar="SPEC",
-                   help="policy spec to run (repeatable): a fault profile of the expert, any policy "
-                   f"server spec, or a LeRobot checkpoint folder (default: {', '.join(DEFAULT_PROFILES)})")
+                   help="failure source to run (repeatable): a fault profile of the expert, any policy "
+                   "server spec, or a LeRobot checkpoint folder (default: the learned checkpoints found, else "
+                   f"{', '.join(DEFAULT_PROFILES)})")
     p.add_argument("--policy-server", metavar="URL", default=None,
                    help="use your running PushT policy server (ws://HOST:PORT) instead of starting one")
     p.add_argument("--mode", default="clip", choices=MODES,
@@ -59,7 +65,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="soft tier: the alpha-conformal box, monitored and never enforced (default 0.05)")
     p.add_argument("--beta", type=float, default=0.05,
                    help="alarm budget: P(a nominal episode alarms) <= beta (default 0.05)")
-    p.add_argument("--workers", type=int, default=2, help="episodes run in parallel (default 2)")
+    p.add_argument("--workers", type=int, default=2,
+                   help="episodes run in parallel, and policy-server worker processes (default 2)")
+    p.add_argument("--no-camera", dest="camera", action="store_false",
+                   help="do not send the robot's camera frames (the recording then has no camera view)")
     p.add_argument("--out", type=Path, default=None, help="run folder (default runs/demo-TIMESTAMP)")
     p.add_argument("--rerun", action="append", default=None, metavar="OUTPUT",
                    help="extra Rerun outputs of the proxy, repeatable: web (live viewer in the browser), "
@@ -84,7 +93,7 @@ def _rerun_outputs(given: list[str] | None) -> list[str]:
 def run(args: argparse.Namespace) -> int:
     import sys
 
-    from safecontract.lab.demo import TASK_PROFILES, DemoOptions, run_demo
+    from safecontract.lab.demo import DemoOptions, run_demo
 
     if args.episodes < 1 or args.workers < 1 or args.demo_episodes < 2:
         print("error: --episodes and --workers must be >= 1 and --demos >= 2", file=sys.stderr)
@@ -92,14 +101,11 @@ def run(args: argparse.Namespace) -> int:
     if not (0 < args.alpha < 1 and 0 < args.beta < 1):
         print("error: --alpha and --beta must be in (0, 1)", file=sys.stderr)
         return 2
-    profiles = args.profiles or list(TASK_PROFILES[args.task])
-    if args.policy_server:
-        profiles = [args.policy_server]
-    opts = DemoOptions(out=args.out, task=args.task, episodes=args.episodes, seed=args.seed, profiles=profiles,
-                       demo_episodes=args.demo_episodes, workers=args.workers, mode=args.mode,
-                       alpha=args.alpha, beta=args.beta,
-                       policy_server=args.policy_server, rerun=_rerun_outputs(args.rerun),
-                       cache_dir=args.cache_dir, quiet=args.quiet)
+    opts = DemoOptions(out=args.out, task=args.task, episodes=args.episodes, seed=args.seed,
+                       profiles=args.profiles or None, demo_episodes=args.demo_episodes, workers=args.workers,
+                       mode=args.mode, alpha=args.alpha, beta=args.beta, policy_server=args.policy_server,
+                       rerun=_rerun_outputs(args.rerun), camera=args.camera, cache_dir=args.cache_dir,
+                       quiet=args.quiet)
     try:
         return run_demo(opts)
     except KeyboardInterrupt:

@@ -26,7 +26,8 @@ def register(sub: argparse._SubParsersAction) -> None:
             "openpi-client, and writes DIR/results.json, DIR/table.md (laid out like the paper's Table I, plus the "
             "trust table: steps modified, false alarms on successful episodes, detection on failed ones, lead "
             "time), "
-            "DIR/fig_auroc.png and DIR/fig_violations.png. Each DIR/<policy>/<condition> is a run folder "
+            "DIR/fig_auroc.png, DIR/fig_auroc_heatmap.png (policy x monitor) and DIR/fig_violations.png. "
+            "Each DIR/<policy>/<condition> is a run folder "
             "(safecontract select accepts it). The task's expert alone runs first as the nominal row "
             "(--no-nominal leaves it out). Rerunning the same command resumes."
         ),
@@ -102,5 +103,6 @@ def run(args: argparse.Namespace) -> int:
     print(render_table(results))
     t = results["timings"]
     print(f"results: {args.out}/results.json, {args.out}/table.md, {args.out}/fig_auroc.png, "
+          f"{args.out}/fig_auroc_heatmap.png, "
           f"{args.out}/fig_violations.png ({t['total_s']:.0f} s)")
     return 0

@@ -24,7 +24,7 @@ POLICY is a spec: BASE[+FAULT[:KEY=VALUE]...]...
          lag       low-pass, sluggish                        [alpha=0.15]
          stall     freezes, smooth but stuck                 [p=0.03, steps=25, speed=1.0]
          chunk     stale open-loop chunks (boundary jumps)   [every=3]
-         noise     Gaussian noise                            [sigma, sigma_rel=0.03]
+         noise     Gaussian noise                            [sigma, sigma_rel=0.03, spread=0]
          spike     rare large jumps                          [p=0.01, mag, mag_rel=0.5, width=1]
          nan       rare non-finite bursts                    [p=0.01, length=3, value=nan|inf|mix, joints=one|all]
          slow      added latency per chunk                   [ms=200, jitter_ms=0]
@@ -61,6 +61,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="serve every connection from ONE policy instance (calls serialised). Default: "
                    "a fresh instance per connection, so concurrent robots never share episode state; "
                    "use this for large checkpoints that are slow to load, with one robot at a time")
+    p.add_argument("--processes", type=int, default=1, metavar="N",
+                   help="host the per-connection policies in N worker processes (default 1: in the server "
+                   "process). Inference runs in threads, so CPU-bound policies of concurrent robots (the "
+                   "scripted experts plan in Python) share one core unless N > 1")
     p.add_argument("--host", default="127.0.0.1",
                    help="bind address (default 127.0.0.1; use 0.0.0.0 to accept remote robots)")
     p.add_argument("--port", type=int, default=8000, help="TCP port (default 8000; 0 picks a free one)")
@@ -93,9 +97,20 @@ def run(args: argparse.Namespace) -> int:
         print(f"error: --port must be in [0, 65535], got {args.port}", file=sys.stderr)
         return 2
 
+    if args.processes < 1 or (args.processes > 1 and args.shared_instance):
+        print("error: --processes must be >= 1, and 1 with --shared-instance", file=sys.stderr)
+        return 2
+    pool = None
+    if args.processes > 1:
+        from safecontract.sim_server.process_pool import ProcessPolicyPool
+
+        pool = ProcessPolicyPool(args.processes)
+
     def source(spec: str):
         build = functools.partial(make_policy, spec, faults=args.fault, seed=args.seed, horizon=args.horizon,
                                   executed_steps=args.executed_steps, device=args.device)
+        if pool is not None:
+            return pool.factory(build)
         return build() if args.shared_instance else build
 
     try:
@@ -110,4 +125,7 @@ def run(args: argparse.Namespace) -> int:
     except OSError as exc:  # e.g. port in use
         print(f"error: cannot serve on {args.host}:{args.port}: {exc}", file=sys.stderr)
         return 1
+    finally:
+        if pool is not None:
+            pool.close()
     return 0

@@ -26,11 +26,19 @@ continue, without contacting the upstream, until POST /v1/sessions/ID/reset.
 Security: binds 127.0.0.1 by default. POST/PUT/DELETE need 'Authorization: Bearer TOKEN' (or
 'Api-Key TOKEN'); the token comes from --token or, better (not visible in ps), the environment
 variable SAFECONTRACT_TOKEN. Without a token those endpoints answer 403 unless
---insecure-no-token is given. --require-robot-token makes the WebSocket side require openpi's
-'Authorization: Api-Key TOKEN' header (WebsocketClientPolicy(api_key=TOKEN)).
+--insecure-no-token is given; a request without the token is refused from its headers, before any
+of its body is read. --require-robot-token makes the WebSocket side require openpi's
+'Authorization: Api-Key TOKEN' header (WebsocketClientPolicy(api_key=TOKEN)); listening beyond
+loopback (--host 0.0.0.0) implies it, unless --insecure-no-robot-token says otherwise.
+
+Limits: robot and upstream frames are decoded with bounded work (at most --max-frame-bytes, and
+limits on maps, arrays and items per frame); REST bodies have per-endpoint limits (413) and
+timeouts (408).
 
 Storage: SQLite at --db (default $SAFECONTRACT_DB, else $XDG_DATA_HOME/safecontract/safecontract.db,
-i.e. ~/.local/share/safecontract/safecontract.db): contracts with version history and the audit log.
+i.e. ~/.local/share/safecontract/safecontract.db): contracts with version history and the audit log,
+which keeps at most --audit-max-rows rows and --audit-max-age-days days (0 = unbounded). Sessions a
+killed proxy left open are closed (reason "restart") when a proxy starts on the database.
 """
 
 
@@ -56,10 +64,21 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="hold chunk length before any chunk was seen "
                         "(default %(default)s, or the upstream metadata's action_horizon)")
     p.add_argument("--token", metavar="T", help="API token (default: $SAFECONTRACT_TOKEN)")
-    p.add_argument("--require-robot-token", action="store_true", help="robots must send 'Authorization: Api-Key TOKEN'")
+    p.add_argument("--require-robot-token", action="store_true",
+                   help="robots must send 'Authorization: Api-Key TOKEN' (implied when --host is not loopback)")
+    p.add_argument("--insecure-no-robot-token", action="store_true",
+                   help="with --host beyond loopback, still serve robots that send no token")
     p.add_argument("--insecure-no-token", action="store_true",
                    help="allow POST/PUT/DELETE without a token (local development only)")
     p.add_argument("--db", metavar="PATH", help=f"SQLite database (default {default_db_path()})")
+    p.add_argument("--audit-max-rows", type=int, default=d("audit_max_rows"), metavar="N",
+                   help="audit rows kept, oldest deleted first (default %(default)s; 0 = unbounded)")
+    p.add_argument("--audit-max-age-days", type=float, default=d("audit_max_age_days"), metavar="D",
+                   help="audit rows older than this are deleted (default %(default)s; 0 = unbounded)")
+    p.add_argument("--max-frame-bytes", type=int, default=d("max_frame_bytes"), metavar="B",
+                   help="largest robot or upstream frame (default %(default)s)")
+    p.add_argument("--body-idle-timeout", type=float, default=d("body_idle_timeout"), metavar="S",
+                   help="a REST body that sends nothing for this long is refused with 408 (default %(default)s s)")
     p.add_argument("--log-level", default=d("log_level"), choices=["critical", "error", "warning", "info", "debug"])
     from safecontract.dashboard.cli_args import add_rerun_arguments
 
@@ -109,7 +128,12 @@ def run(args: argparse.Namespace) -> int:
             hold_horizon=args.hold_horizon,
             token=token,
             require_robot_token=args.require_robot_token,
+            insecure_no_robot_token=args.insecure_no_robot_token,
             insecure_no_token=args.insecure_no_token,
+            audit_max_rows=args.audit_max_rows,
+            audit_max_age_days=args.audit_max_age_days,
+            max_frame_bytes=args.max_frame_bytes,
+            body_idle_timeout=args.body_idle_timeout,
             db_path=args.db or default_db_path(),
             log_level=args.log_level,
         )

@@ -45,6 +45,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--save-demos", default=None, metavar="DIR",
                    help="also write the successful episodes as demos to DIR/demos.npz (calibration format; "
                    "the policy's raw actions when the proxy reports them)")
+    p.add_argument("--camera", action="store_true",
+                   help="send the robot's rendered camera frame with every chunk's observation (PushT: "
+                   "'observation.image', ALOHA: 'observation.images.top'), so the proxy's dashboard shows "
+                   "what the robot sees; rendered only for the observations the policy is asked with")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
 
@@ -61,7 +65,7 @@ def run(args: argparse.Namespace) -> int:
     out = args.out or f"runs/sim-{args.task}-seed{args.seed}"
     cfg = RunConfig(task=args.task, server=args.server, episodes=args.episodes, seed=args.seed, out=out,
                     exec_steps=args.exec_steps, proxy_api=args.proxy_api, workers=args.workers,
-                    api_key=args.api_key, proxy_token=args.proxy_token)
+                    api_key=args.api_key, proxy_token=args.proxy_token, camera=args.camera)
     try:
         records = run_episodes(cfg, progress=not args.no_progress)
     except ValueError as exc:

@@ -112,6 +112,7 @@ class SessionState:
     bounds_payload: dict[str, Any] | None = None
     monitors: list[str] = field(default_factory=list)
     has_camera: bool = False
+    has_state: bool = False
     last_image_wall: float = -math.inf
     buf: ChunkBuffer = field(default_factory=ChunkBuffer)
 

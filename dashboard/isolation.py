@@ -34,7 +34,8 @@ log = logging.getLogger("safecontract.dashboard")
 
 
 def with_bounds(ev: Event, sink: RerunSink) -> Event:
-    """session_start with ``contract_bounds`` from the sink's resolver (a new event; payloads are shared)."""
+    """session_start with ``contract_bounds`` and ``contract_dict`` from the sink's resolver (a new event;
+    payloads are shared)."""
     p = ev.payload
     resolver = sink.contract_resolver
     if ev.kind != "session_start" or resolver is None or "contract_bounds" in p or p.get("monitor_only"):
@@ -48,8 +49,9 @@ def with_bounds(ev: Event, sink: RerunSink) -> Event:
         return ev
     bounds = {"lower": c.lower.tolist(), "upper": c.upper.tolist(),
               "joint_names": list(c.joint_names) if c.joint_names else None}
-    # A new payload dict: published payloads are shared and must never be mutated.
-    return Event(ev.seq, ev.kind, ev.session_id, ev.time, {**p, "contract_bounds": bounds})
+    # A new payload dict: published payloads are shared and must never be mutated. The whole
+    # contract goes along for the session panel (panel.py): the child has no store to ask.
+    return Event(ev.seq, ev.kind, ev.session_id, ev.time, {**p, "contract_bounds": bounds, "contract_dict": c.to_dict()})
 
 
 class ChildProcess:

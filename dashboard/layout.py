@@ -13,6 +13,10 @@ Everything the sink logs lives under one subtree per proxy session::
     /sessions/{sid}/timing               Scalars [upstream_ms, guard_ms, total_ms], one row per chunk
     /sessions/{sid}/outcome              Scalars [success (0/1), coverage], one row per `outcome` event
     /sessions/{sid}/camera               Image, when a chunk event carries ``payload["image"]``
+    /sessions/{sid}/camera/{key}         EncodedImage (JPEG): camera frames of the robot's own observation
+                                         (``payload["observation_msgpack"]``, decoded by observation.py)
+    /sessions/{sid}/state                Scalars: the observation's state vector, at the chunk's first step
+    /sessions/{sid}/panel                TextDocument (markdown): contract, recommended monitors, alarm state
     /sessions/{sid}/log                  TextLog: session/episode lifecycle, violations, holds, faults, alarms
 
 Timelines: ``step`` (sequence, the session-global executed-step index: episode resets do not restart
@@ -93,6 +97,12 @@ class Paths:
         self.timing = f"{self.root}/timing"
         self.outcome = f"{self.root}/outcome"
         self.camera = f"{self.root}/camera"
+        self.state = f"{self.root}/state"
+        self.panel = f"{self.root}/panel"
+
+    def camera_key(self, key: str) -> str:
+        """A camera of the robot's observation (e.g. "observation.images.top")."""
+        return f"{self.camera}/{path_part(key)}"
 
     def action(self, label: str) -> str:
         return f"{self.root}/actions/{label}"

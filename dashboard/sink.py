@@ -316,6 +316,7 @@ class RerunSink:
             return
         try:
             self._translator.send_pending()
+            self._translator.maybe_send_blueprint(force=True)  # the last layout, however recent the previous
             rec.flush(timeout_sec=2.0)
         except Exception as exc:  # noqa: BLE001 (a dead viewer: flush times out; the file sinks are complete)
             log.warning("Rerun sink: flush incomplete at close: %s", exc)

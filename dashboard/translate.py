@@ -2,7 +2,8 @@
 
 ``EventTranslator.handle(event)`` maps one event (``session_start``, ``chunk``, ``violation``, ``hold``,
 ``fault``, ``alarm``, ``reset``, ``outcome``, ``session_end``; payloads documented in
-``proxy/service/events.py``) onto a session's entities, buffering rows in a ``ColumnWriter``;
+``proxy/service/events.py``) onto a session's entities, buffering rows in a ``ColumnWriter`` (the
+robot's observation, camera frames and state: ``observation.py``; the session panel: ``panel.py``);
 ``send_pending()`` sends the batch and ``maybe_send_blueprint()`` updates the viewer's tabs. It keeps
 the per-session step/chunk mapping across episode resets. It runs on the sink's worker only: in the
 sink's child process by default (``isolation.py``), never on the relay's event loop.
@@ -23,6 +24,8 @@ import numpy as np
 
 from safecontract.dashboard import layout as L
 from safecontract.dashboard.columns import ColumnWriter, SessionState, finite_or_nan, num, raw_array
+from safecontract.dashboard.observation import ObservationDecoder, log_observation
+from safecontract.dashboard.panel import PanelBook, send_panels
 from safecontract.proxy.service.events import Event
 
 if TYPE_CHECKING:
@@ -67,8 +70,10 @@ class EventTranslator:
         self._sessions: dict[str, SessionState] = {}
         self._skipped: OrderedDict[str, None] = OrderedDict()
         self._views: OrderedDict[str, SessionView] = OrderedDict()
-        self._blueprint_sig: tuple[Any, ...] | None = None
+        self._blueprint: Any = None  # blueprint.BlueprintSender, made on first use (imports rerun.blueprint)
         self._ended: list[SessionState] = []
+        self.panels = PanelBook()  # panel.py: contract, recommended monitors, alarm state per session
+        self.observations = ObservationDecoder()  # observation.py: the robot's camera frames and state
 
     def send_pending(self) -> None:
         """Send everything buffered: each session's chunk columns, then the per-entity rows."""
@@ -79,6 +84,7 @@ class EventTranslator:
             self.writer.send_chunks(st)
         self._ended = []
         self.writer.send_rows(rows)
+        send_panels(self.writer.rec, self.panels)
 
     def _text(self, st: SessionState, step: int, chunk: int, wall: float, level: str, text: str) -> None:
         self.writer.text(st.paths.log, step, chunk, wall, level, text)
@@ -181,6 +187,10 @@ class EventTranslator:
         if st.monitor_only:
             self._text(st, step, chunk, ev.time, _LEVEL_WARN, "monitor-only: actions are NOT bounded or rate-limited")
         self._lane(st, "episode", step, chunk, ev.time)
+        resolved = (self.contract_resolver(st.contract, st.contract_version)
+                    if self.contract_resolver is not None and st.contract is not None else None)
+        self.panels.start(st.sid, p, None if st.monitor_only or not st.contract else resolved or self.contract,
+                          (step, chunk, ev.time))
 
     def _on_chunk(self, st: SessionState, ev: Event, p: dict[str, Any]) -> None:
         import rerun as rr
@@ -249,6 +259,9 @@ class EventTranslator:
             rec.set_time(L.TIMELINE_WALL, timestamp=wall)
             rec.log(st.paths.camera, rr.Image(image))
 
+        self.panels.chunk(st.sid, rep)
+        if p.get("observation_msgpack") is not None:  # what the robot saw at the chunk's first step
+            log_observation(self.writer, self.observations, st, p["observation_msgpack"], g_start, g_chunk, wall)
         self._update_view(st)
 
     def _on_violation(self, st: SessionState, ev: Event, p: dict[str, Any]) -> None:
@@ -309,6 +322,7 @@ class EventTranslator:
         else:
             step, chunk = self._chunk_pos(st, p.get("chunk"))
         self._lane(st, "alarm", step, chunk, ev.time)
+        self.panels.alarm(st.sid, (step, chunk, ev.time))
         det = p.get("detector") or {}
         detail = ""
         if det:
@@ -338,6 +352,7 @@ class EventTranslator:
         self.writer.style(st.paths.outcome, lambda: rr.SeriesPoints(
             names=list(L.OUTCOME_SERIES), markers=["square", "circle"], marker_sizes=[6.0, 6.0]))
         self.writer.add(st.paths.outcome, step, chunk, ev.time, np.array([1.0 if success else 0.0, coverage]))
+        self.panels.outcome(st.sid, success, (step, chunk, ev.time))
         self._text(
             st, step, chunk, ev.time, _LEVEL_INFO if success else _LEVEL_WARN,
             f"episode {p.get('episode', st.episode)} outcome: {'SUCCESS' if success else 'FAILURE'} "
@@ -346,6 +361,7 @@ class EventTranslator:
 
     def _on_session_end(self, st: SessionState, ev: Event, p: dict[str, Any]) -> None:
         step, chunk = st.cursor()
+        self.panels.end(st.sid, str(p.get("reason")), (step, chunk, ev.time))
         self._text(
             st, step, chunk, ev.time, _LEVEL_WARN if p.get("faulted") else _LEVEL_INFO,
             f"session end: {p.get('reason')}; chunks={p.get('chunks')} holds={p.get('holds')} "
@@ -367,18 +383,15 @@ class EventTranslator:
         view.action_labels = list(st.labels)
         view.monitor_names = list(st.monitors)
         view.has_camera = st.has_camera
+        view.has_state = st.has_state
 
-    def maybe_send_blueprint(self) -> None:
-        """Send the blueprint (one tab per recent session) when the set of views changed."""
-        from safecontract.dashboard.blueprint import build_blueprint
+    def maybe_send_blueprint(self, *, force: bool = False) -> None:
+        """Send the blueprint (one tab per recent session) when the views changed (rate-limited: blueprint.py)."""
+        from safecontract.dashboard.blueprint import BlueprintSender
 
-        sig = tuple((v.session_id, tuple(v.action_labels), tuple(v.monitor_names), v.has_camera)
-                    for v in self._views.values())
-        rec = self.writer.rec
-        if sig == self._blueprint_sig or rec is None:
-            return
-        self._blueprint_sig = sig
-        rec.send_blueprint(build_blueprint(list(self._views.values())), make_active=True, make_default=True)
+        if self._blueprint is None:
+            self._blueprint = BlueprintSender()
+        self._blueprint.maybe_send(self.writer.rec, list(self._views.values()), force=force)
 
 
 __all__ = ["MAX_BLUEPRINT_TABS", "EventTranslator"]

@@ -55,6 +55,8 @@ services:
       - ${SAFECONTRACT_CONTRACT:-/data/pusht-contract.json}
       - --db
       - /data/safecontract.db
+      # As in compose.yaml (robots without a token; see there).
+      - --insecure-no-robot-token
       - --rerun
       - save
       - /recordings/${SAFECONTRACT_RUN:-pusht}.rrd

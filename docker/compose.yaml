@@ -123,6 +123,10 @@ services:
       - ${SAFECONTRACT_CONTRACT:-/data/pusht-contract.json}
       - --db
       - /data/safecontract.db
+      # Inside the container the proxy listens on 0.0.0.0, which makes robots need the token; the
+      # sim robot sends none and the port is published on 127.0.0.1 unless SAFECONTRACT_BIND says
+      # otherwise. Exposing it to a network? Remove this line and give robots api_key=TOKEN.
+      - --insecure-no-robot-token
       - --rerun
       - save
       - /recordings/${SAFECONTRACT_RUN:-pusht}.rrd

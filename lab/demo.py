@@ -1,18 +1,21 @@
-"""`safecontract demo`: the main job, end to end, on embedded defaults.
+"""`safecontract demo`: the main job, end to end, on embedded defaults, in about a minute and a half.
 
-1. records PushT demonstrations with the scripted expert (cached after the first run);
-2. starts a policy server (serving every fault profile by URL path) and the safety proxy as local
-   processes on free loopback ports;
+1. records the task's expert demonstrations in-process (cached after the first run);
+2. starts a policy server (serving every failure source by URL path, its policies in one worker
+   process per ``--workers``, so the CPU-bound scripted expert plans on every core) and the safety
+   proxy, as local processes on free loopback ports;
 3. calibrates a contract through the proxy's REST endpoint and prints the calibration report;
-4. runs seeded episodes of every profile through the proxy with the real openpi client (live
-   progress bar);
-5. posts the labelled episodes to `POST /v1/monitors/select` and prints, per profile, success,
-   violations by kind, holds, alarms and the monitor ranking;
-6. writes everything to a run folder and stops every process, also on Ctrl-C.
+4. runs seeded episodes of every source through the proxy with the real openpi client; the robot
+   sends its rendered camera frame with each chunk's observation, so the recording shows what the
+   robot saw beside the raw and enforced actions;
+5. ranks the monitors per source through ``POST /v1/monitors/select`` (whole episodes, and their first
+   ``PREFIX_STEPS`` steps: the length-free check), and prints the finding, one reading per signature,
+   the length-confound check and the trust numbers (``lab/demo_summary.py``);
+6. writes everything to a run folder (summary.json, the AUROC heat map, rerun.rrd, the episodes) and
+   stops every process, also on Ctrl-C.
 
-The fault profiles are **synthetic** transformations of the expert's chunks (sim_server/policies/faults.py),
-chosen so the demo shows successes and failures of different kinds; none of them is a model of a real
-policy architecture.
+The sources (``lab/demo_sources.py``) are learned LeRobot checkpoints when at least two are found on
+disk, otherwise **synthetic** fault profiles of the scripted expert; the demo says which.
 """
 
 from __future__ import annotations
@@ -20,33 +23,44 @@ from __future__ import annotations
 import json
 import os
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from safecontract.lab.demo_sources import TASK_PROFILES, Sources, resolve_sources
 from safecontract.lab.demos import DEFAULT_DEMOS
 from safecontract.wire.json_safe import json_safe
 
-#: Default synthetic fault profiles of the demo per task (spec -> what it imitates).
-TASK_PROFILES: dict[str, dict[str, str]] = {
-    "pusht": {
-        "pusht-expert+noise:sigma=4": "jittery actions (i.i.d. Gaussian noise, 4 px)",
-        "pusht-expert+stall": "smooth but stuck (random freezes)",
-    },
-    "aloha-transfer-cube": {
-        "aloha-expert": "the scripted expert, unchanged",
-        "aloha-expert+noise:sigma=0.03": "jittery joint targets (0.03 rad noise)",
-    },
-    "aloha-insertion": {
-        "aloha-expert": "the scripted expert, unchanged",
-        "aloha-expert+noise:sigma=0.03": "jittery joint targets (0.03 rad noise)",
-    },
-}
 DEFAULT_PROFILES = TASK_PROFILES["pusht"]
-CONTRACT_NAME = "pusht-demo"
+#: Episodes per source: with the synthetic PushT defaults, at least 5 successes and 5 failures each.
+DEFAULT_EPISODES = 20
+#: The length-free check ranks the monitors on every episode's first PREFIX_STEPS steps (the
+#: scripted PushT expert needs >= 80 steps, so every episode is still running at 50).
+PREFIX_STEPS = 50
+BOOTSTRAP = {"resamples": 2000, "seed": 0}
+
+
+@dataclass
+class DemoOptions:
+    out: Path | None = None
+    task: str = "pusht"
+    episodes: int = DEFAULT_EPISODES
+    seed: int = 0
+    profiles: list[str] | None = None  # None: resolve_sources (learned checkpoints, else synthetic profiles)
+    demo_episodes: int = DEFAULT_DEMOS  # enough held-out episodes for the alarm's beta (lab/demos.py)
+    demo_seed: int = 10_000
+    workers: int = 2
+    mode: str = "clip"
+    alpha: float = 0.05  # soft tier (monitored): the alpha-conformal box
+    beta: float = 0.05  # alarm budget: P(a nominal episode alarms) <= beta
+    policy_server: str | None = None  # use a running policy server instead of starting one
+    rerun: list[str] = field(default_factory=lambda: ["save"])
+    camera: bool = True  # the robot sends its rendered frames (recorded in rerun.rrd)
+    cache_dir: Path | None = None
+    quiet: bool = False
 
 
 def task_envelope(task: str) -> dict[str, Any]:
@@ -59,25 +73,6 @@ def task_envelope(task: str) -> dict[str, Any]:
             "source": prof["source"], "state_key": prof.get("state_key")}
 
 
-@dataclass
-class DemoOptions:
-    out: Path | None = None
-    task: str = "pusht"
-    episodes: int = 12
-    seed: int = 0
-    profiles: list[str] = field(default_factory=lambda: list(DEFAULT_PROFILES))
-    demo_episodes: int = DEFAULT_DEMOS  # enough held-out episodes for the alarm's beta (lab/demos.py)
-    demo_seed: int = 10_000
-    workers: int = 2
-    mode: str = "clip"
-    alpha: float = 0.05  # soft tier (monitored): the alpha-conformal box
-    beta: float = 0.05  # alarm budget: P(a nominal episode alarms) <= beta
-    policy_server: str | None = None  # use a running policy server instead of starting one
-    rerun: list[str] = field(default_factory=lambda: ["save"])
-    cache_dir: Path | None = None
-    quiet: bool = False
-
-
 def cache_dir(opts: DemoOptions) -> Path:
     if opts.cache_dir is not None:
         return Path(opts.cache_dir)
@@ -85,7 +80,7 @@ def cache_dir(opts: DemoOptions) -> Path:
     return Path(base) / "safecontract"
 
 
-def demonstrations(opts: DemoOptions, say) -> tuple[list[np.ndarray], Path, bool]:
+def demonstrations(opts: DemoOptions, say: Callable[[str], None]) -> tuple[list[np.ndarray], Path, bool]:
     """Expert demos for calibration: loaded from the cache, or recorded (and cached) now."""
     from safecontract.formats import load_episodes
     from safecontract.lab.demos import record_demos
@@ -104,41 +99,10 @@ def _slug(spec: str) -> str:
     return "".join(c if c.isalnum() or c in "-_." else "_" for c in spec)
 
 
-def run_demo(opts: DemoOptions) -> int:
-    from safecontract.clients.runfolder import select_body_from_run, summarize
-    from safecontract.clients.runner import RunConfig, run
-    from safecontract.lab.demos import calibration_payload, min_alarm_episodes
-    from safecontract.lab.stack import LocalStack, ProxySpec
-    from safecontract.proxy.calibrate import CalibrationReport
-    from safecontract.proxy.select import format_ranking_table
-    from safecontract.wire.msgpack_numpy import packb
-
-    t_start = time.perf_counter()
-    out = Path(opts.out or Path("runs") / time.strftime("demo-%Y%m%d-%H%M%S")).resolve()
-    out.mkdir(parents=True, exist_ok=True)
-
-    def say(msg: str = "") -> None:
-        if not opts.quiet:
-            print(msg, flush=True)
-
-    contract_name = f"{opts.task}-demo"
-    known = TASK_PROFILES.get(opts.task, {})
-    say(f"SafeContract demo ({opts.task}) -> {out}")
-    say("profiles (synthetic fault profiles of the scripted expert, not real architectures):")
-    for spec in opts.profiles:
-        say(f"  {spec:<34} {known.get(spec, '')}")
-
-    # 1. demonstrations
-    episodes, demo_path, cached = demonstrations(opts, say)
-    say(f"demonstrations: {len(episodes)} episodes, {sum(len(e) for e in episodes):,} frames "
-        f"({'cached' if cached else 'recorded'}: {demo_path})")
-    if len(episodes) < min_alarm_episodes(opts.beta):
-        say(f"WARNING: {len(episodes)} demonstrations are fewer than the {min_alarm_episodes(opts.beta)} episodes "
-            f"the alarm guarantee at beta={opts.beta:g} needs; raise --demos")
-
-    # 2. services
+def rerun_args(outputs: Sequence[str], out: Path) -> list[str]:
+    """The proxy's --rerun options for the demo's outputs (save[=FILE], web, spawn, connect[=URL], off)."""
     extra: list[str] = []
-    for item in opts.rerun:
+    for item in outputs:
         kind, _, arg = item.partition("=")
         if kind == "off":
             continue
@@ -150,13 +114,89 @@ def run_demo(opts: DemoOptions) -> int:
             extra += ["--rerun", "connect", *([arg] if arg else [])]
         else:
             raise ValueError(f"unknown --rerun output {item!r} (save[=FILE], web, spawn, connect[=URL], off)")
-    proxies = {opts.mode: ProxySpec(mode=opts.mode, contract=contract_name, extra_args=tuple(extra))}
+    return extra
+
+
+def _rank(stack: Any, mode: str, episodes: list[dict[str, Any]], monitor_config: Any) -> dict[str, Any]:
+    """POST /v1/monitors/select; {"error": why} when it refuses (e.g. too few of one outcome)."""
+    body = {"episodes": episodes, "bootstrap": BOOTSTRAP, **({"config": monitor_config} if monitor_config else {})}
+    try:
+        return stack.request(mode, "POST", "/v1/monitors/select", body)
+    except Exception as exc:  # noqa: BLE001 - a refused ranking is reported, the demo goes on
+        return {"error": str(exc)}
+
+
+def analyse_source(stack: Any, mode: str, run_dir: Path, episodes: int, monitor_config: Any) -> dict[str, Any]:
+    """Ranking (whole episodes and their first PREFIX_STEPS steps) and trust numbers of one source's run."""
+    from safecontract.lab.experiment.alarms import trust_summary
+    from safecontract.lab.experiment.analysis import body_episodes, finished
+
+    eps = finished(run_dir, episodes)
+    entry: dict[str, Any] = {"trust": trust_summary(eps)}
+    for key, prefix in (("selection", None), ("prefix_selection", PREFIX_STEPS)):
+        ranked = _rank(stack, mode, body_episodes(eps, prefix), monitor_config)
+        if "error" in ranked:
+            entry["selection_error" if prefix is None else "prefix_error"] = ranked["error"]
+        else:
+            entry[key] = ranked
+    return entry
+
+
+def run_demo(opts: DemoOptions) -> int:
+    from safecontract.clients.runfolder import summarize
+    from safecontract.clients.runner import RunConfig, run
+    from safecontract.lab.demo_summary import format_demo_summary, short_error
+    from safecontract.lab.demos import calibration_payload, min_alarm_episodes
+    from safecontract.lab.heatmap import write_auroc_heatmap
+    from safecontract.lab.stack import LocalStack, ProxySpec
+    from safecontract.proxy.calibrate import CalibrationReport
+    from safecontract.proxy.select import format_ranking_table
+    from safecontract.wire.msgpack_numpy import packb
+
+    t_start = time.perf_counter()
+    timings: dict[str, float] = {}
+    out = Path(opts.out or Path("runs") / time.strftime("demo-%Y%m%d-%H%M%S")).resolve()
+    out.mkdir(parents=True, exist_ok=True)
+
+    def say(msg: str = "") -> None:
+        if not opts.quiet:
+            print(msg, flush=True)
+
+    def lap(name: str, t0: float) -> None:
+        timings[name] = round(time.perf_counter() - t0, 2)
+
+    contract_name = f"{opts.task}-demo"
+    sources: Sources = resolve_sources(opts.task, [opts.policy_server] if opts.policy_server else opts.profiles)
+    say(f"SafeContract demo ({opts.task}) -> {out}")
+    say(sources.headline())
+    for spec in sources.specs:
+        say(f"  {spec:<40} {sources.descriptions.get(spec, '')}")
+
+    # 1. demonstrations
+    t0 = time.perf_counter()
+    episodes, demo_path, cached = demonstrations(opts, say)
+    lap("demonstrations_s", t0)
+    say(f"demonstrations: {len(episodes)} episodes, {sum(len(e) for e in episodes):,} frames "
+        f"({'cached' if cached else 'recorded'}: {demo_path})")
+    if len(episodes) < min_alarm_episodes(opts.beta):
+        say(f"WARNING: {len(episodes)} demonstrations are fewer than the {min_alarm_episodes(opts.beta)} episodes "
+            f"the alarm guarantee at beta={opts.beta:g} needs; raise --demos")
+
+    # 2. services: the policy server hosts its policies in `workers` processes (one core each)
+    t0 = time.perf_counter()
+    proxies = {opts.mode: ProxySpec(mode=opts.mode, contract=contract_name,
+                                    extra_args=tuple(rerun_args(opts.rerun, out)))}
     if opts.policy_server:
         stack = LocalStack(out, upstream=opts.policy_server, proxies=proxies)
     else:
-        stack = LocalStack(out, policies=opts.profiles, proxies=proxies)
-    results: dict[str, Any] = {"options": json_safe(asdict(opts)), "profiles": {}}
+        stack = LocalStack(out, policies=list(sources.specs), proxies=proxies,
+                           policy_args=("--processes", str(opts.workers)) if opts.workers > 1 else ())
+    results: dict[str, Any] = {"options": json_safe(asdict(opts)), "prefix_steps": PREFIX_STEPS,
+                               "sources": {"kind": sources.kind, "headline": sources.headline(),
+                                           "descriptions": sources.descriptions},
+                               "profiles": {}}
     with stack:
+        lap("services_start_s", t0)
         say(f"policy server: {stack.upstream}   proxy: {stack.api(opts.mode)} (mode {opts.mode})   "
             f"logs: {stack.log_dir}")
         if any(r.partition("=")[0] == "web" for r in opts.rerun):
@@ -164,6 +204,7 @@ def run_demo(opts: DemoOptions) -> int:
             say(f"live Rerun viewer: {web or 'see ' + str(stack.log_dir / f'proxy-{opts.mode}.log')}")
 
         # 3. calibrate through the proxy's REST endpoint (msgpack-numpy: no giant JSON)
+        t0 = time.perf_counter()
         envelope = task_envelope(opts.task)
         body = packb(calibration_payload(opts.task, episodes, alpha=opts.alpha, beta=opts.beta, seed=0))
         answer = stack.request(opts.mode, "POST", f"/v1/contracts/{contract_name}/calibrate", body,
@@ -171,54 +212,49 @@ def run_demo(opts: DemoOptions) -> int:
         report = CalibrationReport.from_dict(answer["report"])
         # Offline selection must score episodes with the same thresholds the proxy monitored with.
         monitor_config = (answer["contract"].get("metadata") or {}).get("monitors")
+        results["alarm"] = answer["contract"].get("alarm")
         (out / "contract.json").write_text(json.dumps(answer["contract"], indent=2))
         (out / "calibration.json").write_text(json.dumps(answer["report"], indent=2))
+        lap("calibration_s", t0)
         say(f"\n== calibration (POST /v1/contracts/{contract_name}/calibrate; envelope: {envelope['source']}; "
             f"state_key: {envelope['state_key']}) ==")
         say(report.format_table())
 
-        # 4. episodes through the proxy
-        for spec in opts.profiles:
+        # 4. episodes through the proxy; 5. rankings and trust numbers per source
+        t_runs = time.perf_counter()
+        for spec in sources.specs:
+            t0 = time.perf_counter()
             run_dir = out / "episodes" / _slug(spec)
             say(f"\n== {spec}: {opts.episodes} episodes through the proxy ==")
             cfg = RunConfig(task=opts.task, server=stack.robot_url(spec, proxy=opts.mode), episodes=opts.episodes,
                             seed=opts.seed, out=str(run_dir), proxy_api=stack.api(opts.mode), workers=opts.workers,
-                            proxy_token=stack.token)
+                            proxy_token=stack.token, camera=opts.camera)
             records = run(cfg, progress=not opts.quiet)
-            summary = summarize(records)
-            entry: dict[str, Any] = {"run_dir": str(run_dir), "summary": summary}
-            # 5. monitor selection through the proxy's REST endpoint
-            try:
-                sel_body = select_body_from_run(run_dir, config=monitor_config)
-                entry["selection"] = stack.request(opts.mode, "POST", "/v1/monitors/select", sel_body)
-            except Exception as exc:  # noqa: BLE001 (too few successes/failures for AUROC: say so, keep going)
-                entry["selection_error"] = str(exc)
+            entry: dict[str, Any] = {"run_dir": str(run_dir), "summary": summarize(records),
+                                     "description": sources.descriptions.get(spec, "")}
+            entry.update(analyse_source(stack, opts.mode, run_dir, opts.episodes, monitor_config))
+            entry["wall_s"] = round(time.perf_counter() - t0, 2)
             results["profiles"][spec] = entry
-
-        # All profiles pooled: more episodes of both classes than any single profile has.
-        pooled: list[dict[str, Any]] = []
-        for entry in results["profiles"].values():
-            try:
-                pooled += select_body_from_run(entry["run_dir"], config=monitor_config)["episodes"]
-            except ValueError:
-                pass
-        try:
-            results["pooled_selection"] = stack.request(
-                opts.mode, "POST", "/v1/monitors/select",
-                {"episodes": pooled, "bootstrap": {"resamples": 2000, "seed": 0},
-                 **({"config": monitor_config} if monitor_config else {})})
-        except Exception as exc:  # noqa: BLE001 (the pooled ranking is optional: say why, keep going)
-            results["pooled_selection_error"] = str(exc)
-
+        lap("episodes_and_ranking_s", t_runs)
         sessions = stack.request(opts.mode, "GET", "/v1/sessions")
         results["sessions"] = len(sessions.get("sessions", sessions)) if isinstance(sessions, dict) else len(sessions)
+        t0 = time.perf_counter()
+    lap("services_stop_s", t0)
 
-    results["wall_s"] = time.perf_counter() - t_start
+    rows = [(spec, e.get("selection") or {"error": short_error(e.get("selection_error"))})
+            for spec, e in results["profiles"].items()]
+    heatmap = write_auroc_heatmap(rows, out / "fig_auroc_heatmap.png",
+                                  title=f"Monitor AUROC per failure source ({sources.kind} sources, {opts.task})")
+    results["heatmap"] = str(heatmap)
+    results["timings"] = timings
+    results["wall_s"] = round(time.perf_counter() - t_start, 2)
     (out / "summary.json").write_text(json.dumps(json_safe(results), indent=2))
     say(format_demo_summary(results, format_ranking_table))
     say(f"\nrun folder: {out}")
+    say(f"heat map:   {heatmap}")
     if (out / "rerun.rrd").exists():
         say(f"recording:  {out / 'rerun.rrd'}   (open with: rerun {out / 'rerun.rrd'})")
+    say("timings: " + ", ".join(f"{k.removesuffix('_s')} {v:.0f} s" for k, v in timings.items()))
     say(f"demo finished in {results['wall_s']:.0f} s")
     return 0
 
@@ -237,45 +273,5 @@ def _viewer_url(log_path: Path, wait_s: float = 10.0) -> str | None:
     return None
 
 
-def format_demo_summary(results: dict[str, Any], format_ranking_table) -> str:
-    from safecontract.proxy.stats import wilson_ci
-
-    lines = ["", "== summary (synthetic fault profiles of the scripted expert) =="]
-    header = (f"{'profile':<34} {'success':>9} {'95% CI':>13} {'steps':>6}  {'violations by kind':<34} "
-              f"{'holds':>5} {'alarms':>6}")
-    lines += [header, "-" * len(header)]
-    for spec, entry in results["profiles"].items():
-        s = entry["summary"]
-        n, k = int(s.get("episodes", 0)), int(s.get("successes", 0))
-        lo, hi = wilson_ci(k, n) if n else (float("nan"), float("nan"))
-        kinds = s.get("violations") or {}
-        viol = ", ".join(f"{kk} {vv:,}" for kk, vv in sorted(kinds.items())) or "none"
-        lines.append(f"{spec:<34} {k:>3}/{n:<5} [{lo:.2f}, {hi:.2f}] {(s.get('mean_steps') or float('nan')):>6.0f}  "
-                     f"{viol:<34} {int(s.get('holds', 0)):>5} {int(s.get('alarms', 0)):>6}")
-    for spec, entry in results["profiles"].items():
-        lines.append(f"\n-- monitor ranking for {spec} (AUROC for predicting failure, 95% bootstrap CI) --")
-        if "selection" in entry:
-            lines.append(format_ranking_table(entry["selection"]))
-        else:
-            lines.append(f"not available: {_short_error(entry.get('selection_error'))}")
-    lines.append("\n-- monitor ranking, all profiles pooled --")
-    if "pooled_selection" in results:
-        lines.append(format_ranking_table(results["pooled_selection"]))
-    else:
-        lines.append(f"not available: {_short_error(results.get('pooled_selection_error'))}")
-    return "\n".join(lines)
-
-
-def _short_error(err: str | None) -> str:
-    """The human part of a REST error ("HTTP 422: {"detail": "..."}" -> the detail)."""
-    if not err:
-        return "unknown error"
-    if "{" in err:
-        try:
-            return str(json.loads(err[err.index("{"):]).get("detail", err))
-        except (ValueError, AttributeError):
-            pass
-    return err
-
-
-__all__: Sequence[str] = ("DEFAULT_PROFILES", "TASK_PROFILES", "DemoOptions", "run_demo", "task_envelope")
+__all__: Sequence[str] = ("DEFAULT_EPISODES", "DEFAULT_PROFILES", "PREFIX_STEPS", "TASK_PROFILES", "DemoOptions",
+                          "analyse_source", "run_demo", "task_envelope")

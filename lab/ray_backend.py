@@ -67,7 +67,8 @@ def _episode(cfg_dict: dict[str, Any], index: int) -> tuple[dict[str, Any], byte
     with tempfile.TemporaryDirectory(prefix="safecontract-ray-") as tmp:
         rec, task = run_episode(_TASKS.get(key), normalize_ws_url(cfg.server), index, cfg.seed + index,
                                 exec_steps=cfg.exec_steps, out_dir=Path(tmp), proxy_api=cfg.proxy_api,
-                                api_key=cfg.api_key, proxy_token=cfg.proxy_token, task_factory=factory)
+                                api_key=cfg.api_key, proxy_token=cfg.proxy_token, task_factory=factory,
+                                camera=cfg.camera)
         if task is not None:
             _TASKS[key] = task
         data = (Path(tmp) / rec["npz"]).read_bytes()

@@ -225,7 +225,7 @@ def render_table(results: dict[str, Any]) -> str:
 
 
 def write_figures(results: dict[str, Any], out: str | Path) -> list[Path]:
-    """fig_auroc.png and fig_violations.png under `out`; returns the paths written."""
+    """fig_auroc.png, fig_auroc_heatmap.png and fig_violations.png under `out`; returns the paths written."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -268,6 +268,12 @@ def write_figures(results: dict[str, Any], out: str | Path) -> list[Path]:
     fig.savefig(p, dpi=120)
     plt.close(fig)
     paths.append(p)
+    # The same numbers as a (policy x monitor) heat map: which monitor each source lights up.
+    from safecontract.lab.heatmap import write_auroc_heatmap
+
+    paths.append(write_auroc_heatmap([(pols[s]["label"], pols[s]["selection"]) for s in specs],
+                                     out / "fig_auroc_heatmap.png", metrics=metrics,
+                                     title="Monitor AUROC per policy (condition none, raw actions)"))
 
     conds = list(next(iter(pols.values()))["conditions"]) if pols else []
     kinds = sorted({k for s in specs for c in pols[s]["conditions"].values() for k in c["violations"]})

@@ -6,12 +6,13 @@ can ride along an openpi response without breaking ``ActionChunkBroker``.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
-from safecontract.proxy.violations import Violation
+from safecontract.proxy.violations import Violation, ViolationTable
 
 __all__ = ["WIRE_VIOLATION_LIMIT", "ChunkReport", "json_float"]
 
@@ -34,7 +35,7 @@ class ChunkReport:
     hold_reason: str | None
     modified_steps: int
     max_correction: float
-    violations: list[Violation]
+    violations: Sequence[Violation]  # a ViolationTable (columns) from the guard; any sequence of records works
     violation_counts: dict[str, int]
     monitors: dict[str, float]
     p_values: list[float]
@@ -50,7 +51,9 @@ class ChunkReport:
     soft_exceedances: dict[str, int] = field(default_factory=dict)
 
     def to_dict(self) -> dict[str, Any]:
-        shown = self.violations[:WIRE_VIOLATION_LIMIT]
+        v = self.violations
+        shown = v.to_dicts(WIRE_VIOLATION_LIMIT) if isinstance(v, ViolationTable) else [
+            r.to_dict() for r in v[:WIRE_VIOLATION_LIMIT]]
         return {
             "chunk": self.chunk,
             "step_start": self.step_start,
@@ -64,7 +67,7 @@ class ChunkReport:
             "max_correction": json_float(self.max_correction),
             "n_violations": len(self.violations),
             "violation_counts": dict(self.violation_counts),
-            "violations": [v.to_dict() for v in shown],
+            "violations": shown,
             "violations_truncated": max(0, len(self.violations) - len(shown)),
             "unexecuted_violations": self.unexecuted_violations,
             "monitors": {k: json_float(v) for k, v in self.monitors.items()},

@@ -36,6 +36,7 @@ then uses the per-frame computed-ARL detector, as v1 did), and the notice is kep
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -281,7 +282,9 @@ class Contract:
         metadata = d.get("metadata")
         if metadata is not None and not isinstance(metadata, Mapping):
             raise ValueError("contract metadata must be an object")
-        contract = cls(
+        # The hard tier first, so its errors are reported as such (also for a converted v1 document,
+        # whose soft tier is a copy of it); then the soft tier, the state key and the alarm.
+        hard = cls(
             lower=d["lower"],
             upper=d["upper"],
             max_delta=d["max_delta"],
@@ -290,6 +293,9 @@ class Contract:
             joint_names=tuple(names) if names is not None else None,
             name=d.get("name", "contract"),
             metadata=metadata or {},
+        )
+        contract = dataclasses.replace(
+            hard,
             soft=None if d.get("soft") is None else SoftTier.from_dict(d["soft"]),
             state_key=d.get("state_key"),
             alarm=None if d.get("alarm") is None else AlarmCalibration.from_dict(d["alarm"]),

@@ -133,6 +133,19 @@ class SoftTier:
     def dim(self) -> int:
         return int(self.lower.shape[0])
 
+    def exceedances(self, tail: np.ndarray, steps: np.ndarray) -> dict[str, int]:
+        """Steps (K, D) beyond this tier, per kind (bounds, velocity, acceleration; kinds with 0 are
+        left out); ``tail``: the (<= 2, D) steps before them (differences across chunk boundaries)."""
+        k = steps.shape[0]
+        ext = np.concatenate((tail, steps)) if tail.size and tail.shape[1:] == steps.shape[1:] else steps
+        out = {"bounds": int(((steps < self.lower) | (steps > self.upper)).any(axis=1).sum())}
+        d1 = np.diff(ext, axis=0)
+        out["velocity"] = int((np.abs(d1[max(0, d1.shape[0] - k):]) > self.max_delta).any(axis=1).sum())
+        if self.max_accel is not None and ext.shape[0] >= 3:
+            d2 = np.diff(ext, n=2, axis=0)
+            out["acceleration"] = int((np.abs(d2[max(0, d2.shape[0] - k):]) > self.max_accel).any(axis=1).sum())
+        return {kind: n for kind, n in out.items() if n}
+
     def to_dict(self) -> dict[str, Any]:
         """JSON-safe (``null`` in a rate limit = none; ``conformal`` = the scorer's dict or null)."""
         return {

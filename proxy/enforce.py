@@ -59,7 +59,7 @@ import numpy as np
 from safecontract.proxy.contract import Contract
 from safecontract.proxy.enforce_kernels import Limits, clip_chunk, scale_chunk
 from safecontract.proxy.modes import MODES, check_mode
-from safecontract.proxy.violations import KIND_ORDER, KINDS, Violation, detect_violations, make_violation, quick_ok
+from safecontract.proxy.violations import KINDS, Violation, ViolationTable, detect_violations, quick_ok
 
 __all__ = ["KINDS", "MODES", "EnforceResult", "Enforcer", "NoSafeActionError", "Violation"]
 
@@ -78,12 +78,13 @@ class EnforceResult:
     ``actions``: (H, D) enforced chunk; dtype = the input's float dtype (float64 for integer input,
     and for the pathological case of a contract with a pinned joint not representable in that dtype).
     ``violations``: of the RAW chunk (all H steps, executed or not) against the hard tier, with the
-    carried predecessors for the first steps; sorted by (index, joint, kind).
+    carried predecessors for the first steps; sorted by (index, joint, kind); a column table
+    (``ViolationTable``, a ``Sequence[Violation]``).
     ``modified``: (H,) bool, step changed by enforcement. ``held``: the chunk was replaced by a hold.
     """
 
     actions: np.ndarray
-    violations: list[Violation]
+    violations: ViolationTable
     modified: np.ndarray
     held: bool
     hold_reason: str | None = None
@@ -97,7 +98,7 @@ class _ChunkContext:
     raw: np.ndarray                 # (H, D) float64 view/copy of it
     hist: np.ndarray                # (<= 3, D) carried executed actions, oldest first
     lim: Limits                     # limits for the output dtype
-    violations: list[Violation]     # of the raw chunk, sorted
+    violations: ViolationTable      # of the raw chunk, sorted
     out_dtype: np.dtype
     hold_target: np.ndarray | None  # robot position for a first-chunk hold, if known
 
@@ -225,20 +226,20 @@ class Enforcer:
         if quick_ok(raw, hist, lim, self.contract.max_jerk, self._scratch):  # False for NaN/Inf too
             # Compliant (the common case): a bit-identical copy, no records, no per-step work.
             self._last_horizon = raw.shape[0]
-            return self._finish(np.array(arr, dtype=out_dtype, copy=True, order="C"), raw, [], False, None,
-                                unchanged=True)
+            return self._finish(np.array(arr, dtype=out_dtype, copy=True, order="C"), raw, ViolationTable.empty(),
+                                False, None, unchanged=True)
         if not np.isfinite(raw).all():
             return self._non_finite(raw, lim, chunk_index, step_start, hold_target)
         self._last_horizon = raw.shape[0]
         violations = detect_violations(raw, hist, lim, self.contract.max_jerk, chunk_index, step_start)
-        if not violations:
+        if not len(violations):
             # Unchanged values keep the input dtype even when lim.out_dtype fell back to float64.
             return self._finish(np.array(arr, dtype=out_dtype, copy=True, order="C"), raw, violations, False, None,
                                 unchanged=True)
         return self._handler(self, _ChunkContext(arr, raw, hist, lim, violations, out_dtype, hold_target))
 
     # ------------------------------------------------------------------ internals
-    def _finish(self, out: np.ndarray, raw: np.ndarray | None, violations: list[Violation], held: bool,
+    def _finish(self, out: np.ndarray, raw: np.ndarray | None, violations: ViolationTable, held: bool,
                 reason: str | None, unchanged: bool = False) -> EnforceResult:
         H = len(out)
         if unchanged:
@@ -254,7 +255,7 @@ class Enforcer:
             self._hist = np.concatenate([self._hist, out[:k].astype(np.float64)])[-3:]
         return EnforceResult(out, violations, modified, held, reason)
 
-    def _hold(self, horizon: int, lim: Limits, raw: np.ndarray | None, violations: list[Violation],
+    def _hold(self, horizon: int, lim: Limits, raw: np.ndarray | None, violations: ViolationTable,
               reason: str, hold_target: np.ndarray | None) -> EnforceResult:
         value = self._hold_value(lim, raw, hold_target)  # may raise NoSafeActionError: state untouched
         out = np.tile(value.astype(lim.out_dtype), (horizon, 1))
@@ -267,7 +268,8 @@ class Enforcer:
         else:
             horizon = self._last_horizon or 1
         magnitude = abs(value - limit) if kind == "shape" and math.isfinite(value) else math.inf
-        viol = [Violation(int(step_start), int(chunk_index), 0, -1, kind, value, limit, magnitude)]
+        viol = ViolationTable.from_records(
+            [Violation(int(step_start), int(chunk_index), 0, -1, kind, value, limit, magnitude)])
         dt = arr.dtype if arr is not None and arr.dtype.kind == "f" and arr.dtype.itemsize <= 8 else np.float64
         lim = self._limits_for(np.dtype(dt))
         # raw=None: an unusable array gives no hold target; the last action (or hold_target) is used.
@@ -276,9 +278,9 @@ class Enforcer:
     def _non_finite(self, raw: np.ndarray, lim: Limits, chunk_index: int, step_start: int,
                     hold_target: np.ndarray | None) -> EnforceResult:
         t_idx, j_idx = np.nonzero(~np.isfinite(raw))
-        vals = raw[t_idx, j_idx].tolist()
-        viol = [make_violation(step_start + t, chunk_index, t, j, "non_finite", v, math.nan, math.inf)
-                for t, j, v in zip(t_idx.tolist(), j_idx.tolist(), vals, strict=True)]
+        n = t_idx.size
+        viol = ViolationTable.of(step_start, chunk_index, t_idx, j_idx, np.full(n, KINDS.index("non_finite")),
+                                 raw[t_idx, j_idx], np.full(n, math.nan), np.full(n, math.inf))
         result = self._hold(raw.shape[0], lim, raw, viol, f"non_finite: {len(viol)} NaN/Inf values", hold_target)
         self._last_horizon = raw.shape[0]
         return result
@@ -300,7 +302,7 @@ def _monitor(enf: Enforcer, c: _ChunkContext) -> EnforceResult:
 
 def _reject(enf: Enforcer, c: _ChunkContext) -> EnforceResult:
     """Any violation: the whole chunk becomes a hold at the last safe action."""
-    kinds = sorted({v.kind for v in c.violations}, key=KIND_ORDER.__getitem__)
+    kinds = [KINDS[k] for k in sorted(set(c.violations.kind.tolist()))]
     return enf._hold(c.raw.shape[0], c.lim, c.raw, c.violations, f"reject: {', '.join(kinds)} violation",
                      c.hold_target)
 

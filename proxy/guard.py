@@ -38,6 +38,7 @@ from safecontract.proxy.enforce import Enforcer, NoSafeActionError
 from safecontract.proxy.guard_alarms import DetectorConfig, GuardDetectors
 from safecontract.proxy.modes import check_mode
 from safecontract.proxy.monitors import MonitorConfig, StreamingMonitors
+from safecontract.proxy.violations import ViolationTable
 
 
 class SafetyGuard:
@@ -171,16 +172,17 @@ class SafetyGuard:
 
         # Violations of steps the robot will not execute (index >= K) are not violations of the
         # robot's motion; they are counted apart. Whole-chunk records (shape, dtype) have index 0.
-        executed = [v for v in result.violations if v.index < k]
-        counts = Counter(v.kind for v in executed)
+        table = result.violations  # sorted by step index: the executed ones come first
+        executed = table.head(int(np.searchsorted(table.index, k))) if len(table) else table
+        counts = executed.counts()
         if raw_ok:
             correction = np.abs(enforced - np.asarray(arr, dtype=np.float64))
             max_correction = float(correction.max()) if correction.size else 0.0
         else:
             max_correction = float("nan")
         report = self._report(chunk_index, k, horizon, result.held, result.hold_reason,
-                              int(np.count_nonzero(result.modified)), max_correction, executed, dict(counts),
-                              unexecuted_violations=len(result.violations) - len(executed))
+                              int(np.count_nonzero(result.modified)), max_correction, executed, counts,
+                              unexecuted_violations=len(table) - len(executed))
         self._pending = (report, np.asarray(arr[:k], dtype=np.float64) if raw_ok else None)
         self._totals.update(counts)
         self._n_holds += int(result.held)
@@ -208,7 +210,7 @@ class SafetyGuard:
             self._last_monitors = self._monitors.update(raw_exec) if self._monitors else {}
             p = self.scorer.p_values(raw_exec) if self.scorer is not None else None
             p_values = [] if p is None else p.tolist()
-            soft_counts = self._soft_exceedances(raw_exec)
+            soft_counts = self._soft.exceedances(self._soft_tail, raw_exec) if self._soft is not None else {}
             alarm = self._detectors.update(raw_exec, p)
             tail = raw_exec[-2:]
             self._soft_tail = np.concatenate((self._soft_tail, tail))[-2:] if self._soft_tail.size else tail
@@ -245,7 +247,8 @@ class SafetyGuard:
         k = h if self.executed_steps is None else min(self.executed_steps, h)
         self._step += k
         self._n_holds += 1
-        report = self._report(self._chunk_index, k, h, True, reason, h, float("nan"), [], {}, fault=fault)
+        report = self._report(self._chunk_index, k, h, True, reason, h, float("nan"), ViolationTable.empty(), {},
+                              fault=fault)
         return chunk, report
 
     # ------------------------------------------------------------------ episode bookkeeping
@@ -306,7 +309,8 @@ class SafetyGuard:
 
     # ------------------------------------------------------------------ internals
     def _report(self, chunk: int, k: int, horizon: int, held: bool, reason: str | None, modified: int,
-                max_correction: float, violations: list, counts: dict[str, int], *, unexecuted_violations: int = 0,
+                max_correction: float, violations: ViolationTable, counts: dict[str, int], *,
+                unexecuted_violations: int = 0,
                 fault: dict[str, Any] | None = None) -> ChunkReport:
         report = ChunkReport(
             chunk=chunk, step_start=self._step - k, n_steps=horizon, executed_steps=k, mode=self.mode,
@@ -327,22 +331,6 @@ class SafetyGuard:
         except (TypeError, ValueError):
             return None
         return a if a.shape == (self._dim,) and np.isfinite(a).all() else None
-
-    def _soft_exceedances(self, raw_exec: np.ndarray) -> dict[str, int]:
-        """Executed raw steps beyond the soft tier, per kind (signals only)."""
-        soft = self._soft
-        if soft is None:
-            return {}
-        tail = self._soft_tail if self._soft_tail.shape[1:] == raw_exec.shape[1:] else raw_exec[:0]
-        ext = np.concatenate((tail, raw_exec)) if tail.size else raw_exec
-        k = raw_exec.shape[0]
-        out = {"bounds": int(((raw_exec < soft.lower) | (raw_exec > soft.upper)).any(axis=1).sum())}
-        d1 = np.diff(ext, axis=0)
-        out["velocity"] = int((np.abs(d1[max(0, d1.shape[0] - k):]) > soft.max_delta).any(axis=1).sum())
-        if soft.max_accel is not None and ext.shape[0] >= 3:
-            d2 = np.diff(ext, n=2, axis=0)
-            out["acceleration"] = int((np.abs(d2[max(0, d2.shape[0] - k):]) > soft.max_accel).any(axis=1).sum())
-        return {kind: n for kind, n in out.items() if n}
 
     def _ensure_enforcer(self) -> Enforcer | None:
         if self._enforcer is not None:

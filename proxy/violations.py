@@ -8,14 +8,15 @@ tier broken, with the carried predecessors of the chunk for the first steps), ``
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, overload
 
 import numpy as np
 
 from safecontract.proxy.enforce_kernels import Limits
 
-__all__ = ["KINDS", "KIND_ORDER", "Violation", "detect_violations", "make_violation", "quick_ok"]
+__all__ = ["KINDS", "KIND_ORDER", "Violation", "ViolationTable", "detect_violations", "make_violation", "quick_ok"]
 
 KINDS = ("bounds", "velocity", "acceleration", "jerk", "non_finite", "shape", "dtype")
 KIND_ORDER = {k: i for i, k in enumerate(KINDS)}
@@ -84,6 +85,116 @@ def make_violation(step: int, chunk: int, index: int, joint: int, kind: str, val
     return v
 
 
+class ViolationTable(Sequence[Violation]):
+    """Violation records as columns: one (n,) array per field, in record order.
+
+    What the guard keeps and passes around (no per-record Python objects on the hot path). It is a
+    read-only ``Sequence[Violation]``: ``len``, iteration, ``t[i]`` (a :class:`Violation`, built on
+    demand), ``t[a:b]`` (a table), and ``==`` against any sequence of records (a list included).
+    Records become dicts only at the edges (:meth:`to_dicts`: the same dicts as ``Violation.to_dict``).
+    ``kind`` holds codes into ``KINDS``.
+    """
+
+    __slots__ = ("chunk", "index", "joint", "kind", "limit", "magnitude", "step", "value")
+
+    def __init__(self, step: np.ndarray, chunk: np.ndarray, index: np.ndarray, joint: np.ndarray,
+                 kind: np.ndarray, value: np.ndarray, limit: np.ndarray, magnitude: np.ndarray) -> None:
+        self.step, self.chunk, self.index, self.joint = step, chunk, index, joint
+        self.kind, self.value, self.limit, self.magnitude = kind, value, limit, magnitude
+
+    @classmethod
+    def empty(cls) -> ViolationTable:
+        return _EMPTY
+
+    @classmethod
+    def of(cls, step_start: int, chunk: int, index: np.ndarray, joint: np.ndarray, kind: np.ndarray,
+           value: np.ndarray, limit: np.ndarray, magnitude: np.ndarray) -> ViolationTable:
+        """Records of one chunk: ``step = step_start + index``; (n,) int / float columns."""
+        index = np.asarray(index, dtype=np.int64)
+        return cls(index + step_start, np.full(index.size, chunk, dtype=np.int64), index,
+                   np.asarray(joint, dtype=np.int64), np.asarray(kind, dtype=np.int8),
+                   np.asarray(value, dtype=np.float64), np.asarray(limit, dtype=np.float64),
+                   np.asarray(magnitude, dtype=np.float64))
+
+    @classmethod
+    def from_records(cls, records: Iterable[Violation]) -> ViolationTable:
+        recs = list(records)
+        if not recs:
+            return _EMPTY
+        cols = list(zip(*((v.step, v.chunk, v.index, v.joint, KIND_ORDER[v.kind], v.value, v.limit, v.magnitude)
+                          for v in recs), strict=True))
+        ints = [np.asarray(c, dtype=np.int64) for c in cols[:4]]
+        return cls(*ints, np.asarray(cols[4], dtype=np.int8), *(np.asarray(c, dtype=np.float64) for c in cols[5:]))
+
+    def __len__(self) -> int:
+        return int(self.index.shape[0])
+
+    @overload
+    def __getitem__(self, i: int) -> Violation: ...
+    @overload
+    def __getitem__(self, i: slice) -> ViolationTable: ...
+    def __getitem__(self, i: int | slice) -> Violation | ViolationTable:
+        if isinstance(i, slice):
+            return ViolationTable(*(getattr(self, f)[i] for f in _FIELDS))
+        n = len(self)
+        j = int(i) + n if int(i) < 0 else int(i)
+        if not 0 <= j < n:
+            raise IndexError("violation index out of range")
+        return make_violation(int(self.step[j]), int(self.chunk[j]), int(self.index[j]), int(self.joint[j]),
+                              KINDS[int(self.kind[j])], float(self.value[j]), float(self.limit[j]),
+                              float(self.magnitude[j]))
+
+    def __iter__(self) -> Iterator[Violation]:
+        cols = [getattr(self, f).tolist() for f in _FIELDS]
+        for s, c, i, j, k, v, li, m in zip(*cols, strict=True):
+            yield make_violation(s, c, i, j, KINDS[k], v, li, m)
+
+    def __eq__(self, other: object) -> bool:
+        if isinstance(other, ViolationTable):
+            return len(self) == len(other) and all(
+                np.array_equal(getattr(self, f), getattr(other, f), equal_nan=f in _FLOAT_FIELDS) for f in _FIELDS)
+        if isinstance(other, Sequence) and not isinstance(other, (str, bytes)):
+            return len(self) == len(other) and list(self) == list(other)
+        return NotImplemented
+
+    __hash__ = None  # type: ignore[assignment]
+
+    def __repr__(self) -> str:
+        return f"ViolationTable({list(self)!r})"
+
+    @property
+    def kinds(self) -> list[str]:
+        """The kind name of every record."""
+        return [KINDS[k] for k in self.kind.tolist()]
+
+    def head(self, n: int) -> ViolationTable:
+        """The first ``n`` records (all when there are fewer)."""
+        return self if n >= len(self) else self[:n]
+
+    def counts(self) -> dict[str, int]:
+        """Records per kind name (kinds with none left out), in ``KINDS`` order."""
+        if not len(self):
+            return {}
+        c = np.bincount(self.kind, minlength=len(KINDS)).tolist()
+        return {KINDS[i]: n for i, n in enumerate(c) if n}
+
+    def to_dicts(self, limit: int | None = None) -> list[dict[str, Any]]:
+        """The first ``limit`` records (all for None) as ``Violation.to_dict`` dicts."""
+        t = self if limit is None else self.head(limit)
+        cols = [getattr(t, f).tolist() for f in _FIELDS]
+        return [{"step": s, "chunk": c, "index": i, "joint": j, "kind": KINDS[k], "value": _json_float(v),
+                 "limit": _json_float(li), "magnitude": _json_float(m)}
+                for s, c, i, j, k, v, li, m in zip(*cols, strict=True)]
+
+
+_FIELDS = ("step", "chunk", "index", "joint", "kind", "value", "limit", "magnitude")
+_FLOAT_FIELDS = frozenset({"value", "limit", "magnitude"})
+_I0, _F0 = np.zeros(0, dtype=np.int64), np.zeros(0)
+_EMPTY = ViolationTable(_I0, _I0, _I0, _I0, np.zeros(0, dtype=np.int8), _F0, _F0, _F0)
+for _a in (_I0, _F0, _EMPTY.kind):
+    _a.setflags(write=False)
+
+
 def quick_ok(raw: np.ndarray, hist: np.ndarray, lim: Limits, max_jerk: np.ndarray | None,
              scratch: list[np.ndarray]) -> bool:
     """True iff the raw chunk breaks no limit; exact, and NaN/Inf make it False.
@@ -116,9 +227,9 @@ def quick_ok(raw: np.ndarray, hist: np.ndarray, lim: Limits, max_jerk: np.ndarra
     return jk is None or len(d2) < 2 or bool((jk - np.abs(d2[1:] - d2[:-1])).min() >= 0.0)
 
 def detect_violations(raw: np.ndarray, hist: np.ndarray, lim: Limits, max_jerk: np.ndarray | None,
-                      chunk_index: int, step_start: int) -> list[Violation]:
+                      chunk_index: int, step_start: int) -> ViolationTable:
     """All violations of the raw chunk against the TRUE contract (with carried predecessors),
-    sorted by (index, joint, kind)."""
+    sorted by (index, joint, kind). The numpy reference of the compiled kernel (enforce_jit.py)."""
     lo, hi = lim.lo, lim.hi
     k = hist.shape[0]
     ext = np.concatenate([hist, raw]) if k else raw
@@ -145,12 +256,10 @@ def detect_violations(raw: np.ndarray, hist: np.ndarray, lim: Limits, max_jerk: 
             lims = limit[j_i]
             parts.append((r_i + (order - k), j_i, order, vals, lims, np.abs(vals) - lims))
     if not parts:
-        return []
+        return _EMPTY
     t_a = np.concatenate([p[0] for p in parts])
     j_a = np.concatenate([p[1] for p in parts])
     k_a = np.concatenate([np.full(p[0].size, p[2]) for p in parts])
     order_idx = np.lexsort((k_a, j_a, t_a))
-    cols = [t_a[order_idx].tolist(), j_a[order_idx].tolist(), k_a[order_idx].tolist()]
-    cols += [np.concatenate([p[i] for p in parts])[order_idx].tolist() for i in (3, 4, 5)]
-    return [make_violation(step_start + t, chunk_index, t, j, KINDS[kc], val, li, mg)
-            for t, j, kc, val, li, mg in zip(*cols, strict=True)]
+    return ViolationTable.of(step_start, chunk_index, t_a[order_idx], j_a[order_idx], k_a[order_idx],
+                             *(np.concatenate([p[i] for p in parts])[order_idx] for i in (3, 4, 5)))

@@ -18,7 +18,10 @@ Differences from openpi, on purpose: inference runs in a worker thread (`asyncio
 keepalive pings are answered during slow inference; calls into the policy are serialised by a lock
 (policies are stateful and not thread-safe), so concurrent clients of a *shared* policy are served
 one chunk at a time; given a factory, every connection gets its own policy instance (episode state
-never leaks between robots); several policies can be served by URL path (`routes`);
+never leaks between robots; its `close()`, if it has one, runs when the connection ends), and the
+factories of `ProcessPolicyPool` (`process_pool.py`) keep those instances in worker processes, so the
+CPU-bound policies of concurrent robots use several cores; several policies can be served by URL path
+(`routes`);
 incoming frames are bounded by `WireLimits.max_frame_bytes` (openpi: unbounded) and fully
 validated; an optional `api_key` makes the server require `Authorization: Api-Key <key>` (openpi
 sends the header but never checks it).
@@ -190,6 +193,12 @@ class PolicyServer:
         except Exception:
             log.exception("policy inference failed for %s", peer)
             await self._send_error(ws, "internal policy error; see the policy server log")
+        finally:
+            # A per-connection policy that holds resources (a worker process's instance) frees them.
+            close = getattr(policy, "close", None) if route.shared is None else None
+            if callable(close):
+                with contextlib.suppress(Exception):
+                    await asyncio.to_thread(close)
 
     async def _send_error(self, ws: ServerConnection, text: str) -> None:
         with contextlib.suppress(ConnectionClosed):

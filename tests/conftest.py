@@ -47,6 +47,7 @@ SLOW_FILES: frozenset[str] = frozenset(
 # Single slow tests in otherwise fast files: (file name, test function name).
 SLOW_TESTS: frozenset[tuple[str, str]] = frozenset(
     {
+        ("test_packaging.py", "test_built_wheel_contains_every_package_and_the_paper_data"),  # 2-3 s: pip builds a wheel
         ("test_dashboard.py", "test_unreachable_viewer_never_blocks"),  # 12 s: waits out connect timeouts
         ("test_dashboard.py", "test_slow_viewer_never_slows_publishing"),  # 1-3 s per isolation mode
         ("test_stats.py", "test_bootstrap_ci_seeded_and_consistent_with_a_loop"),  # 2.4 s: a Python-loop reference

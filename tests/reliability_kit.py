@@ -2,8 +2,9 @@
 scripted openpi upstream, a black-hole upstream and the adversarial frames.
 
 Everything runs on loopback with free ports. The robots are plain ``websockets`` sync clients in
-threads (no openpi-client: lighter, so the measuring process adds little jitter); the proxy under
-test is usually a child process (``ProxyProcess``), so its event loop shares no GIL with them.
+threads (no openpi-client: lighter), run by ``BystanderFleet`` in a child process of their own; the
+proxy under test is a child process too (``ProxyProcess``), so neither shares a GIL with the test
+process that sends the hostile inputs.
 
 "Disturbance" of a robot (the issue's figure): its worst round trip while something else happens,
 minus its median round trip in a quiet window of the same run.
@@ -48,26 +49,35 @@ def empty_maps_frame(n_lists: int = 44, per_list: int = 65_535) -> bytes:
     return msgpack.packb({"a": [[{}] * per_list] * n_lists})
 
 
-def nested_scalars_frame(levels: int = 400, per_level: int = 60_000) -> bytes:
-    """Scalars spread over nested lists (~24 MB, 24 M ints): no container completes until the end,
-    so counting containers while decoding alone cannot stop it; the decoder must yield."""
+def nested_scalars_frame(levels: int = 1000, per_level: int = 4000) -> bytes:
+    """4 M ints spread over 1000 nested lists (each within the per-container limit): no container
+    closes until the end, so counting at container close alone cannot stop it early."""
     inner: list = [0]
     for _ in range(levels):
         inner = [0] * per_level + [inner]
     return msgpack.packb({"a": inner})
 
 
+def header_bomb_frame(levels: int = 1000) -> bytes:
+    """3 kB of nested array32 headers each declaring 2**32-1 items (allocates on read if unbounded)."""
+    return b"\x81\xa1a" + b"\xdd\xff\xff\xff\xff" * levels
+
+
 def adversarial_frames() -> dict[str, bytes]:
-    """Valid or malformed msgpack frames that are expensive to decode naively (~3-24 MB each)."""
+    """Valid or malformed msgpack frames that are expensive to decode naively (up to ~12 MB each)."""
+    small = 4000  # items per container: under the decoder's per-container limit (4096)
+    maps = msgpack.packb({"a": [[{}] * small] * 720})
     return {
-        "2.9 MB of empty maps": empty_maps_frame(),
-        "2.9 MB of empty lists": msgpack.packb({"a": [[[]] * 65_535] * 44}),
-        "2.9 MB of small ints": msgpack.packb({"a": [[0] * 65_535] * 44}),
-        "3 MB of short distinct strings": msgpack.packb({"a": [[str(i) for i in range(65_535)]] * 8}),
+        "2.9 MB of empty maps (issue)": empty_maps_frame(),
+        "2.9 MB of empty maps, short lists": maps,
+        "2.9 MB of empty lists, short lists": msgpack.packb({"a": [[[]] * small] * 720}),
+        "2.9 MB of small ints, short lists": msgpack.packb({"a": [[0] * small] * 720}),
+        "3 MB of distinct short strings": msgpack.packb({"a": [[str(i) for i in range(small)]] * 130}),
         "12 MB of maps with 1000 keys": msgpack.packb({"a": [{f"k{i}": 0 for i in range(1000)}] * 2000}),
-        "24 MB of nested scalars": nested_scalars_frame(),
+        "4 MB of nested scalars": nested_scalars_frame(),
+        "nested length-header bomb": header_bomb_frame(),
         "deep nesting (1000 levels)": b"\x81\xa1a" + b"\x91" * 1000 + b"\xc0",
-        "truncated 2.9 MB of maps": empty_maps_frame()[:-1000],
+        "truncated 2.9 MB of maps": maps[:-1000],
     }
 
 
@@ -136,31 +146,93 @@ class PacedRobot:
         return [rt for ts, rt in self.samples if t0 <= ts <= t1]
 
 
-@contextmanager
-def bystanders(url: str, n: int = 3, hz: float = 20.0) -> Iterator[list[PacedRobot]]:
-    robots = [PacedRobot(url, hz=hz).start() for _ in range(n)]
+def _fleet_main(url: str, n: int, hz: float, conn: Any) -> None:
+    """Child process: ``n`` paced robots; answers "samples" and "stop" on ``conn``."""
     try:
-        yield robots
+        robots = [PacedRobot(url, hz=hz).start() for _ in range(n)]
+    except BaseException as exc:  # noqa: BLE001  (reported to the parent)
+        conn.send(("error", repr(exc)))
+        return
+    conn.send(("ready", None))
+    while True:
+        msg = conn.recv()
+        if msg == "samples":
+            conn.send(("samples", [x for r in robots for x in r.samples]))
+        else:
+            errors = []
+            for r in robots:
+                try:
+                    r.stop()
+                except AssertionError as exc:
+                    errors.append(str(exc))
+            conn.send(("stopped", ([x for r in robots for x in r.samples], errors)))
+            return
+
+
+class BystanderFleet:
+    """Paced robots in a **child process**: what the test process does (sending a 100 MB body,
+    masking a 12 MB frame) never shows in their round trips; only the proxy does.
+
+    perf_counter is the system-wide monotonic clock on Linux, so the child's send times and the
+    test's attack windows are on one time axis.
+    """
+
+    def __init__(self, url: str, n: int = 3, hz: float = 20.0) -> None:
+        import multiprocessing
+
+        self.hz = hz
+        ctx = multiprocessing.get_context("spawn")
+        self._conn, child = ctx.Pipe()
+        self._proc = ctx.Process(target=_fleet_main, args=(url, n, hz, child), daemon=True)
+        self._samples: list[tuple[float, float]] = []
+
+    def start(self) -> BystanderFleet:
+        self._proc.start()
+        if not self._conn.poll(60):
+            raise RuntimeError("bystander robots did not start")
+        kind, detail = self._conn.recv()
+        if kind != "ready":
+            raise RuntimeError(f"bystander robots failed: {detail}")
+        return self
+
+    def latencies(self, t0: float, t1: float) -> list[float]:
+        """Round trips (s) of the requests the robots sent in [t0, t1] (perf_counter)."""
+        self._conn.send("samples")
+        _, self._samples = self._conn.recv()
+        return [rt for ts, rt in self._samples if t0 <= ts <= t1]
+
+    def stop(self) -> None:
+        self._conn.send("stop")
+        _, (self._samples, errors) = self._conn.recv()
+        self._proc.join(10)
+        if errors:
+            raise AssertionError(f"bystander robots failed: {errors}")
+
+
+@contextmanager
+def bystanders(url: str, n: int = 3, hz: float = 20.0) -> Iterator[BystanderFleet]:
+    fleet = BystanderFleet(url, n, hz).start()
+    try:
+        yield fleet
     finally:
-        for r in robots:
-            r.stop()
+        fleet.stop()
 
 
-def quiet_median(robots: list[PacedRobot], seconds: float = 0.6) -> float:
-    """Median round trip (s) of all robots over the next ``seconds`` (nothing else going on)."""
+def quiet_median(fleet: BystanderFleet, seconds: float = 0.6) -> float:
+    """Median round trip (s) of the fleet over the next ``seconds`` (nothing else going on)."""
     t0 = time.perf_counter()
     time.sleep(seconds)
-    lat = [x for r in robots for x in r.latencies(t0, time.perf_counter())]
+    lat = fleet.latencies(t0, time.perf_counter())
     assert lat, "bystanders sent nothing"
     return float(np.median(lat))
 
 
-def disturbance(robots: list[PacedRobot], t0: float, t1: float, baseline: float) -> float:
-    """Worst round trip of any robot among requests sent in [t0, t1], minus the quiet median (s).
+def disturbance(fleet: BystanderFleet, t0: float, t1: float, baseline: float) -> float:
+    """Worst round trip among requests sent in [t0, t1], minus the quiet median (s).
 
     A request sent shortly before t0 can also be held up: the window is widened by one period.
     """
-    lat = [x for r in robots for x in r.latencies(t0 - 1.0 / r.hz, t1)]
+    lat = fleet.latencies(t0 - 1.0 / fleet.hz, t1)
     assert lat, "bystanders sent nothing in the window"
     return max(lat) - baseline
 
@@ -168,14 +240,27 @@ def disturbance(robots: list[PacedRobot], t0: float, t1: float, baseline: float)
 # --------------------------------------------------------------------------------------- upstreams
 
 
-class ScriptedUpstream:
-    """openpi-protocol upstream whose answer to each request is ``answer(index) -> bytes | str``
-    (a str is openpi's error text frame). ``delay`` seconds before each answer (asyncio sleep)."""
+def compliant_answer(index: int, path: str = "/") -> bytes:
+    return wire.packb({"actions": compliant(index)})
 
-    def __init__(self, answer: Callable[[int], bytes | str] | None = None, *, delay: float = 0.0,
+
+ABORT = object()  # an answer that aborts the TCP connection (a policy server that died)
+
+
+class ScriptedUpstream:
+    """openpi-protocol upstream whose answer to request ``index`` of a connection on ``path`` is
+    ``answer(index, path) -> bytes | str | None | ABORT`` (a str is openpi's error text frame,
+    None: never answer, ABORT: drop the connection). ``delay(index, path)`` seconds before each
+    answer (asyncio sleep). While ``hang_handshakes(path)`` is true, new connections on ``path``
+    hang in the opening handshake (a policy server that accepts TCP and never answers)."""
+
+    def __init__(self, answer: Callable[[int, str], Any] | None = None, *,
+                 delay: Callable[[int, str], float] | None = None,
+                 hang_handshakes: Callable[[str], bool] | None = None,
                  metadata: dict[str, Any] | None = None) -> None:
-        self.answer = answer or (lambda i: wire.packb({"actions": compliant(i)}))
-        self.delay = delay
+        self.answer = answer or compliant_answer
+        self.hang_handshakes = hang_handshakes or (lambda path: False)
+        self.delay = delay or (lambda index, path: 0.0)
         self.metadata = metadata or {"policy": "scripted", "action_horizon": H, "action_dim": D}
         self.requests = 0
         self.connections = 0
@@ -191,14 +276,22 @@ class ScriptedUpstream:
 
     async def _handler(self, ws: ServerConnection) -> None:
         self.connections += 1
+        path = ws.request.path if ws.request is not None else "/"
         await ws.send(wire.packb(self.metadata))
         index = 0
         try:
             async for _ in ws:
                 self.requests += 1
-                if self.delay:
-                    await asyncio.sleep(self.delay)
-                await ws.send(self.answer(index))
+                delay = self.delay(index, path)
+                if delay:
+                    await asyncio.sleep(delay)
+                answer = self.answer(index, path)
+                if answer is None:
+                    await asyncio.Future()  # hang: never answer this connection again
+                if answer is ABORT:
+                    ws.transport.abort()
+                    return
+                await ws.send(answer)
                 index += 1
         except Exception:  # noqa: BLE001  (the proxy dropped the connection)
             pass
@@ -206,7 +299,12 @@ class ScriptedUpstream:
     async def _main(self) -> None:
         self._loop = asyncio.get_running_loop()
         self._stop = asyncio.Event()
-        async with serve(self._handler, "127.0.0.1", self.port, compression=None, max_size=None) as server:
+        async def process_request(connection: ServerConnection, request: Any) -> None:
+            while self.hang_handshakes(request.path):
+                await asyncio.sleep(0.05)
+
+        async with serve(self._handler, "127.0.0.1", self.port, compression=None, max_size=None,
+                         process_request=process_request) as server:
             self.port = next(iter(server.sockets)).getsockname()[1]
             self._ready.set()
             await self._stop.wait()

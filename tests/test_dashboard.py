@@ -31,7 +31,10 @@ JOINTS = ["waist", "shoulder", "elbow"]
 def demo_guard(seed: int = 0) -> SafetyGuard:
     rng = np.random.default_rng(seed)
     demos = [np.cumsum(rng.normal(0.0, 0.01, (200, D)), axis=0) for _ in range(20)]
-    return SafetyGuard.from_demos(demos, mode="clip", executed_steps=K, joint_names=JOINTS)
+    # A robot envelope of +-1 (as a real arm has): without it the hard tier comes from the demos' own
+    # range, which held-out random walks exceed, and the episode alarm would rest on that.
+    envelope = (np.full(D, -1.0), np.full(D, 1.0))
+    return SafetyGuard.from_demos(demos, mode="clip", executed_steps=K, joint_names=JOINTS, envelope=envelope)
 
 
 class RelayLike:

@@ -161,7 +161,7 @@ def test_table_matches_episode_records(run_a: tuple[Path, dict[str, Any]]) -> No
     assert results["experiment"]["contract"]["state_key"] == "observation.state"
     assert results["experiment"]["beta"] == 0.05 and results["experiment"]["alpha"] == 0.05
     assert results["policies"][POLICIES[1]]["conditions"]["none"]["alarms"] > 0
-    for fig in ("fig_auroc.png", "fig_violations.png"):
+    for fig in ("fig_auroc.png", "fig_auroc_heatmap.png", "fig_violations.png"):
         assert (out / fig).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 

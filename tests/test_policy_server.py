@@ -326,3 +326,71 @@ def test_a_factory_gives_every_connection_its_own_policy_and_routes_select_by_pa
             with pytest.raises(ConnectionClosedError) as closed:
                 ws.recv(timeout=5)
             assert closed.value.rcvd.code == 1011
+
+
+# ------------------------------------------------------------------ policies in worker processes
+@pytest.fixture(scope="module")
+def pool():
+    from safecontract.sim_server.process_pool import ProcessPolicyPool
+
+    with ProcessPolicyPool(2) as p:
+        yield p
+
+
+def test_worker_policies_serve_the_same_chunks_and_spread_over_processes(pool) -> None:
+    import functools
+
+    build = functools.partial(make_policy, "sine+noise:sigma=0.1", horizon=H, action_dim=D)
+    local = build()
+    local.reset(7)
+    want = [local.infer({}) for _ in range(3)]
+    with PolicyServerThread(pool.factory(build)) as srv:
+        a, b = _client(srv), _client(srv)
+        got = [a.infer({"reset": True, "seed": 7} if i == 0 else {})["actions"] for i in range(3)]
+        b.infer({"reset": True, "seed": 7})
+        # The start-up probe went to one worker and the first connection took it; the second
+        # connection's policy lives in the other worker (fewest open connections first).
+        assert sorted(w.open for w in pool._workers) == [1, 1]
+        a._ws.close()
+        b._ws.close()
+        deadline = time.monotonic() + 5
+        while sum(w.open for w in pool._workers) and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert [w.open for w in pool._workers] == [0, 0]  # closed connections free their policies
+    assert all(np.array_equal(g, w) for g, w in zip(got, want, strict=True))
+    assert len({w.process.pid for w in pool._workers} | {os.getpid()}) == 3
+
+
+def test_worker_errors_keep_their_meaning_over_the_pipe(pool) -> None:
+    import functools
+
+    from safecontract.sim_server.policies.base import PolicyDisconnect
+
+    remote = pool.new_policy(functools.partial(make_policy, "sine+drop:after=1,mode=abort", horizon=H, action_dim=D))
+    assert remote.metadata["policy"] == "sine+drop:after=1:mode=abort"
+    assert remote.infer({}).shape == (H, D)
+    with pytest.raises(PolicyDisconnect) as info:
+        remote.infer({})
+    assert info.value.abort is True
+    remote.close()
+    with pytest.raises(ValueError, match="unknown policy"):
+        pool.new_policy(functools.partial(make_policy, "no-such-policy"))
+    assert sum(w.open for w in pool._workers) == 0
+    # An exception of any other type reaches the server as a RuntimeError naming it, never silently.
+    with pytest.raises(RuntimeError, match="RuntimeError: unknown worker operation"):
+        pool._workers[0].call("bogus", 0)
+    drop = pool.factory(functools.partial(make_policy, "sine+drop:after=2,mode=close", horizon=H, action_dim=D))
+    with PolicyServerThread(drop) as srv:
+        client = _client(srv)
+        for _ in range(2):
+            client.infer({})
+        with pytest.raises(ConnectionClosed) as closed:
+            client.infer({})
+        assert closed.value.rcvd.code == 1011
+
+
+def test_cli_processes_option(capsys: pytest.CaptureFixture[str]) -> None:
+    parser = build_parser()
+    args = parser.parse_args(["policy-server", "--policy", "sine", "--processes", "2", "--shared-instance"])
+    assert args.func(args) == 2
+    assert "--processes" in capsys.readouterr().err

@@ -9,10 +9,11 @@ import time
 import numpy as np
 import pytest
 
+from safecontract.proxy.service.audit_writer import AuditWriter
 from safecontract.proxy.service.auth import Authenticator, AuthResult, parse_authorization, tokens_equal
 from safecontract.proxy.service.config import ProxyConfig, default_db_path
 from safecontract.proxy.service.events import EventBus
-from safecontract.proxy.service.store import AUDIT_KINDS, AuditWriter, Store, to_jsonable
+from safecontract.proxy.service.store import AUDIT_KINDS, Store, to_jsonable
 
 
 def test_publish_delivers_in_order_to_every_subscriber() -> None:
@@ -180,3 +181,89 @@ def test_drops_are_counted_per_session_for_the_session_report() -> None:
         bus.publish("chunk", "s1" if i < 3 else "s2", {"chunk": i})
     assert slow.dropped == 3
     assert bus.drops_for_session("s1") == {"rerun:test": 3} and bus.drops_for_session("s2") == {"rerun:test": 0}
+
+
+# ---------------------------------------------------------------------------------- hardening (issue 14)
+
+
+def _events(n: int, session: str = "s1") -> list:
+    from safecontract.proxy.service.events import Event
+
+    return [Event(i, "violation", session, 1000.0 + i, {"chunk": i}) for i in range(n)]
+
+
+def test_sessions_left_open_by_a_dead_proxy_are_closed_with_reason_restart(tmp_path) -> None:
+    import sqlite3
+
+    from safecontract.proxy.service.events import Event
+
+    db = tmp_path / "db.sqlite"
+    first = Store(db)
+    first.register_instance()
+    first.write_events([Event(1, "session_start", "dead", 1.0, {"mode": "clip"})])
+    first.close()
+    with sqlite3.connect(db) as raw:  # that proxy's pid no longer exists (SIGKILLed)
+        raw.execute("UPDATE instances SET pid=?", (2**22 + 12345,))
+    alive = Store(db)
+    alive.register_instance()
+    alive.write_events([Event(2, "session_start", "mine", 2.0, {"mode": "clip"})])
+    other = Store(db)  # a second live proxy on the same database (this process: its pid is alive)
+    other.register_instance()
+    assert other.close_orphaned_sessions() == ["dead"]  # "mine" belongs to a live proxy
+    record = other.session_record("dead")
+    assert record["end_reason"] == "restart" and record["ended_at"] is not None
+    assert [r["payload"]["reason"] for r in other.audit(session_id="dead", kind="session_end")] == ["restart"]
+    assert other.session_record("mine")["ended_at"] is None
+    with sqlite3.connect(db) as raw:  # a live-looking pid whose heartbeat stopped long ago
+        raw.execute("UPDATE instances SET heartbeat_at=0 WHERE id=?", (alive.instance,))
+    assert other.close_orphaned_sessions(stale_after_s=30.0) == ["mine"]
+    for s in (alive, other):
+        s.close()
+
+
+def test_audit_retention_deletes_the_oldest_rows(tmp_path) -> None:
+    import time as _time
+
+    store = Store(tmp_path / "db.sqlite")
+    store.write_events(_events(25))
+    assert store.prune_audit(max_rows=10, batch=4) == 15
+    rows = store.audit()
+    assert len(rows) == 10 and rows[0]["payload"]["chunk"] == 15 and rows[-1]["payload"]["chunk"] == 24
+    assert store.prune_audit(max_rows=10) == 0 and store.prune_audit() == 0  # 0 = unbounded
+    # By age: every row above is from 1970; rows written "now" stay.
+    from safecontract.proxy.service.events import Event
+
+    store.write_events([Event(99, "violation", "s2", _time.time(), {"chunk": 99})])
+    assert store.prune_audit(max_age_s=3600.0) == 10
+    assert [r["session_id"] for r in store.audit()] == ["s2"]
+    store.close()
+
+
+def test_a_version_1_database_is_migrated(tmp_path) -> None:
+    import sqlite3
+
+    db = tmp_path / "v1.sqlite"
+    with sqlite3.connect(db) as raw:
+        raw.executescript(
+            "CREATE TABLE meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);"
+            "INSERT INTO meta VALUES ('schema_version', '1');"
+            "CREATE TABLE sessions (session_id TEXT PRIMARY KEY, started_at REAL NOT NULL, ended_at REAL, "
+            "contract TEXT, contract_version INTEGER, mode TEXT, upstream TEXT, outcome TEXT, summary TEXT);"
+            "INSERT INTO sessions(session_id, started_at) VALUES ('old', 1.0);")
+    store = Store(db)
+    store.register_instance()
+    assert store.close_orphaned_sessions() == ["old"]  # an open session of a pre-v2 proxy
+    store.close()
+    with sqlite3.connect(db) as raw:
+        assert raw.execute("SELECT value FROM meta WHERE key='schema_version'").fetchone()[0] == "2"
+
+
+def test_beyond_loopback_robots_need_the_token_unless_told_otherwise() -> None:
+    assert not ProxyConfig(upstream="ws://x").robot_token_required
+    assert ProxyConfig(upstream="ws://x", host="0.0.0.0", token="t" * 8).robot_token_required
+    assert not ProxyConfig(upstream="ws://x", host="0.0.0.0", insecure_no_robot_token=True).robot_token_required
+    assert ProxyConfig(upstream="ws://x", host="::1").robot_token_required is False
+    with pytest.raises(ValueError, match="insecure-no-robot-token"):
+        ProxyConfig(upstream="ws://x", host="192.168.1.5")
+    with pytest.raises(ValueError, match="limit|>= 1"):
+        ProxyConfig(upstream="ws://x", max_small_body_bytes=0)

@@ -465,6 +465,46 @@ def test_unreachable_upstream_refuses_the_robot_with_503(tmp_path) -> None:
             robot(srv)
         assert err.value.response.status_code == 503
         assert b"upstream" in err.value.response.body
+        # What a robot reads names no internal address (issue 14): the log has the details.
+        assert str(up.port).encode() not in err.value.response.body and b"127.0.0.1" not in err.value.response.body
+
+
+def test_a_stored_contract_that_cannot_load_refuses_robots_with_503_not_500(upstream, tmp_path) -> None:
+    from safecontract.proxy.service.store import Store
+
+    db = tmp_path / "proxy.db"
+    store = Store(db)
+    store.put_contract("arm", box_contract().to_dict(), source="put")
+    cfg = ProxyConfig(upstream=upstream.url, port=0, contract="arm", token=TOKEN, db_path=db, log_level="critical")
+    with ProxyServer(cfg) as srv:
+        close(robot(srv))  # loadable: served
+        # Written around PUT (another version, or the database edited by hand): it cannot load.
+        srv.service.store.put_contract("arm", {**box_contract().to_dict(), "metadata": {"monitors": {"x": 1}}})
+        srv.service.store.put_contract("arm", {"schema_version": 2, "lower": "nope"})
+        for _ in range(2):
+            with pytest.raises(websockets.exceptions.InvalidStatus) as err:
+                robot(srv)
+            assert err.value.response.status_code == 503 and b"unusable" in err.value.response.body
+        assert httpx.get(f"{srv.http_url}/healthz").status_code == 200
+        metrics = httpx.get(f"{srv.http_url}/metrics").text
+        fixed = httpx.put(f"{srv.http_url}/v1/contracts/arm", json=box_contract().to_dict(), headers=AUTH)
+        assert fixed.status_code == 200
+        close(robot(srv))  # served again once a loadable version is stored
+    store.close()
+    assert 'safecontract_rejected_connections_total{reason="contract"} 2.0' in metrics
+
+
+def test_faults_sent_to_the_robot_name_no_upstream_address(upstream, tmp_path) -> None:
+    with running(upstream, tmp_path, contract=box_contract()) as srv:
+        policy = robot(srv)
+        policy.infer(obs(0))
+        upstream.behavior = "die"
+        fault = policy.infer(obs(1))["safety"]["fault"]
+        sid = policy.get_server_metadata()["safety"]["session_id"]
+        close(policy)
+        detail = httpx.get(f"{srv.http_url}/v1/sessions/{sid}").json()  # the operator still sees it
+    assert fault["kind"] == "disconnected" and "upstream" not in fault
+    assert str(upstream.port) not in str(fault) and detail["upstream"] == upstream.url
 
 
 # ---------------------------------------------------------------------------------- stored calibrated contract, events
@@ -504,7 +544,7 @@ def test_stored_calibrated_contract_runs_every_monitor_and_feeds_subscribers(ups
     assert report["p_values"] == [] and report["observed_through_chunk"] == -1 and report["monitors"] == {}
     second = outs[1]["safety"]
     assert second["observed_through_chunk"] == 0 and second["monitors"]
-    assert second["detector"]["kind"] == "bernoulli_llr_cusum"
+    assert second["detector"]["kind"] == "episode_cusum"  # a calibrated v2 contract carries its episode alarm
     assert outs[2]["safety"]["chunk"] == 2 and outs[3]["safety"]["chunk"] == 0  # "reset": True restarted the episode
     assert [s["session_id"] for s in listing] == [meta["session_id"]]
     assert listing[0]["chunks"] == 4 and listing[0]["episode"] == 1

@@ -113,7 +113,7 @@ def test_calibrate_from_json_stores_a_new_version(http) -> None:
     c = Contract.from_dict(out["contract"])
     assert c.dim == 3 and c.name == "cal-json" and out["version"] == 1
     assert out["report"]["alpha"] == 0.1 and isinstance(out["table"], str)
-    assert "conformal" in out["contract"]["metadata"]
+    assert "conformal" in out["contract"]["soft"]  # schema v2: the scorer lives in the soft tier
     assert http.get("/v1/contracts/cal-json/versions").json()["versions"][0]["source"] == "calibrate"
 
 
@@ -292,3 +292,66 @@ def test_health_metrics_and_docs(http) -> None:
     spec = http.get("/openapi.json").json()
     assert "/v1/contracts/{name}/calibrate" in spec["paths"] and "/v1/sessions/{session_id}/outcome" in spec["paths"]
     assert "application/msgpack" in spec["paths"]["/v1/contracts/{name}/calibrate"]["post"]["requestBody"]["content"]
+
+
+# ---------------------------------------------------------------------------------- hardening (issue 14)
+
+
+def test_put_validates_with_the_loader_robots_use(http) -> None:
+    # Contract.from_dict accepts these; the guard a robot session builds does not: never stored.
+    for metadata in ({"monitors": {"x": 1}}, {"monitors": "fast"}, {"monitors": {"stall_window": -3}}):
+        r = http.put("/v1/contracts/unloadable", json={**contract_body(), "metadata": metadata}, headers=AUTH)
+        assert r.status_code == 422 and r.json()["detail"].startswith("invalid contract"), (metadata, r.text)
+    assert http.get("/v1/contracts/unloadable").status_code == 404
+
+
+@pytest.mark.parametrize("url", [f"/v1/audit?after={2**63}", "/v1/audit?after=-1", f"/v1/contracts/x?version={2**63}",
+                                 "/v1/contracts/x?version=1e20", "/v1/audit?session_id=" + "s" * 200,
+                                 "/v1/sessions/" + "s" * 200])
+def test_out_of_range_parameters_are_422_not_500(http, url) -> None:
+    assert http.get(url).status_code == 422
+
+
+@pytest.mark.parametrize(("method", "path"), [("PUT", "/v1/contracts/deep"), ("POST", "/v1/monitors/select"),
+                                              ("POST", "/v1/contracts/deep/calibrate"),
+                                              ("POST", "/v1/sessions/abc/outcome")])
+def test_deeply_nested_json_is_422(http, method, path) -> None:
+    for depth in (100_000, 70):  # past json's recursion limit, and past the proxy's 64
+        body = b'{"a": ' + b"[" * depth + b"]" * depth + b"}"
+        r = http.request(method, path, content=body, headers={**AUTH, **JSON_TYPE})
+        if len(body) > 64 * 1024 and path.endswith("/outcome"):  # over that endpoint's body limit first
+            assert r.status_code == 413
+            continue
+        assert r.status_code == 422 and "nested" in r.json()["detail"], (depth, r.text[:200])
+
+
+def test_body_limits_are_413_naming_the_limit(tmp_path) -> None:
+    cfg = ProxyConfig(upstream="ws://127.0.0.1:9", port=0, token=TOKEN, db_path=tmp_path / "db",
+                      max_contract_bytes=2048, max_small_body_bytes=100, log_level="warning")
+    with ProxyServer(cfg) as server, httpx.Client(base_url=server.http_url, timeout=30) as client:
+        r = client.put("/v1/contracts/big", content=json.dumps({**contract_body(), "metadata": {"x": "y" * 3000}}),
+                       headers={**AUTH, **JSON_TYPE})
+        assert r.status_code == 413 and "limit of 2048 bytes" in r.json()["detail"]
+        assert r.headers["connection"] == "close"
+
+        def chunked():  # no Content-Length: the limit applies while the body arrives
+            yield b'{"success": true, "steps": 1, "coverage": null, "pad": "'
+            yield b"x" * 200
+            yield b'"}'
+
+        r = client.post("/v1/sessions/abc/outcome", content=chunked(), headers={**AUTH, **JSON_TYPE})
+        assert r.status_code == 413 and "limit of 100 bytes" in r.json()["detail"]
+        assert len(json.dumps(contract_body())) < 2048
+        assert client.put("/v1/contracts/ok", json=contract_body(), headers=AUTH).status_code == 200
+
+
+@pytest.mark.slow  # starts the job process (a fresh interpreter): ~3 s
+def test_a_large_put_is_parsed_and_validated_in_the_job_process(http) -> None:
+    body = {**contract_body(), "metadata": {"notes": ["a calibration note"] * 20_000}}  # ~400 kB > 256 kB inline
+    assert len(json.dumps(body)) > 256 * 1024
+    r = http.put("/v1/contracts/large", json=body, headers=AUTH)
+    assert r.status_code == 200, r.text[:300]
+    assert http.get("/v1/contracts/large").json()["contract"]["metadata"]["notes"][-1] == "a calibration note"
+    bad = {**body, "lower": [0.0, 0.0, 0.0], "upper": [-1.0, -1.0, -1.0]}
+    r = http.put("/v1/contracts/large", json=bad, headers=AUTH)
+    assert r.status_code == 422 and "invalid contract" in r.json()["detail"]

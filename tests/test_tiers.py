@@ -235,3 +235,16 @@ def test_v1_with_unknown_keys_is_rejected() -> None:
 def test_alarm_calibration_reports_its_minimum_episode_count() -> None:
     assert AlarmCalibration(beta=0.05).min_episodes == 19
     assert AlarmCalibration(beta=0.1).min_episodes == 9
+
+
+def test_calibrate_cli_takes_beta_and_state_key_and_prints_both_tiers(tmp_path, capsys) -> None:
+    from safecontract.cli import main
+    from safecontract.formats import save_episodes_npz
+
+    demos = save_episodes_npz(tmp_path / "demos.npz", smooth_episodes(12))
+    out = tmp_path / "c.json"
+    assert main(["calibrate", str(demos), "--out", str(out), "--beta", "0.1", "--state-key", "observation.state"]) == 0
+    text = capsys.readouterr().out
+    assert "hard tier (enforced)" in text and "soft tier (monitored" in text and "guarantee" in text
+    c = Contract.load(out)
+    assert c.state_key == "observation.state" and c.alarm.beta == 0.1 and c.alarm.n_episodes == 12

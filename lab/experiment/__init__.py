@@ -25,7 +25,7 @@ Folder ``DIR``::
     contract.json            the calibrated contract as stored by the proxy; calibration.json its report
     stack/                   proxy.db (contracts, audit), logs/ of every service
     <policy>/<condition>/    a runner run folder (episodes.jsonl, episodes/NNNNN.npz, run.json)
-    results.json, table.md, fig_auroc.png, fig_violations.png
+    results.json, table.md, fig_auroc.png, fig_auroc_heatmap.png (policy x monitor), fig_violations.png
 
 Modules: ``config`` (what to run, the folder's config file), ``calibration`` (demos, contract),
 ``runs`` (stacks and runner calls), ``analysis`` and ``alarms`` (numbers from the run folders);

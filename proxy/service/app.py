@@ -7,6 +7,7 @@ path (``transports/openpi_ws.py``); the endpoint table is in ``routes/__init__.p
 
 from __future__ import annotations
 
+import gc
 import logging
 from collections.abc import AsyncIterator, Callable, Sequence
 from contextlib import asynccontextmanager
@@ -40,6 +41,8 @@ def _warn_about_config(config: ProxyConfig, contracts: ContractSource) -> None:
     if not is_loopback(config.host):
         log.warning("listening on %s (not loopback): the robot and REST APIs are reachable from the network",
                     config.host)
+        if not config.robot_token_required:
+            log.warning("--insecure-no-robot-token: robots that send no token are served from the network")
 
 
 def create_app(config: ProxyConfig, *, plugins: Sequence[Plugin] = ()) -> FastAPI:
@@ -50,12 +53,17 @@ def create_app(config: ProxyConfig, *, plugins: Sequence[Plugin] = ()) -> FastAP
     """
     service = ProxyService(config)
     _warn_about_config(config, service.contracts)
-    openpi = OpenpiWebsocketTransport(service.gateway, max_frame_bytes=config.max_frame_bytes)
+    openpi = OpenpiWebsocketTransport(service.gateway, limits=config.wire_limits())
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         service.start()
         stops = [stop for stop in (plugin(service) for plugin in plugins) if stop is not None]
+        # Everything allocated so far (modules, the app, plugins) lives as long as the process: take it
+        # out of the collector's generations, so that a full collection (triggered by a frame that
+        # allocates thousands of containers) scans only what was allocated since, a few ms at most,
+        # instead of the whole heap (measured: 300 ms on this app).
+        gc.freeze()
         try:
             yield
         finally:

@@ -7,14 +7,16 @@ upstream connector and session gateway per instance, so several apps can run in 
 
 from __future__ import annotations
 
+from safecontract.proxy.service.audit_writer import AuditWriter
 from safecontract.proxy.service.auth import Authenticator
 from safecontract.proxy.service.config import ProxyConfig
 from safecontract.proxy.service.contract_source import ContractSource
 from safecontract.proxy.service.events import EventBus
 from safecontract.proxy.service.gateway import SessionGateway
+from safecontract.proxy.service.jobs import JobRunner
 from safecontract.proxy.service.metrics import ProxyMetrics
 from safecontract.proxy.service.session import SessionRegistry
-from safecontract.proxy.service.store import AuditWriter, Store
+from safecontract.proxy.service.store import Store
 from safecontract.proxy.service.upstream import OpenpiUpstreamConnector
 
 
@@ -28,11 +30,12 @@ class ProxyService:
         self.auth = Authenticator(config.token, config.insecure_no_token)
         self.metrics = ProxyMetrics(self.bus, queue_size=config.metrics_queue_size)
         self.writer = AuditWriter(
-            self.store, self.bus, flush_interval=config.audit_flush_interval, queue_size=config.audit_queue_size
+            self.store, self.bus, flush_interval=config.audit_flush_interval, queue_size=config.audit_queue_size,
+            max_rows=config.audit_max_rows, max_age_s=config.audit_max_age_days * 86400.0,
         )
         self.registry = SessionRegistry(keep=config.sessions_kept)
         self.metrics.track_active_sessions(lambda: len(self.registry.active()))
-        self.contracts = ContractSource(config.contract, self.store)
+        self.contracts = ContractSource(config.contract, self.store, mode=config.mode, exec_steps=config.exec_steps)
         self.gateway = SessionGateway(
             config,
             bus=self.bus,
@@ -42,10 +45,17 @@ class ProxyService:
             auth=self.auth,
             connector=OpenpiUpstreamConnector(config),
         )
+        self.jobs = JobRunner()  # body parsing and CPU-heavy REST work, off the event loop (jobs.py)
         self._started = False
 
     def start(self) -> None:
         if not self._started:
+            # Before the first robot: this process owns the sessions it opens; those of a proxy
+            # that was killed are closed now (reason "restart"); the retention applies from here.
+            self.store.register_instance()
+            self.store.close_orphaned_sessions()
+            self.store.prune_audit(max_rows=self.config.audit_max_rows,
+                                   max_age_s=self.config.audit_max_age_days * 86400.0)
             self.writer.start()
             self.metrics.start()
             self._started = True
@@ -55,4 +65,5 @@ class ProxyService:
             self.writer.stop()
             self.metrics.stop()
             self._started = False
+        self.jobs.close()
         self.store.close()

@@ -15,6 +15,7 @@ from typing import Any
 TOKEN_ENV = "SAFECONTRACT_TOKEN"
 DB_ENV = "SAFECONTRACT_DB"
 from safecontract.proxy.modes import MODES  # noqa: E402  (re-exported for the service)
+from safecontract.wire.msgpack_numpy import WireLimits  # noqa: E402
 
 
 def default_db_path() -> Path:
@@ -54,14 +55,24 @@ class ProxyConfig:
     upstream_timeout: float = 5.0  # watchdog deadline per request
     upstream_connect_timeout: float = 5.0
     token: str | None = None  # REST (and, with require_robot_token, WebSocket) token
-    require_robot_token: bool = False
+    require_robot_token: bool = False  # robots must send the token (implied beyond loopback)
+    insecure_no_robot_token: bool = False  # beyond loopback, serve robots that send no token
     insecure_no_token: bool = False  # allow mutating REST calls when no token is configured
     db_path: Path | str = ":memory:"
     hold_horizon: int = 50  # hold length when no chunk has been seen yet (openpi's usual H)
     max_frame_bytes: int = 64 * 1024 * 1024  # robot/upstream frame cap (wire limit)
-    max_calibration_bytes: int = 512 * 1024 * 1024  # POST .../calibrate body cap
+    # REST bodies (routes/bodies.py): read only after the token check; over the limit -> 413.
+    max_calibration_bytes: int = 512 * 1024 * 1024  # POST /v1/contracts/{name}/calibrate
+    max_contract_bytes: int = 8 * 1024 * 1024  # PUT /v1/contracts/{name} (a calibrated one: ~200 kB)
+    max_select_bytes: int = 64 * 1024 * 1024  # POST /v1/monitors/select
+    max_small_body_bytes: int = 64 * 1024  # every other POST/PUT/DELETE (outcome, reset, ...)
+    body_idle_timeout: float = 10.0  # no body byte for this long -> 408
+    body_timeout: float = 300.0  # a whole body slower than this -> 408
     audit_flush_interval: float = 0.05  # the audit writer commits at least this often when busy
     audit_queue_size: int = 200_000
+    # Audit retention (store.py): the oldest rows beyond either bound are deleted; 0 = unbounded.
+    audit_max_rows: int = 1_000_000
+    audit_max_age_days: float = 30.0
     metrics_queue_size: int = 65_536
     sessions_kept: int = 1000  # finished sessions kept in memory for GET /v1/sessions
     log_level: str = "info"
@@ -85,6 +96,29 @@ class ProxyConfig:
             raise ValueError(
                 f"--require-robot-token needs a token: pass --token T or set {TOKEN_ENV}"
             )
+        if self.robot_token_required and not self.token:
+            raise ValueError(
+                f"listening on {self.host} (beyond loopback): robots must authenticate, so a token is needed "
+                f"(--token T or {TOKEN_ENV}; robots send 'Authorization: Api-Key T'), or pass "
+                "--insecure-no-robot-token to serve robots that send none"
+            )
+        for name in ("max_calibration_bytes", "max_contract_bytes", "max_select_bytes", "max_small_body_bytes"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1 byte, got {getattr(self, name)}")
+        if not (self.body_idle_timeout > 0 and self.body_timeout > 0):
+            raise ValueError("body timeouts must be > 0 s")
+        if self.audit_max_rows < 0 or not self.audit_max_age_days >= 0:
+            raise ValueError("audit retention bounds must be >= 0 (0 = unbounded)")
+
+    @property
+    def robot_token_required(self) -> bool:
+        """Robots must send the token: asked for, or implied by a listen address beyond loopback
+        (unless ``insecure_no_robot_token``)."""
+        return self.require_robot_token or (not is_loopback(self.host) and not self.insecure_no_robot_token)
+
+    def wire_limits(self) -> WireLimits:
+        """The decoder limits of robot and upstream frames (the frame cap is ``max_frame_bytes``)."""
+        return WireLimits(max_frame_bytes=self.max_frame_bytes)
 
     def with_(self, **changes: object) -> ProxyConfig:
         return replace(self, **changes)  # type: ignore[arg-type]

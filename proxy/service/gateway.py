@@ -3,17 +3,22 @@
 ``SessionGateway`` is the half of the transport seam (see robot_session.py for the steps to add a
 transport) that exists before a session does. Per arriving robot, ``open``:
 
-1. checks the robot token when ``require_robot_token`` is set (``SessionRefused`` 401);
-2. resolves the contract (latest stored version of ``--contract NAME``, or the file; 503 if
-   missing) and builds the ``SafetyGuard``;
+1. checks the robot token when ``config.robot_token_required`` (``--require-robot-token``, or a
+   listen address beyond loopback without ``--insecure-no-robot-token``): ``SessionRefused`` 401;
+2. resolves the contract (latest stored version of ``--contract NAME``, or the file) and builds the
+   ``SafetyGuard`` with ``contract_source.load_guard``, off the event loop; 503 if the contract is
+   missing or cannot be loaded (never a 500);
 3. opens **one** upstream connection and reads its metadata (503 if unreachable: a robot must
    never start moving on proxy-invented actions);
 4. registers the session, publishes ``session_start`` and returns the ``GuardedSession``, whose
    ``hello()`` is the upstream's metadata plus ``"safety": {session_id, contract,
    contract_version, mode, proxy_version, exec_steps, upstream_timeout_s, monitor_only[, warning]}``.
 
-Without ``require_robot_token`` a robot's ``Authorization`` header is passed on to the upstream
-(hosted policy endpoints use it); with it, the header is the proxy's token and is not passed on.
+Without a robot token a robot's ``Authorization`` header is passed on to the upstream (hosted
+policy endpoints use it); with one, the header is the proxy's token and is not passed on.
+
+What a refused robot reads names no internal address (no upstream URL, no path on disk): the
+details go to the proxy's log.
 """
 
 from __future__ import annotations
@@ -23,10 +28,11 @@ import logging
 from typing import Any
 
 from safecontract._version import __version__
+from safecontract.proxy.contract import Contract
 from safecontract.proxy.guard import SafetyGuard
 from safecontract.proxy.service.auth import Authenticator, AuthResult
 from safecontract.proxy.service.config import ProxyConfig
-from safecontract.proxy.service.contract_source import ContractSource
+from safecontract.proxy.service.contract_source import ContractSource, load_guard
 from safecontract.proxy.service.events import EventBus
 from safecontract.proxy.service.metrics import ProxyMetrics
 from safecontract.proxy.service.robot_session import GuardedSession
@@ -86,25 +92,30 @@ class SessionGateway:
         """
         cfg = self.config
         header = authorization
-        if cfg.require_robot_token:
+        if cfg.robot_token_required:
             result = self.auth.check_robot(header)
             if result is not AuthResult.OK:
                 self.metrics.auth_failures.labels(surface=surface, reason=result.value).inc()
                 raise self._refuse(401, "unauthorized: send 'Authorization: Api-Key <token>'", "auth")
             header = None  # our token is not the upstream's business
         try:
-            # A SQLite read + contract parse (calibrated contracts carry ~100 kB of scores): off the loop.
-            contract, contract_name, contract_version = await asyncio.to_thread(self.contracts.resolve)
-        except (LookupError, ValueError) as exc:
+            # A SQLite read, a contract parse (calibrated contracts carry ~100 kB of scores) and the
+            # guard's construction: off the loop.
+            contract, contract_name, contract_version, guard = await asyncio.to_thread(self._load_contract)
+        except LookupError as exc:
             log.error("refusing robot connection: %s", exc)
             raise self._refuse(503, f"proxy contract unavailable: {exc}", "contract") from None
+        except Exception as exc:  # whatever a stored contract does, the robot gets a 503
+            log.error("refusing robot connection: the contract cannot be loaded: %s", exc,
+                      exc_info=not isinstance(exc, (ValueError, TypeError)))
+            raise self._refuse(503, "proxy contract unusable: the configured contract cannot be loaded "
+                                    "(see the proxy log); fix it with PUT or calibrate", "contract") from None
         mode = cfg.mode if contract is not None else "monitor"
-        guard = SafetyGuard(contract, mode, executed_steps=cfg.exec_steps)
         try:
             upstream = await self.connector.connect(headers={"Authorization": header} if header else None, path=path)
         except UpstreamError as exc:
             log.error("refusing robot connection: %s", exc)
-            raise self._refuse(503, f"upstream policy server unavailable: {exc}", "upstream") from None
+            raise self._refuse(503, "upstream policy server unavailable (see the proxy log)", "upstream") from None
 
         state = Session(
             id=new_session_id(), peer=peer, path=path, upstream_url=upstream.url, mode=mode,
@@ -148,6 +159,11 @@ class SessionGateway:
             },
         })
         return session
+
+    def _load_contract(self) -> tuple[Contract | None, str | None, int | None, SafetyGuard]:
+        contract, name, version = self.contracts.resolve()
+        contract, guard = load_guard(contract, mode=self.config.mode, exec_steps=self.config.exec_steps)
+        return contract, name, version, guard
 
     def _closed(self, session: GuardedSession, reason: str) -> None:
         self._live.pop(session.id, None)

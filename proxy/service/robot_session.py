@@ -25,13 +25,18 @@ How to add a transport (e.g. an OpenVLA-style ``POST /act``):
 6. Mount the transport in ``app.py`` and test it with that protocol's real client
    (tests/test_service_relay.py does it for openpi-client).
 
-Watchdog (faults): no answer within ``upstream_timeout``, upstream disconnected, an upstream error
+Watchdog (faults): no decoded answer within ``upstream_timeout`` (the deadline covers the exchange
+*and* the decode of the answer, which yields to the event loop every few ms, so a huge answer
+cannot push the hold past the deadline), upstream disconnected, an upstream error
 (openpi: a text frame) or an invalid answer (undecodable, not a map, ``actions`` missing or not a
 2-D numeric array) -> the robot gets ``SafetyGuard.hold`` with ``safety.fault``; the upstream
 connection is dropped (a late answer would break one-in/one-out), a ``fault`` and an ``alarm``
 event are raised and the fault **latches**: every later request is answered with a hold without
 contacting the upstream until ``reset()`` (REST ``POST /v1/sessions/{id}/reset``) reconnects.
 A chunk the guard itself holds (NaN/Inf, wrong shape, reject mode) is not a fault and does not latch.
+``reset()`` connects *without* the session lock (a hung upstream can take the whole connect timeout):
+meanwhile every robot request is answered at once with the latched hold; the lock is taken only to
+swap the new connection in. Resets of one session are serialised among themselves.
 An observation carrying ``"reset": True`` starts a new guard episode; it does not clear a latch.
 
 Holds never jump: each observation's ``obs[guard.state_key]`` (the robot's own current position,
@@ -60,6 +65,7 @@ from safecontract.proxy.service.session import Session
 from safecontract.proxy.service.upstream import (
     UpstreamClosed,
     UpstreamConnector,
+    UpstreamError,
     UpstreamFault,
     check_response,
     metadata_horizon,
@@ -114,6 +120,7 @@ class GuardedSession:
         self.connector = connector
         self.clock = clock
         self._on_close = on_close
+        self._reset_lock = asyncio.Lock()  # resets of this session, one at a time (never held by requests)
         guard = state.guard
         #: the observation key holding the robot's own position (contract ``state_key``), or None
         self.state_key: str | None = getattr(guard, "state_key", None)
@@ -156,18 +163,18 @@ class GuardedSession:
         try:
             if upstream is None:
                 raise UpstreamClosed("upstream connection closed (code None)")
+            # The deadline covers the answer's decode too (parse yields between bounded steps).
             async with asyncio.timeout(self.config.upstream_timeout):
                 raw_answer = await upstream.exchange(payload)
+                t_recv = self.clock()
+                response = await upstream.parse(raw_answer)
+            problem = check_response(response)
+            if problem is not None:
+                raise UpstreamFault("invalid_response", f"upstream response is invalid: {problem}")
         except TimeoutError:
             return self._fault(t0, "timeout", f"upstream did not answer within {self.config.upstream_timeout:g} s")
         except UpstreamClosed as exc:
             return self._fault(t0, "disconnected", str(exc))
-        t_recv = self.clock()
-        try:
-            response = upstream.parse(raw_answer)
-            problem = check_response(response)
-            if problem is not None:
-                raise UpstreamFault("invalid_response", f"upstream response is invalid: {problem}")
         except UpstreamFault as exc:
             if exc.detail is not None:
                 log.error("session %s: upstream error frame: %.500s", s.id, exc.detail)
@@ -204,6 +211,14 @@ class GuardedSession:
         self._account(report_dict, report.violations, held_source=held_source)
         event = self._chunk_event(report_dict, raw=raw, enforced=enforced, timing=timing, fault=None,
                                   violations=report.violations, hold_source=held_source)
+        # --- dashboard camera hook (issue 17) -------------------------------------------------
+        # At most 2 per second per session, the chunk event also carries the robot's observation
+        # bytes exactly as received (a reference, no copy, never decoded here): the dashboard's
+        # child process decodes its camera frames and state (dashboard/translate.py).
+        if t0 - getattr(self, "_observation_published_at", float("-inf")) >= 0.5:
+            self._observation_published_at = t0
+            event["observation_msgpack"] = payload
+        # --- end of the dashboard camera hook -------------------------------------------------
         return Answer(out, event, pending=report)
 
     def after_send(self, answer: Answer) -> None:
@@ -224,8 +239,9 @@ class GuardedSession:
         """Trip the watchdog: latch, drop the upstream, raise fault + alarm, answer with a hold."""
         s = self.state
         chunk = s.guard.next_chunk  # the hold below is that chunk (the guard's per-episode index)
+        # What the robot reads: no upstream address (the fault event and the log carry it).
         fault = {"kind": kind, "message": message, "latched": True, "chunk": chunk,
-                 "session_chunks": s.chunks, "time": time.time(), "upstream": s.upstream_url}
+                 "session_chunks": s.chunks, "time": time.time()}
         s.fault = fault
         s.faults += 1
         if s.upstream is not None:
@@ -353,21 +369,34 @@ class GuardedSession:
         unreachable (the fault stays latched).
         """
         s = self.state
-        async with s.lock:
+        async with self._reset_lock:
+            for _attempt in range(2):
+                if s.state != "active":
+                    raise LookupError("the session has ended; the robot must reconnect")
+                conn = None
+                if s.upstream is None or not s.upstream.is_open:
+                    # Slow (up to the connect timeout): without s.lock, so robots keep getting holds.
+                    conn = await self.connector.connect(headers=None, path=s.path)
+                async with s.lock:  # a request in flight finishes first (it is bounded by the deadline)
+                    if s.state != "active" or (conn is None and (s.upstream is None or not s.upstream.is_open)):
+                        if conn is not None:
+                            conn.drop()
+                        continue  # ended (raises above), or the connection broke while we waited
+                    if conn is not None:
+                        if s.upstream is not None:
+                            s.upstream.drop()
+                        s.upstream, s.upstream_metadata = conn, conn.metadata
+                    cleared = s.fault
+                    s.fault = None
+                    s.new_episode()
+                    payload = {"cleared_fault": cleared, "reconnected": conn is not None, "episode": s.episode}
+                    self.bus.publish("reset", s.id, payload)
+                log.info("session %s: reset (cleared fault: %s, reconnected: %s)", s.id, cleared is not None,
+                         conn is not None)
+                return payload
             if s.state != "active":
                 raise LookupError("the session has ended; the robot must reconnect")
-            reconnected = False
-            if s.upstream is None or not s.upstream.is_open:
-                conn = await self.connector.connect(headers=None, path=s.path)
-                s.upstream, s.upstream_metadata = conn, conn.metadata
-                reconnected = True
-            cleared = s.fault
-            s.fault = None
-            s.new_episode()
-            payload = {"cleared_fault": cleared, "reconnected": reconnected, "episode": s.episode}
-            self.bus.publish("reset", s.id, payload)
-            log.info("session %s: reset (cleared fault: %s, reconnected: %s)", s.id, cleared is not None, reconnected)
-            return payload
+            raise UpstreamError("the upstream connection broke again during the reset")
 
     async def close(self, reason: str) -> None:
         """The robot left: drop the upstream, close the session record, publish ``session_end``."""

@@ -14,6 +14,7 @@ known without parsing logs.
 from __future__ import annotations
 
 import asyncio
+import gc
 import json
 import logging
 import os
@@ -69,6 +70,7 @@ def serve(config: ProxyConfig, *, ready_stream: IO[str] | None = None, plugins: 
 
     sock = bind_socket(config.host, config.port)
     app = create_app(config, plugins=plugins)
+    gc.collect()  # once, before the app freezes the start-up heap (app.py): nothing garbage is frozen
     server = uvicorn.Server(_uvicorn_config(app, config, log_config=uvicorn.config.LOGGING_CONFIG, access_log=True))
     port = sock.getsockname()[1]
 

@@ -15,6 +15,14 @@ Durability, stated honestly:
 
 Deleting a contract hides it (404 afterwards) but keeps its versions for the audit trail; a later
 PUT of the same name continues the version numbering.
+
+Retention (``prune_audit``, run by the audit writer): audit rows beyond ``audit_max_rows`` or older
+than ``audit_max_age_days`` are deleted, oldest first, with the records of sessions that ended before
+the oldest row kept. Sessions a killed proxy left open are closed when a proxy starts on the
+database (``close_orphaned_sessions``: a ``session_end`` row with reason ``restart``). Each proxy
+process registers an *instance* (its sessions' owner) and heartbeats it, so proxies sharing one
+database close only the sessions of a proxy that is gone (its pid is dead on this host, or its
+heartbeat is older than ``stale_after_s``).
 """
 
 from __future__ import annotations
@@ -29,12 +37,13 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from safecontract.proxy.service.events import EVENT_KINDS, Event, EventBus, Subscription
+from safecontract.proxy.service.events import EVENT_KINDS, Event
+from safecontract.proxy.service.store_upkeep import StoreUpkeep
 from safecontract.wire.json_safe import json_safe
 
 log = logging.getLogger("safecontract.proxy.store")
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # 2: sessions.owner and the instances table (version 1 is migrated on open)
 # Audited event kinds: everything except the per-chunk stream (that goes to metrics/dashboard).
 AUDIT_KINDS: tuple[str, ...] = tuple(k for k in EVENT_KINDS if k != "chunk")
 
@@ -71,9 +80,18 @@ CREATE TABLE IF NOT EXISTS sessions (
     mode TEXT,
     upstream TEXT,
     outcome TEXT,
-    summary TEXT
+    summary TEXT,
+    owner TEXT
+);
+CREATE TABLE IF NOT EXISTS instances (
+    id TEXT PRIMARY KEY,
+    host TEXT NOT NULL,
+    pid INTEGER NOT NULL,
+    started_at REAL NOT NULL,
+    heartbeat_at REAL NOT NULL
 );
 """
+
 
 
 def to_jsonable(obj: Any, *, max_array: int = 4096) -> Any:
@@ -103,11 +121,12 @@ class ContractRecord:
         }
 
 
-class Store:
+class Store(StoreUpkeep):
     """One SQLite connection shared under a lock by the REST handlers and the audit writer.
 
     A single connection (rather than one per thread) keeps ``:memory:`` databases working for
-    tests and serialises writers without SQLITE_BUSY retries; every operation is short.
+    tests and serialises writers without SQLITE_BUSY retries; every operation is short. Instances,
+    orphaned sessions and retention: ``store_upkeep.StoreUpkeep``.
     """
 
     def __init__(self, path: Path | str) -> None:
@@ -130,11 +149,15 @@ class Store:
                 self._conn.execute(
                     "INSERT INTO meta(key, value) VALUES ('schema_version', ?)", (str(SCHEMA_VERSION),)
                 )
+            elif int(row[0]) == 1:  # additive: the owner column (the instances table exists by now)
+                self._conn.execute("ALTER TABLE sessions ADD COLUMN owner TEXT")
+                self._conn.execute("UPDATE meta SET value=? WHERE key='schema_version'", (str(SCHEMA_VERSION),))
             elif int(row[0]) != SCHEMA_VERSION:
                 raise ValueError(
                     f"database {self.path} has schema version {row[0]}, this proxy needs {SCHEMA_VERSION}"
                 )
         self._closed = False
+        self.instance: str | None = None  # set by register_instance(): the owner of new sessions
 
     # ------------------------------------------------------------------ contracts
 
@@ -239,10 +262,10 @@ class Store:
                     (
                         (
                             "INSERT OR REPLACE INTO sessions(session_id, started_at, contract, contract_version, mode, "
-                            "upstream) VALUES (?,?,?,?,?,?)"
+                            "upstream, owner) VALUES (?,?,?,?,?,?,?)"
                         ),
                         (ev.session_id, ev.time, p.get("contract"), p.get("contract_version"), p.get("mode"),
-                         p.get("upstream")),
+                         p.get("upstream"), self.instance),
                     )
                 )
             elif ev.kind == "session_end":
@@ -303,6 +326,7 @@ class Store:
             ).fetchone()
         if r is None:
             return None
+        summary = json.loads(r[8]) if r[8] else None
         return {
             "session_id": r[0],
             "started_at": r[1],
@@ -312,7 +336,8 @@ class Store:
             "mode": r[5],
             "upstream": r[6],
             "outcome": json.loads(r[7]) if r[7] else None,
-            "summary": json.loads(r[8]) if r[8] else None,
+            "summary": summary,
+            "end_reason": summary.get("reason") if isinstance(summary, dict) else None,
             "persisted": True,
         }
 
@@ -321,71 +346,3 @@ class Store:
             if not self._closed:
                 self._conn.close()
                 self._closed = True
-
-
-class AuditWriter:
-    """Thread that drains an EventBus subscription into the Store in batched transactions."""
-
-    def __init__(
-        self,
-        store: Store,
-        bus: EventBus,
-        *,
-        flush_interval: float = 0.05,
-        queue_size: int = 200_000,
-        batch_size: int = 2000,
-    ) -> None:
-        self.store = store
-        self.flush_interval = flush_interval
-        self.batch_size = batch_size
-        self.sub: Subscription = bus.subscribe("audit", maxsize=queue_size, kinds=AUDIT_KINDS)
-        self._done = 0  # events committed or failed (monotone); compared with sub.enqueued
-        self._cond = threading.Condition()
-        self._stop = threading.Event()
-        self.errors = 0
-        self.written = 0
-        self._thread = threading.Thread(target=self._run, name="safecontract-audit", daemon=True)
-
-    def start(self) -> None:
-        self._thread.start()
-
-    def _run(self) -> None:
-        while True:
-            batch = self.sub.get_batch(self.batch_size, timeout=self.flush_interval)
-            if batch:
-                started = time.monotonic()
-                try:
-                    self.written += self.store.write_events(batch)
-                except Exception:  # a bad payload or disk error must not kill the writer
-                    self.errors += 1
-                    log.exception("audit writer: could not write %d events", len(batch))
-                with self._cond:
-                    self._done += len(batch)
-                    self._cond.notify_all()
-                # At most one commit per flush_interval: events that trickle in (one per chunk)
-                # are batched instead of waking this thread (and taking the GIL) for each.
-                rest = self.flush_interval - (time.monotonic() - started)
-                if rest > 0 and not self._stop.is_set():
-                    self._stop.wait(rest)
-            elif self._stop.is_set():
-                return
-
-    def flush(self, timeout: float = 5.0) -> bool:
-        """Wait until every audited event published before this call is committed."""
-        target = self.sub.enqueued
-        deadline = time.monotonic() + timeout
-        with self._cond:
-            while self._done + self.sub.dropped < target:
-                remaining = deadline - time.monotonic()
-                if remaining <= 0:
-                    return False
-                self._cond.wait(min(remaining, 0.05))
-        return True
-
-    def stop(self, timeout: float = 5.0) -> None:
-        """Flush what is queued, then end the thread."""
-        self.flush(timeout)
-        self._stop.set()
-        self.sub.close()
-        if self._thread.is_alive():
-            self._thread.join(timeout)

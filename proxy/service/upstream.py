@@ -2,7 +2,9 @@
 
 ``UpstreamClient`` is what the session core (``robot_session.py``) needs from an upstream, whatever
 its protocol: its metadata, one request/answer exchange, a parse of the answer into the openpi shape
-``{"actions": (H, D) ndarray, ...}``, and a non-blocking close. ``UpstreamConnector`` opens one.
+``{"actions": (H, D) ndarray, ...}`` (a coroutine: the session awaits it inside the watchdog
+deadline, so a parse must yield to the event loop at least every few ms, as
+``cooperative.unpack`` does), and a non-blocking close. ``UpstreamConnector`` opens one.
 ``OpenpiUpstreamConnector`` / ``OpenpiUpstream`` speak openpi's WebSocket protocol.
 
 Errors: a connector raises ``UpstreamError`` when it cannot connect (the robot is refused with 503,
@@ -23,6 +25,7 @@ import websockets
 from websockets.asyncio.client import ClientConnection, connect
 from websockets.protocol import State
 
+from safecontract.proxy.service import cooperative
 from safecontract.proxy.service.config import ProxyConfig
 from safecontract.wire import msgpack_numpy as wire
 
@@ -64,8 +67,11 @@ class UpstreamClient(Protocol):
         """Send the robot's request bytes, return the raw answer. Raises UpstreamClosed."""
         ...
 
-    def parse(self, answer: bytes | str) -> Any:
-        """The answer as the openpi response shape (a map with ``actions``). Raises UpstreamFault."""
+    async def parse(self, answer: bytes | str) -> Any:
+        """The answer as the openpi response shape (a map with ``actions``). Raises UpstreamFault.
+
+        Cancellable, and never holds the event loop for more than a few ms at a time.
+        """
         ...
 
     def drop(self) -> None:
@@ -112,11 +118,11 @@ class OpenpiUpstream:
         except OSError as exc:
             raise UpstreamClosed(f"upstream connection failed ({type(exc).__name__})") from exc
 
-    def parse(self, answer: bytes | str) -> Any:
+    async def parse(self, answer: bytes | str) -> Any:
         if isinstance(answer, str):
             raise UpstreamFault("upstream_error", "upstream answered with an error", detail=answer)
         try:
-            return wire.unpackb(answer, limits=self._limits)
+            return await cooperative.unpack(answer, self._limits)
         except wire.DecodeError as exc:
             raise UpstreamFault("invalid_response", f"upstream response is invalid: {exc.reason}") from exc
 
@@ -134,7 +140,7 @@ class OpenpiUpstreamConnector:
 
     def __init__(self, config: ProxyConfig) -> None:
         self.config = config
-        self.limits = wire.WireLimits(max_frame_bytes=config.max_frame_bytes)
+        self.limits = config.wire_limits()
         self._background: set[asyncio.Task[Any]] = set()
 
     def url_for(self, path: str | None) -> str:
@@ -168,29 +174,30 @@ class OpenpiUpstreamConnector:
                 )
                 try:
                     first = await conn.recv()
+                    problem, metadata = await self._read_metadata(first)
                 except BaseException:
-                    await conn.close()
+                    _close_in_background(conn, self._background)
                     raise
         except TimeoutError as exc:
             raise UpstreamError(f"upstream {url} did not connect and send metadata within {timeout:g} s") from exc
         except (OSError, websockets.exceptions.WebSocketException) as exc:
             raise UpstreamError(f"cannot connect to upstream {url}: {type(exc).__name__}") from exc
-        problem: str | None = None
-        metadata: Any = None
-        if isinstance(first, str):
-            problem = "upstream sent a text frame instead of its metadata"
-        else:
-            try:
-                metadata = wire.unpackb(first, limits=self.limits)
-            except wire.DecodeError as exc:
-                problem = f"upstream metadata frame is invalid: {exc.reason}"
-            else:
-                if not isinstance(metadata, dict):
-                    problem = "upstream metadata frame is not a map"
         if problem is not None:
             _close_in_background(conn, self._background)
             raise UpstreamError(problem)
         return OpenpiUpstream(conn, url, metadata, limits=self.limits, background=self._background)
+
+    async def _read_metadata(self, first: bytes | str) -> tuple[str | None, Any]:
+        """(problem or None, metadata) of the upstream's first frame."""
+        if isinstance(first, str):
+            return "upstream sent a text frame instead of its metadata", None
+        try:
+            metadata = await cooperative.unpack(first, self.limits)
+        except wire.DecodeError as exc:
+            return f"upstream metadata frame is invalid: {exc.reason}", None
+        if not isinstance(metadata, dict):
+            return "upstream metadata frame is not a map", None
+        return None, metadata
 
     async def aclose(self) -> None:
         if self._background:

@@ -230,15 +230,25 @@ class StaleChunk(Fault):
 
 class Noise(Fault):
     NAME = "noise"
-    PARAMS: ClassVar[dict[str, tuple[Any, Any]]] = {"sigma": (float, None), "sigma_rel": (float, 0.03)}
+    PARAMS: ClassVar[dict[str, tuple[Any, Any]]] = {"sigma": (float, None), "sigma_rel": (float, 0.03),
+                                                    "spread": (float, 0.0)}
+    _severity = 1.0  # until the first reset
 
     def _validate(self) -> None:
         sigma = self.params["sigma"]
         _check(sigma is None or sigma >= 0, self.NAME, "sigma must be >= 0")
         _check(self.params["sigma_rel"] >= 0, self.NAME, "sigma_rel must be >= 0")
+        _check(0 <= self.params["spread"] < 1, self.NAME, "spread must be in [0, 1)")
+
+    def reset(self, rng: np.random.Generator) -> None:
+        super().reset(rng)
+        # Per-episode severity: sigma x U(1 - spread, 1 + spread). A constant sigma gives every
+        # episode the same per-step jitter, so no per-step monitor could tell failures apart.
+        spread = self.params["spread"]
+        self._severity = 1.0 if spread == 0 else float(self.rng.uniform(1.0 - spread, 1.0 + spread))
 
     def apply(self, chunk: np.ndarray, ctx: FaultContext) -> np.ndarray:
-        sigma = self._magnitude("sigma", "sigma_rel", ctx)
+        sigma = self._magnitude("sigma", "sigma_rel", ctx) * self._severity
         return chunk + self.rng.standard_normal(chunk.shape) * sigma
 
 

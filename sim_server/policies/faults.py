@@ -27,7 +27,9 @@ Faults (name: signature; parameters with their defaults):
   stuck. p (0.03), steps (25), speed (1.0).
 * `chunk`: stale open-loop chunks: only every `every`-th chunk is fresh, the others replay it: jumps at
   chunk boundaries. every (3).
-* `noise`: i.i.d. Gaussian noise per step and joint. sigma (None), sigma_rel (0.03).
+* `noise`: i.i.d. Gaussian noise per step and joint; with `spread` > 0 each episode's sigma is scaled by
+  a factor drawn from U(1 - spread, 1 + spread) at reset (severity varies between episodes).
+  sigma (None), sigma_rel (0.03), spread (0).
 * `spike`: rare large jumps: with probability p per step one random joint jumps by +-mag for `width`
   steps. p (0.01), mag (None), mag_rel (0.5), width (1).
 * `nan`: rare non-finite bursts: with probability p per step (outside a burst) a burst of `length`

@@ -15,6 +15,13 @@ Recipe: ``docs/design/pusht_expert.md`` (measured there at 99/100). In short:
   of H actions from it; it plans again only when fewer than H actions are left (planning from the
   *predicted* end state, so a chunk never straddles a re-plan) or when the observed state drifts
   from the prediction (e.g. a safety proxy clipped the actions). Re-planning every chunk fails.
+* A *small* drift (agent within ``repair_agent_px``, block within ``repair_block_px`` /
+  ``repair_block_rad`` of the prediction, e.g. noisy execution) is first *repaired*: the rest of the
+  committed primitive is re-simulated from the observed state (~1 ms, against ~200 ms for a plan) and
+  kept when its predicted end pose cost is within ``repair_cost_px`` of the plan's own; otherwise, and
+  for every larger drift, the expert plans again. An exact execution never drifts, so the expert's
+  nominal behaviour is unchanged by this; it keeps perturbed runs (fault profiles) from re-planning on
+  every chunk, which made them 5x slower and thrash.
 
 Observation contract (what ``safecontract.clients.pusht.PushTTask`` sends, all float64):
 
@@ -86,6 +93,10 @@ class ExpertConfig:
     coverage_check_below: float = 10.0  # compute the exact coverage only when J is this small
     drift_tol_px: float = 1.0  # observed vs predicted agent/block position
     drift_tol_rad: float = 0.02
+    repair_agent_px: float = 30.0  # drift small enough to repair the committed primitive (see module doc)
+    repair_block_px: float = 8.0
+    repair_block_rad: float = 0.1
+    repair_cost_px: float = 3.0  # a repaired primitive may end at most this much worse (pose cost J, px)
 
     @classmethod
     def cheap(cls) -> ExpertConfig:
@@ -244,13 +255,27 @@ class PushTPlanner:
         if not actions:  # cannot happen with a non-empty contact set; hold still rather than fail
             actions = [(float(start[0]), float(start[1]))]
         # Roll the chosen sequence out once more from the start to get the per-step prediction.
-        self.sim.set_state(start)
+        plan = np.asarray(actions, dtype=np.float64)
+        states = self.simulate(start, plan)
+        self.last_plan_ms = (time.perf_counter() - t0) * 1e3
+        return plan, states
+
+    def simulate(self, start: np.ndarray, actions: np.ndarray) -> np.ndarray:
+        """Predicted (N, 10) states after each of the (N, 2) target actions (px), from a (10,) snapshot."""
+        self.sim.set_state(np.asarray(start, dtype=np.float64))
         states = np.empty((len(actions), STATE_DIM), dtype=np.float64)
         for i, (tx, ty) in enumerate(actions):
-            self.sim.step(tx, ty)
+            self.sim.step(float(tx), float(ty))
             states[i] = self.sim.get_state()
-        self.last_plan_ms = (time.perf_counter() - t0) * 1e3
-        return np.asarray(actions, dtype=np.float64), states
+        return states
+
+    def end_cost(self, states: np.ndarray) -> float:
+        """Pose cost J (px) of the last predicted state; -inf when the env's success test holds there."""
+        x, y, ang = float(states[-1, 4]), float(states[-1, 5]), float(states[-1, 6])
+        j = self.cost(x, y, ang)
+        if j < self.config.coverage_check_below and self.coverage(x, y, ang) > SUCCESS_THRESHOLD:
+            return -math.inf
+        return j
 
 
 @dataclass
@@ -259,6 +284,7 @@ class PlanStats:
 
     plans: int = 0
     replans_on_drift: int = 0
+    repairs: int = 0  # small drifts absorbed by re-simulating the committed primitive
     plan_ms: list[float] = field(default_factory=list)
 
 
@@ -287,6 +313,7 @@ class PushTExpert:
         self._cursor = 0  # first buffer index not yet confirmed executed
         self._served = 0  # actions served from the cursor in the last chunk (awaiting confirmation)
         self._last_agent_vel = (0.0, 0.0)
+        self._plan_end_cost = math.inf  # pose cost J at the end of the committed buffer, as planned
 
     def reset(self, seed: int | None = None) -> None:
         """Start an episode: empty buffer, agent velocity 0 (the env resets it to 0). Seed unused."""
@@ -296,6 +323,7 @@ class PushTExpert:
         self._cursor = 0
         self._served = 0
         self._last_agent_vel = (0.0, 0.0)
+        self._plan_end_cost = math.inf
 
     @staticmethod
     def parse_observation(obs: dict) -> tuple[np.ndarray, tuple[float, float, float]]:
@@ -330,6 +358,24 @@ class PushTExpert:
         e_ang = abs(wrap_angle(pred[6] - pose[2]))
         return max(e_agent / cfg.drift_tol_px, e_block / cfg.drift_tol_px, e_ang / cfg.drift_tol_rad)
 
+    def _repair(self, observed: np.ndarray, pred: np.ndarray, resume: int) -> bool:
+        """Keep the committed primitive after a small drift: re-simulate ``self._actions[resume:]`` from
+        the ``observed`` (10,) snapshot; accept when its end is no worse than planned (module doc)."""
+        cfg = self.planner.config
+        small = (math.hypot(pred[0] - observed[0], pred[1] - observed[1]) <= cfg.repair_agent_px
+                 and math.hypot(pred[4] - observed[4], pred[5] - observed[5]) <= cfg.repair_block_px
+                 and abs(wrap_angle(pred[6] - observed[6])) <= cfg.repair_block_rad)
+        rest = self._actions[resume:]
+        if not small or len(rest) == 0:
+            return False
+        states = self.planner.simulate(observed, rest)
+        end = self.planner.end_cost(states)
+        if not end <= self._plan_end_cost + cfg.repair_cost_px:
+            return False
+        self._actions, self._states, self._cursor = rest, states, 0
+        self.stats.repairs += 1
+        return True
+
     def infer(self, obs: dict) -> np.ndarray:
         """Next (H, 2) chunk of absolute agent targets (px) for the observation."""
         if bool(obs.get("reset", False)):
@@ -350,11 +396,12 @@ class PushTExpert:
                 # guess of the agent velocity, assume the block at rest, and plan from what is seen.
                 vx, vy = float(self._states[lo + i_best, 2]), float(self._states[lo + i_best, 3])
                 observed[2:4] = (vx, vy)
-                self._actions = np.zeros((0, 2))
-                self._states = np.zeros((0, STATE_DIM))
-                self._cursor = 0
-                self.stats.replans_on_drift += 1
-                start = observed
+                if not self._repair(observed, self._states[lo + i_best], lo + i_best + 1):
+                    self._actions = np.zeros((0, 2))
+                    self._states = np.zeros((0, STATE_DIM))
+                    self._cursor = 0
+                    self.stats.replans_on_drift += 1
+                    start = observed
         else:
             observed[2:4] = self._last_agent_vel
             if len(self._actions) - self._cursor <= 0:
@@ -373,6 +420,7 @@ class PushTExpert:
             self.stats.plan_ms.append(self.planner.last_plan_ms)
             self._actions = np.concatenate([self._actions, acts])
             self._states = np.concatenate([self._states, states])
+            self._plan_end_cost = self.planner.end_cost(states)
             guard += 1
             if guard > 4 * h:  # a plan always has >= 1 action; this bounds the loop regardless
                 break

@@ -195,6 +195,16 @@ class PushTSimulator:
         self.block.center_of_gravity = (s1.center_of_gravity + s2.center_of_gravity) / 2
         space.add(self.block, s1, s2)
         self.space = space
+        # The rollout hot path calls Chipmunk through pymunk's own cffi handles: pymunk's Python
+        # wrappers (Vec2d per read, Space.step's bookkeeping for callbacks and deferred adds, which
+        # this space never uses) cost ~4x the physics. Same calls, same floats: the clone stays exact
+        # (tests/test_pusht.py::test_planner_prediction_matches_env).
+        from pymunk._chipmunk import lib as cp
+
+        self._cp = cp
+        self._space_ptr = space._space
+        self._agent_ptr = self.agent._body
+        self._block_ptr = self.block._body
 
     def set_state(self, s: np.ndarray) -> None:
         """Clone a (10,) snapshot into the space (angle first, then position: pitfall 1)."""
@@ -211,24 +221,31 @@ class PushTSimulator:
         self.agent.velocity = (float(s[2]), float(s[3]))
 
     def get_state(self) -> np.ndarray:
-        a, b = self.agent, self.block
-        return np.array([a.position.x, a.position.y, a.velocity.x, a.velocity.y, b.position.x, b.position.y,
-                         b.angle, b.velocity.x, b.velocity.y, b.angular_velocity], dtype=np.float64)
+        """The (10,) snapshot (layout: STATE_DIM)."""
+        cp, a, b = self._cp, self._agent_ptr, self._block_ptr
+        ap, av = cp.cpBodyGetPosition(a), cp.cpBodyGetVelocity(a)
+        bp, bv = cp.cpBodyGetPosition(b), cp.cpBodyGetVelocity(b)
+        return np.array([ap.x, ap.y, av.x, av.y, bp.x, bp.y, cp.cpBodyGetAngle(b), bv.x, bv.y,
+                         cp.cpBodyGetAngularVelocity(b)], dtype=np.float64)
 
     def step(self, tx: float, ty: float) -> None:
         """One control step toward target (tx, ty): the env's PD law, same float operation order."""
-        agent, space = self.agent, self.space
+        cp, agent, space = self._cp, self._agent_ptr, self._space_ptr
+        v = cp.cpBodyGetVelocity(agent)
+        vx, vy = v.x, v.y
         for _ in range(N_SUBSTEPS):
-            px, py = agent.position
-            vx, vy = agent.velocity
-            ax = K_P * (tx - px) + K_V * (0.0 - vx)
-            ay = K_P * (ty - py) + K_V * (0.0 - vy)
-            agent.velocity = (vx + ax * DT, vy + ay * DT)
-            space.step(DT)
+            p = cp.cpBodyGetPosition(agent)
+            # A kinematic body keeps the velocity it is given, so vx, vy are what the env reads back.
+            ax = K_P * (tx - p.x) + K_V * (0.0 - vx)
+            ay = K_P * (ty - p.y) + K_V * (0.0 - vy)
+            vx, vy = vx + ax * DT, vy + ay * DT
+            cp.cpBodySetVelocity(agent, (vx, vy))
+            cp.cpSpaceStep(space, DT)
 
     def block_pose(self) -> tuple[float, float, float]:
-        b = self.block
-        return b.position.x, b.position.y, b.angle
+        cp, b = self._cp, self._block_ptr
+        p = cp.cpBodyGetPosition(b)
+        return p.x, p.y, cp.cpBodyGetAngle(b)
 
 
 def t_polygon_world(x: float, y: float, ang: float) -> Any:

@@ -7,7 +7,7 @@ from typing import Annotated, Any
 from fastapi import APIRouter, Query
 from fastapi.concurrency import run_in_threadpool
 
-from safecontract.proxy.service.routes.deps import Service
+from safecontract.proxy.service.routes.deps import MAX_SQL_INT, Service
 
 router = APIRouter(tags=["sessions"])
 
@@ -15,9 +15,9 @@ router = APIRouter(tags=["sessions"])
 @router.get("/v1/audit")
 async def audit(
     service: Service,
-    session_id: str | None = None,
-    kind: str | None = None,
-    after: Annotated[int, Query(ge=0)] = 0,
+    session_id: Annotated[str | None, Query(max_length=128)] = None,
+    kind: Annotated[str | None, Query(max_length=64)] = None,
+    after: Annotated[int, Query(ge=0, le=MAX_SQL_INT)] = 0,
     limit: Annotated[int, Query(ge=1, le=10_000)] = 1000,
 ) -> dict[str, Any]:
     rows = await run_in_threadpool(

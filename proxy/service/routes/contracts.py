@@ -1,23 +1,31 @@
 """Contracts: list, get (any version), versions, PUT (new version), DELETE (hide), calibrate.
 
-Every stored change is a new version; the body of ``POST /v1/contracts/{name}/calibrate`` is
-described (and validated) in ``calibration_body.py``.
+Every stored change is a new version. PUT and calibrate read their body only after the token
+check, within their limit (``routes/bodies.py``), and validate with the loader a robot session
+uses (``contract_source.load_guard``) before storing: what is stored, a robot can load. The
+calibrate body is described (and validated) in ``calibration_body.py``.
 """
 
 from __future__ import annotations
 
 from typing import Annotated, Any
 
-from fastapi import APIRouter, Body, HTTPException, Query, Request
+from fastapi import APIRouter, HTTPException, Query, Request
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import Response
 
-from safecontract.proxy.contract import Contract
-from safecontract.proxy.service.routes.calibration_body import OPENAPI_REQUEST_BODY, parse_calibration, read_body
-from safecontract.proxy.service.routes.deps import NameParam, Service, Write, check_name
-from safecontract.proxy.service.store import to_jsonable
+from safecontract.proxy.service.calibration_body import OPENAPI_REQUEST_BODY
+from safecontract.proxy.service.jobs import JobError, calibrate_job, contract_job
+from safecontract.proxy.service.routes.bodies import as_http, read_body
+from safecontract.proxy.service.routes.deps import MAX_VERSION, NameParam, Service, Write, check_name
 
 router = APIRouter(tags=["contracts"])
+
+CONTRACT_BODY: dict[str, Any] = {
+    "required": True,
+    "description": "a contract (Contract.to_dict()); its name is the URL's",
+    "content": {"application/json": {"schema": {"type": "object"}}},
+}
 
 
 @router.get("/v1/contracts")
@@ -27,7 +35,7 @@ async def list_contracts(service: Service) -> dict[str, Any]:
 
 @router.get("/v1/contracts/{name}")
 async def get_contract(service: Service, name: NameParam,
-                       version: Annotated[int | None, Query(ge=1)] = None) -> dict[str, Any]:
+                       version: Annotated[int | None, Query(ge=1, le=MAX_VERSION)] = None) -> dict[str, Any]:
     check_name(name)
     record = await run_in_threadpool(service.store.get_contract, name, version)
     if record is None:
@@ -45,19 +53,15 @@ async def contract_versions(service: Service, name: NameParam) -> dict[str, Any]
     return {"name": name, "versions": versions}
 
 
-@router.put("/v1/contracts/{name}", dependencies=[Write])
-async def put_contract(
-    service: Service,
-    name: NameParam,
-    body: Annotated[dict[str, Any], Body(description="a contract (Contract.to_dict()); its name is the URL's")],
-) -> dict[str, Any]:
+@router.put("/v1/contracts/{name}", dependencies=[Write], openapi_extra={"requestBody": CONTRACT_BODY})
+async def put_contract(service: Service, name: NameParam, request: Request) -> dict[str, Any]:
     check_name(name)
-    try:
-        # The URL names the contract: a "name" in the body (e.g. copied from another contract) is replaced.
-        contract = Contract.from_dict({**body, "name": name})
-    except (ValueError, TypeError) as exc:
-        raise HTTPException(status_code=422, detail=f"invalid contract: {exc}") from None
-    stored = contract.to_dict()
+    cfg = service.config
+    async with read_body(request, limit=cfg.max_contract_bytes, config=cfg) as body:
+        try:
+            stored = await service.jobs.run(contract_job, body, name, cfg.mode, cfg.exec_steps)
+        except JobError as exc:
+            raise as_http(exc) from None
     version = await run_in_threadpool(service.store.put_contract, name, stored, source="put")
     return {"name": name, "version": version, "contract": stored}
 
@@ -74,17 +78,12 @@ async def delete_contract(service: Service, name: NameParam) -> Response:
              openapi_extra={"requestBody": OPENAPI_REQUEST_BODY})
 async def calibrate_contract(service: Service, name: NameParam, request: Request) -> dict[str, Any]:
     check_name(name)
-    body = await read_body(request, service.config.max_calibration_bytes)
-    episodes, kwargs = parse_calibration(body)
-    # calibrate() plus the monitor thresholds derived from the same demos (stored in the contract).
-    from safecontract.proxy.guard import calibrate_contract as calibrate
-
-    try:
-        # CPU-bound: off the event loop so robots keep being served.
-        contract, report = await run_in_threadpool(lambda: calibrate(episodes, name=name, **kwargs))
-    except (ValueError, TypeError) as exc:
-        raise HTTPException(status_code=422, detail=f"calibration failed: {exc}") from None
-    stored = contract.to_dict()
-    version = await run_in_threadpool(service.store.put_contract, name, stored, source="calibrate")
-    return to_jsonable({"name": name, "version": version, "contract": stored, "report": report.to_dict(),
-                        "table": report.format_table()})
+    cfg = service.config
+    async with read_body(request, limit=cfg.max_calibration_bytes, config=cfg) as body:
+        try:
+            # Parse, validate and calibrate (CPU-bound) off the event loop: robots keep being served.
+            result = await service.jobs.run(calibrate_job, body, name, cfg.mode, cfg.exec_steps)
+        except JobError as exc:
+            raise as_http(exc) from None
+    version = await run_in_threadpool(service.store.put_contract, name, result["contract"], source="calibrate")
+    return {"name": name, "version": version, **result}

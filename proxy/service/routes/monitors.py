@@ -1,30 +1,33 @@
-"""``POST /v1/monitors/select``: ``select_monitors(body)`` on labelled episodes; bad bodies are 422."""
+"""``POST /v1/monitors/select``: ``select_monitors(body)`` on labelled episodes; bad bodies are 422.
+
+The body is read after the token check, within ``max_select_bytes`` (``routes/bodies.py``), and
+parsed and evaluated off the event loop (``jobs.select_job``).
+"""
 
 from __future__ import annotations
 
-import logging
-from typing import Annotated, Any
+from typing import Any
 
-from fastapi import APIRouter, Body, HTTPException
-from fastapi.concurrency import run_in_threadpool
+from fastapi import APIRouter, Request
 
-from safecontract.proxy.service.routes.deps import Write
-from safecontract.proxy.service.store import to_jsonable
+from safecontract.proxy.service.jobs import JobError, select_job
+from safecontract.proxy.service.routes.bodies import as_http, read_body
+from safecontract.proxy.service.routes.deps import Service, Write
 
-log = logging.getLogger("safecontract.proxy")
 router = APIRouter(tags=["monitors"])
 
+SELECT_BODY: dict[str, Any] = {
+    "required": True,
+    "description": "labelled episodes (architecture.md)",
+    "content": {"application/json": {"schema": {"type": "object"}}},
+}
 
-@router.post("/v1/monitors/select", dependencies=[Write])
-async def select(body: Annotated[dict[str, Any], Body(description="labelled episodes (architecture.md)")]) -> Any:
-    from safecontract.proxy.select import select_monitors
 
-    try:
-        result = await run_in_threadpool(select_monitors, body)
-    except ValueError as exc:
-        raise HTTPException(status_code=422, detail=str(exc)) from None
-    except (TypeError, KeyError, IndexError) as exc:
-        # select_monitors should raise ValueError for bad bodies; never let bad input become a 500.
-        log.warning("select_monitors raised %s on a request body", type(exc).__name__, exc_info=True)
-        raise HTTPException(status_code=422, detail=f"invalid body: {type(exc).__name__}: {exc}") from None
-    return to_jsonable(result)
+@router.post("/v1/monitors/select", dependencies=[Write], openapi_extra={"requestBody": SELECT_BODY})
+async def select(service: Service, request: Request) -> Any:
+    cfg = service.config
+    async with read_body(request, limit=cfg.max_select_bytes, config=cfg) as body:
+        try:
+            return await service.jobs.run(select_job, body)
+        except JobError as exc:
+            raise as_http(exc) from None

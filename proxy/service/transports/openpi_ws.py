@@ -5,9 +5,11 @@ Per robot connection (``OpenpiWebsocketTransport.handle``, mounted on every path
 1. ``SessionGateway.open`` with the upgrade's ``Authorization`` header and path; a refusal is an
    HTTP denial response on the upgrade (401 / 503, a short plain-text body).
 2. Accept, send ``session.hello()`` as the metadata frame.
-3. Strict one-in/one-out. Each robot frame is validated with ``wire.unpackb`` (the same limits
-   as the upstream side); a text frame or malformed one gets openpi's error shape, one short text
-   frame then close 1011 (only that connection). The valid frame's bytes are forwarded verbatim
+3. Strict one-in/one-out. Each robot frame is validated by the bounded decoder (the same limits
+   as the upstream side) in steps that yield to the event loop (``cooperative.unpack``), so one
+   robot's frame, however large or hostile, holds up the other robots for a few ms at most; a
+   text frame or malformed one gets openpi's error shape, one short text frame then close 1011
+   (only that connection). The valid frame's bytes are forwarded verbatim
    via ``session.answer``; its ``Answer.response`` is msgpack-encoded and sent, then
    ``session.after_send`` runs monitoring and events.
 
@@ -25,6 +27,7 @@ from typing import Any
 from starlette.responses import PlainTextResponse
 from starlette.websockets import WebSocket, WebSocketDisconnect
 
+from safecontract.proxy.service import cooperative
 from safecontract.proxy.service.gateway import SessionGateway, SessionRefused
 from safecontract.proxy.service.robot_session import GuardedSession, NoSafeHold
 from safecontract.wire import msgpack_numpy as wire
@@ -35,10 +38,10 @@ log = logging.getLogger("safecontract.proxy")
 class OpenpiWebsocketTransport:
     """One instance per app; one ``handle`` call per robot WebSocket."""
 
-    def __init__(self, gateway: SessionGateway, *, max_frame_bytes: int,
+    def __init__(self, gateway: SessionGateway, *, limits: wire.WireLimits,
                  clock: Callable[[], float] = time.perf_counter) -> None:
         self.gateway = gateway
-        self.limits = wire.WireLimits(max_frame_bytes=max_frame_bytes)
+        self.limits = limits
         self.clock = clock
 
     async def handle(self, websocket: WebSocket) -> None:
@@ -77,7 +80,7 @@ class OpenpiWebsocketTransport:
                 return "robot disconnected"
             t0 = self.clock()
             data = message.get("bytes")
-            obs, problem = self._decode(data)
+            obs, problem = await self._decode(data)
             if obs is None or data is None:
                 session.robot_frame_rejected(problem)
                 await _error_close(websocket, session, problem, logged=True)
@@ -90,12 +93,12 @@ class OpenpiWebsocketTransport:
             await websocket.send_bytes(wire.packb(answer.response))
             session.after_send(answer)
 
-    def _decode(self, data: bytes | None) -> tuple[dict[str, Any] | None, str]:
+    async def _decode(self, data: bytes | None) -> tuple[dict[str, Any] | None, str]:
         """(observation, "") for a valid frame, else (None, the error text for the robot)."""
         if data is None:
             return None, "invalid observation: expected a binary msgpack frame, got text"
         try:
-            obs = wire.unpackb(data, limits=self.limits)
+            obs = await cooperative.unpack(data, self.limits)
         except wire.DecodeError as exc:
             return None, f"invalid observation: {exc.reason}"
         if not isinstance(obs, dict):

@@ -1,6 +1,7 @@
-"""The body of ``POST /v1/contracts/{name}/calibrate``: reading it (JSON or msgpack-numpy) and
-validating it into ``calibrate_contract(episodes, **kwargs)`` arguments. Anything wrong is a 422
-with a message that says what; nothing is guessed.
+"""The body of ``POST /v1/contracts/{name}/calibrate``: validating it (JSON or msgpack-numpy, parsed
+by ``jobs.parse_object``) into ``calibrate_contract(episodes, **kwargs)`` arguments. Anything wrong
+is a 422 (``jobs.JobError``) with a message that says what; nothing is guessed. It runs inside the
+calibrate job (a worker thread, or the job process for a large body), never on the event loop.
 
 Keys: ``episodes`` (required: ``[{"actions": [[..], ..], ...}]`` or bare (T, D) arrays; other
 keys of an episode record are ignored), ``alpha`` (0..1 open, default 0.05), ``seed`` (int >= 0,
@@ -12,16 +13,17 @@ position). Optional keys are passed on only when given.
 
 from __future__ import annotations
 
-import json
 import math
 from typing import Any
 
 import numpy as np
-from fastapi import HTTPException, Request
 
+from safecontract.proxy.service.jobs import JobError
 from safecontract.wire import msgpack_numpy as wire
 
-MSGPACK_TYPES = ("application/msgpack", "application/x-msgpack", "application/vnd.msgpack")
+# A msgpack body carries episodes as ndarrays: many of them, so wider than a robot frame's limits.
+MSGPACK_LIMITS = wire.WireLimits(max_frame_bytes=1 << 40, max_container_len=1 << 20, max_containers=1 << 20,
+                                 max_items=1 << 22, max_elements=1 << 28)
 CALIBRATE_KEYS = frozenset({"episodes", "alpha", "seed", "envelope", "cal_fraction", "velocity_percentile",
                             "joint_names", "beta", "state_key"})
 MAX_STATE_KEY_CHARS = 256
@@ -60,40 +62,6 @@ OPENAPI_REQUEST_BODY: dict[str, Any] = {
 }
 
 
-async def read_body(request: Request, max_bytes: int) -> dict[str, Any]:
-    """The body as a dict, from JSON or msgpack-numpy, at most ``max_bytes``."""
-    ctype = request.headers.get("content-type", "application/json").split(";")[0].strip().lower()
-    declared = request.headers.get("content-length")
-    if declared is not None and declared.isdigit() and int(declared) > max_bytes:
-        raise HTTPException(status_code=413, detail=f"body larger than {max_bytes} bytes")
-    chunks: list[bytes] = []
-    size = 0
-    async for part in request.stream():
-        size += len(part)
-        if size > max_bytes:
-            raise HTTPException(status_code=413, detail=f"body larger than {max_bytes} bytes")
-        chunks.append(part)
-    raw = b"".join(chunks)
-    if ctype in MSGPACK_TYPES:
-        limits = wire.WireLimits(max_frame_bytes=max_bytes, max_container_len=1 << 20, max_elements=1 << 28)
-        try:
-            body = wire.unpackb(raw, limits=limits)
-        except wire.DecodeError as exc:
-            raise HTTPException(status_code=422, detail=f"invalid msgpack body: {exc.reason}") from None
-    elif ctype in ("application/json", "") or ctype.endswith("+json"):
-        try:
-            body = json.loads(raw)
-        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-            raise HTTPException(status_code=422, detail=f"invalid JSON body: {exc}") from None
-    else:
-        raise HTTPException(
-            status_code=415, detail=f"unsupported Content-Type {ctype!r}; use application/json or application/msgpack"
-        )
-    if not isinstance(body, dict):
-        raise HTTPException(status_code=422, detail="the body must be an object")
-    return body
-
-
 def parse_calibration(body: dict[str, Any]) -> tuple[list[np.ndarray], dict[str, Any]]:
     """(episodes as (T_i, D) float64, keyword args for calibrate_contract); 422 on anything wrong."""
     unknown = sorted(set(body) - CALIBRATE_KEYS)
@@ -124,8 +92,8 @@ def parse_calibration(body: dict[str, Any]) -> tuple[list[np.ndarray], dict[str,
     return episodes, kwargs
 
 
-def _fail(msg: str) -> HTTPException:
-    return HTTPException(status_code=422, detail=msg)
+def _fail(msg: str) -> JobError:
+    return JobError(422, msg)
 
 
 def _episodes(eps: Any) -> list[np.ndarray]:
