@@ -23,6 +23,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "calibrate",
     "select",
     "experiment",
+    "sweep",
 )
 
 

@@ -1,6 +1,7 @@
 """Proxy latency benchmark: the same openpi request stream direct to the policy server and through the proxy.
 
-    python -m safecontract.bench.proxy [--requests 2000] [--sessions 16] [--hz 10] [--duration 10] [--json]
+    python -m safecontract.bench.proxy [--requests 2000] [--sessions 16] [--hz 10] [--duration 10]
+                                       [--load-robots 64] [--load-requests 200] [--json]
 
 One process tree, one run:
 
@@ -16,6 +17,10 @@ Part 1 (sequential): ``--requests`` requests per path after ``--warmup``, in alt
 (direct, proxy, direct, ...) so that drift of the machine affects both paths alike.
 Part 2 (concurrent): ``--sessions`` robots, each paced at ``--hz`` for ``--duration`` s, first
 direct, then through the proxy.
+Part 3 (load, issue 14): ``--load-robots`` robots in a closed loop (each sends its next request as
+soon as the previous answer arrived), ``--load-requests`` each, direct then through the proxy:
+throughput (requests/s), latency percentiles and failed robots (0 expected). This is where the
+64-robot load lives; the reliability suite (tests/test_reliability_*.py) keeps to bounded checks.
 Printed: median and p99 per path and the added latency (proxy minus direct), plus the proxy's own
 in-process time per chunk from ``proxy_timing`` (total_ms - upstream_ms).
 """
@@ -23,6 +28,7 @@ in-process time per chunk from ``proxy_timing`` (total_ms - upstream_ms).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import multiprocessing as mp
 import os
@@ -187,6 +193,46 @@ def paced_latencies(url: str, reqs: list[dict], sessions: int, hz: float, durati
     return [x for r in results for x in r]
 
 
+def closed_loop(url: str, reqs: list[dict], robots: int, per_robot: int) -> dict[str, Any]:
+    """``robots`` clients, each sending ``per_robot`` requests back to back; throughput and latency."""
+    clients = [_connect(url) for _ in range(robots)]
+    times: list[list[float]] = [[] for _ in range(robots)]
+    errors: list[BaseException] = []
+    barrier = threading.Barrier(robots + 1)
+
+    def robot(i: int) -> None:
+        try:
+            c = clients[i]
+            c.infer(reqs[i % len(reqs)])  # warm
+            barrier.wait()
+            for k in range(per_robot):
+                t0 = time.perf_counter()
+                c.infer(reqs[(i * 7919 + k) % len(reqs)])
+                times[i].append((time.perf_counter() - t0) * 1e3)
+        except BaseException as exc:  # noqa: BLE001  (counted and reported)
+            errors.append(exc)
+            with contextlib.suppress(threading.BrokenBarrierError):
+                barrier.abort()
+
+    threads = [threading.Thread(target=robot, args=(i,)) for i in range(robots)]
+    for t in threads:
+        t.start()
+    with contextlib.suppress(threading.BrokenBarrierError):
+        barrier.wait()
+    t_start = time.perf_counter()
+    for t in threads:
+        t.join()
+    wall = time.perf_counter() - t_start
+    for c in clients:
+        with contextlib.suppress(Exception):
+            c._ws.close()
+    flat = [x for r in times for x in r]
+    return {"robots": robots, "requests_per_robot": per_robot, "failed_robots": len(errors),
+            "throughput_rps": len(flat) / wall if wall > 0 else 0.0, "wall_s": wall,
+            **(_stats(flat) if flat else {"n": 0}),
+            "first_error": repr(errors[0]) if errors else None}
+
+
 def run(args: argparse.Namespace) -> dict[str, Any]:
     from safecontract.proxy.calibrate import calibrate
     from safecontract.proxy.service.server import ProxyProcess
@@ -218,6 +264,10 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         seq = sequential(direct_url, proxy_url, reqs[: args.warmup], reqs[args.warmup :], args.block)
         conc_direct = concurrent(direct_url, reqs, args.sessions, args.hz, args.duration)
         conc_proxy = concurrent(proxy_url, reqs, args.sessions, args.hz, args.duration)
+        load = None
+        if args.load_robots > 0:
+            load = {"direct": closed_loop(direct_url, reqs, args.load_robots, args.load_requests),
+                    "proxy": closed_loop(proxy_url, reqs, args.load_robots, args.load_requests)}
         return {
             "chunk": [H, D],
             "contract": {"conformal": contract.soft is not None and contract.soft.scorer is not None, "mode": args.mode,
@@ -230,6 +280,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                 "added_median_ms": conc_proxy["median_ms"] - conc_direct["median_ms"],
                 "added_p99_ms": conc_proxy["p99_ms"] - conc_direct["p99_ms"],
             },
+            "load": load,
             "cpus": os.cpu_count(),
             # Other work on the machine inflates every tail number: record how busy it was.
             "loadavg_after": list(os.getloadavg()),
@@ -263,6 +314,18 @@ def _print(res: dict[str, Any]) -> None:
     print(row("direct", c["direct"]))
     print(row("through proxy", c["proxy"]))
     print(f"  added latency: median {c['added_median_ms']:+.3f} ms, p99 {c['added_p99_ms']:+.3f} ms")
+    load = res.get("load")
+    if load:
+        d, p = load["direct"], load["proxy"]
+        print(f"load ({p['robots']} robots, closed loop, {p['requests_per_robot']} requests each):")
+        for name, x in (("direct", d), ("through proxy", p)):
+            if x["n"]:
+                print(row(name, x) + f"  {x['throughput_rps']:8.0f} req/s  failed robots {x['failed_robots']}")
+            else:
+                print(f"  {name:<24} every robot failed: {x['first_error']}")
+        if d["n"] and p["n"]:
+            print(f"  proxy throughput {100 * p['throughput_rps'] / d['throughput_rps']:.0f} % of direct, "
+                  f"p99 {p['p99_ms'] / d['p99_ms']:.2f} x direct")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -273,6 +336,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--sessions", type=int, default=16)
     p.add_argument("--hz", type=float, default=10.0)
     p.add_argument("--duration", type=float, default=10.0, help="seconds per path (concurrent part)")
+    p.add_argument("--load-robots", type=int, default=64, help="closed-loop robots of the load part (0 = skip it)")
+    p.add_argument("--load-requests", type=int, default=200, help="requests per robot in the load part")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--mode", choices=MODES, default="clip")
     p.add_argument("--exec-steps", type=int, default=None, help="proxy --exec-steps (default: all 50)")

@@ -77,6 +77,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="audit rows older than this are deleted (default %(default)s; 0 = unbounded)")
     p.add_argument("--max-frame-bytes", type=int, default=d("max_frame_bytes"), metavar="B",
                    help="largest robot or upstream frame (default %(default)s)")
+    p.add_argument("--max-upstream-frame-bytes", type=int, default=d("max_upstream_frame_bytes"), metavar="B",
+                   help="largest policy-server answer or metadata frame (default %(default)s)")
     p.add_argument("--body-idle-timeout", type=float, default=d("body_idle_timeout"), metavar="S",
                    help="a REST body that sends nothing for this long is refused with 408 (default %(default)s s)")
     p.add_argument("--log-level", default=d("log_level"), choices=["critical", "error", "warning", "info", "debug"])
@@ -134,6 +136,7 @@ def run(args: argparse.Namespace) -> int:
             audit_max_age_days=args.audit_max_age_days,
             max_frame_bytes=args.max_frame_bytes,
             body_idle_timeout=args.body_idle_timeout,
+            max_upstream_frame_bytes=args.max_upstream_frame_bytes,
             db_path=args.db or default_db_path(),
             log_level=args.log_level,
         )

@@ -34,11 +34,11 @@ log = logging.getLogger("safecontract.dashboard")
 
 
 def with_bounds(ev: Event, sink: RerunSink) -> Event:
-    """session_start with ``contract_bounds`` and ``contract_dict`` from the sink's resolver (a new event;
+    """session_start with ``contract_bounds`` and ``contract_panel`` from the sink's resolver (a new event;
     payloads are shared)."""
     p = ev.payload
     resolver = sink.contract_resolver
-    if ev.kind != "session_start" or resolver is None or "contract_bounds" in p or p.get("monitor_only"):
+    if ev.kind != "session_start" or resolver is None or p.get("monitor_only") or "contract_panel" in p:
         return ev
     try:
         c = resolver(p.get("contract"), p.get("contract_version"))
@@ -47,11 +47,14 @@ def with_bounds(ev: Event, sink: RerunSink) -> Event:
         return ev
     if c is None:
         return ev
-    bounds = {"lower": c.lower.tolist(), "upper": c.upper.tolist(),
-              "joint_names": list(c.joint_names) if c.joint_names else None}
-    # A new payload dict: published payloads are shared and must never be mutated. The whole
-    # contract goes along for the session panel (panel.py): the child has no store to ask.
-    return Event(ev.seq, ev.kind, ev.session_id, ev.time, {**p, "contract_bounds": bounds, "contract_dict": c.to_dict()})
+    bounds = p.get("contract_bounds") or {"lower": c.lower.tolist(), "upper": c.upper.tolist(),
+                                          "joint_names": list(c.joint_names) if c.joint_names else None}
+    # A new payload dict: published payloads are shared and must never be mutated. The session panel's
+    # part of the contract goes along (panel.py): the child has no store to ask.
+    from safecontract.dashboard.panel import contract_summary
+
+    return Event(ev.seq, ev.kind, ev.session_id, ev.time,
+                 {**p, "contract_bounds": bounds, "contract_panel": contract_summary(c.to_dict())})
 
 
 class ChildProcess:

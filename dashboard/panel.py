@@ -77,6 +77,22 @@ class SessionPanel:
     at: tuple[int, int, float] = (0, 0, 0.0)  # (step, chunk, wall) of the last change: where it is logged
 
 
+def contract_summary(d: Mapping[str, Any]) -> dict[str, Any]:
+    """The few fields of a contract's ``to_dict()`` the panel shows (the alarm's calibration arrays are
+    large: they never travel to the sink's child process)."""
+    alarm = d.get("alarm") if isinstance(d.get("alarm"), Mapping) else None
+    meta = d.get("metadata") if isinstance(d.get("metadata"), Mapping) else {}
+    soft = d.get("soft") if isinstance(d.get("soft"), Mapping) else None
+    return {
+        "lower": d.get("lower"), "upper": d.get("upper"), "joint_names": d.get("joint_names"),
+        "max_delta": d.get("max_delta"),
+        "soft": None if soft is None else {"alpha": soft.get("alpha", (meta.get("calibration") or {}).get("alpha"))},
+        "alarm": None if alarm is None else {k: alarm.get(k) for k in ("kind", "threshold", "beta", "n_episodes",
+                                                                        "guarantee")},
+        "metadata": {"recommended_monitors": meta.get("recommended_monitors")},
+    }
+
+
 def _fmt(x: Any, nd: int = 3) -> str:
     v = num(x)
     return "–" if math.isnan(v) else f"{v:.{nd}g}"
@@ -85,7 +101,8 @@ def _fmt(x: Any, nd: int = 3) -> str:
 def _contract_lines(p: SessionPanel) -> list[str]:
     if p.contract is None:
         return ["**Contract:** none (monitor-only: actions are not bounded or rate-limited)"]
-    lines = [f"**Contract:** `{p.contract}` v{p.version} · mode `{p.mode}`"]
+    version = "" if p.version is None else f" v{p.version}"
+    lines = [f"**Contract:** `{p.contract}`{version} · mode `{p.mode}`"]
     d = p.contract_dict or {}
     lower, upper, names = d.get("lower"), d.get("upper"), d.get("joint_names")
     if isinstance(lower, list) and isinstance(upper, list) and lower:
@@ -99,7 +116,7 @@ def _contract_lines(p: SessionPanel) -> list[str]:
         lines.append(f"- hard tier (enforced): {box}{v}")
     soft = d.get("soft")
     if isinstance(soft, dict):
-        alpha = soft.get("alpha", (d.get("metadata") or {}).get("calibration", {}).get("alpha"))
+        alpha = soft.get("alpha")
         lines.append(f"- soft tier (monitored, never changes an action): the conformal box"
                      + (f" at alpha = {alpha}" if alpha is not None else ""))
     alarm = d.get("alarm")
@@ -165,9 +182,9 @@ class PanelBook:
 
     def start(self, sid: str, payload: Mapping[str, Any], contract: Any, at: tuple[int, int, float]) -> None:
         """``session_start``: ``contract`` is the resolved Contract (or None)."""
-        d = payload.get("contract_dict")  # added by isolation.with_bounds when the sink runs in a child
+        d = payload.get("contract_panel")  # added by isolation.with_bounds when the sink runs in a child
         if not isinstance(d, dict):
-            d = contract.to_dict() if contract is not None and hasattr(contract, "to_dict") else None
+            d = contract_summary(contract.to_dict()) if contract is not None and hasattr(contract, "to_dict") else None
         self.panels[sid] = SessionPanel(sid, source=str(payload.get("path") or "/"), contract=payload.get("contract"),
                                         version=payload.get("contract_version"), mode=payload.get("mode"),
                                         contract_dict=d, at=at)
@@ -233,4 +250,5 @@ def send_panels(rec: Any, book: PanelBook) -> None:
         rec.log(L.Paths(sid).panel, rr.TextDocument(md, media_type=rr.MediaType.MARKDOWN))
 
 
-__all__ = ["LIVE_RESAMPLES", "LiveRanking", "PanelBook", "SessionPanel", "markdown", "send_panels"]
+__all__ = ["LIVE_RESAMPLES", "LiveRanking", "PanelBook", "SessionPanel", "contract_summary", "markdown",
+           "send_panels"]

@@ -26,7 +26,7 @@ from pathlib import Path
 #: Synthetic fault profiles per task: spec -> what it imitates (printed beside the spec).
 TASK_PROFILES: dict[str, dict[str, str]] = {
     "pusht": {
-        "pusht-expert+noise:sigma=20:spread=0.6": "jittery: Gaussian action noise, sigma 8-32 px varying per episode",
+        "pusht-expert+noise:sigma=24:spread=0.9": "jittery: Gaussian action noise, sigma 2-46 px varying per episode",
         "pusht-expert+stall:p=0.06": "stuck: random 25-step freezes, then a smooth catch-up",
     },
     # ALOHA: the profiles the demo had before (not tuned for a balanced mix of outcomes).

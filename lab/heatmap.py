@@ -54,8 +54,7 @@ def write_auroc_heatmap(rows: Sequence[tuple[str, Mapping[str, Any]]], path: str
             if e is not None and e.get("auroc") is not None:
                 values[i, j] = float(e["auroc"])
     fig, ax = plt.subplots(figsize=(max(8.0, 1.05 * n_cols + 3.0), max(2.6, 0.95 * n_rows + 2.2)))
-    cmap = matplotlib.colormaps["RdBu_r"].copy()
-    cmap.set_bad("#dddddd")
+    cmap = matplotlib.colormaps["RdBu_r"].with_extremes(bad="#dddddd")
     ax.imshow(np.ma.masked_invalid(values), cmap=cmap, vmin=0.0, vmax=1.0, aspect="auto")
     for i, (label, sel) in enumerate(rows):
         target = (best or {}).get(label) or ((sel.get("ranking") or [None])[0] if "error" not in sel else None)

@@ -119,7 +119,7 @@ class LocalStack:
             self._spawn(f"proxy-{name}", cmd + list(spec.extra_args), None)
         return self
 
-    def stop(self, grace_s: float = 5.0) -> None:
+    def stop(self, grace_s: float = 30.0) -> None:
         """Stop every process (SIGTERM, then SIGKILL after grace_s). Idempotent."""
         procs = list(self._procs.values())[::-1]  # proxies before the policy server
         for p in procs:

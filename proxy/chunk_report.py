@@ -6,11 +6,10 @@ can ride along an openpi response without breaking ``ActionChunkBroker``.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
-
-import numpy as np
 
 from safecontract.proxy.violations import Violation, ViolationTable
 
@@ -71,7 +70,7 @@ class ChunkReport:
             "violations_truncated": max(0, len(self.violations) - len(shown)),
             "unexecuted_violations": self.unexecuted_violations,
             "monitors": {k: json_float(v) for k, v in self.monitors.items()},
-            "p_values": [json_float(p) for p in self.p_values],
+            "p_values": [float(p) if p is not None and math.isfinite(p) else None for p in self.p_values],
             "detector": dict(self.detector),
             "alarm": self.alarm,
             "guard_us": json_float(self.guard_us),
@@ -87,4 +86,4 @@ def json_float(x: float | None) -> float | None:
     if x is None:
         return None
     x = float(x)
-    return x if np.isfinite(x) else None
+    return x if math.isfinite(x) else None  # math, not numpy: ~20x cheaper per scalar (to_dict calls it ~70 times)

@@ -56,6 +56,7 @@ from typing import Any
 
 import numpy as np
 
+from safecontract.proxy import jit
 from safecontract.proxy.contract import Contract
 from safecontract.proxy.enforce_kernels import Limits, clip_chunk, scale_chunk
 from safecontract.proxy.modes import MODES, check_mode
@@ -114,7 +115,7 @@ class Enforcer:
     """
 
     def __init__(self, contract: Contract, mode: str = "clip", executed_steps: int | None = None, *,
-                 invent_first_hold: bool = True) -> None:
+                 invent_first_hold: bool = True, backend: str = "auto") -> None:
         if not isinstance(contract, Contract):
             raise ValueError(f"Enforcer needs a Contract, got {type(contract).__name__}")
         self._handler = _MODE_HANDLERS[check_mode(mode)]  # check_mode raises on an unknown name
@@ -130,6 +131,9 @@ class Enforcer:
         self._hist = np.empty((0, self._dim))  # last <= 3 executed actions, oldest first, float64
         self._last_horizon: int | None = None
         self._scratch = [np.empty((64, self._dim))]  # carried history + chunk, for the quick test
+        self.backend = jit.select(backend)  # see safecontract.proxy.jit; "numba" waits for the kernels here
+        self._packed: dict[np.dtype, tuple[np.ndarray, np.ndarray]] = {}
+        self._kbuf: dict[str, np.ndarray] = {}
 
     # ------------------------------------------------------------------ state
     @property
@@ -223,6 +227,9 @@ class Enforcer:
         lim = self._limits_for(out_dtype)
         raw = arr.astype(np.float64, copy=False)
         hist = self._hist
+        kernels = jit.kernels() if self.backend != "numpy" else None
+        if kernels is not None and lim.out_type in (None, np.float32):
+            return self._enforce_compiled(kernels, arr, raw, lim, out_dtype, chunk_index, step_start, hold_target)
         if quick_ok(raw, hist, lim, self.contract.max_jerk, self._scratch):  # False for NaN/Inf too
             # Compliant (the common case): a bit-identical copy, no records, no per-step work.
             self._last_horizon = raw.shape[0]
@@ -237,6 +244,37 @@ class Enforcer:
             return self._finish(np.array(arr, dtype=out_dtype, copy=True, order="C"), raw, violations, False, None,
                                 unchanged=True)
         return self._handler(self, _ChunkContext(arr, raw, hist, lim, violations, out_dtype, hold_target))
+
+    def _enforce_compiled(self, kernels: Any, arr: np.ndarray, raw: np.ndarray, lim: Limits, out_dtype: np.dtype,
+                          chunk_index: int, step_start: int, hold_target: np.ndarray | None) -> EnforceResult:
+        """The same as the numpy path above, with records and the clip / scale recurrence compiled
+        (``enforce_jit.enforce_kernel``, bit-identical to detect_violations + clip_chunk / scale_chunk)."""
+        h = raw.shape[0]
+        if not (raw.flags.c_contiguous and raw.flags.writeable):
+            raw = np.array(raw, dtype=np.float64, order="C")  # one signature: C-contiguous, writable
+        packed = self._packed.get(lim.out_dtype)
+        if packed is None:
+            packed = self._packed[lim.out_dtype] = _pack_limits(lim, self.contract.max_jerk, self.mode)
+        cap = 4 * raw.size
+        buf = self._kbuf
+        if buf.get("rec_i", _NO_BUF).shape[1] < cap:
+            buf["rec_i"], buf["rec_f"] = np.empty((3, cap), dtype=np.int64), np.empty((3, cap))
+        bad = buf.get("bad")
+        if bad is None or bad.shape != raw.shape:
+            bad = buf["bad"] = np.empty(raw.shape, dtype=np.bool_)
+        out = np.empty_like(raw)
+        n = kernels.enforce_kernel(raw, self._hist, packed[0], packed[1], out, buf["rec_i"], buf["rec_f"], bad)
+        if n < 0:
+            return self._non_finite(raw, lim, chunk_index, step_start, hold_target)
+        self._last_horizon = h
+        if n == 0 or self.mode == "monitor":
+            viol = ViolationTable.empty() if n == 0 else _table(buf, n, chunk_index, step_start)
+            return self._finish(np.array(arr, dtype=out_dtype, copy=True, order="C"), raw, viol, False, None,
+                                unchanged=True)
+        viol = _table(buf, n, chunk_index, step_start)
+        if self.mode == "reject":
+            return self._handler(self, _ChunkContext(arr, raw, self._hist, lim, viol, out_dtype, hold_target))
+        return self._finish(out.astype(lim.out_dtype, copy=False), raw, viol, False, None)
 
     # ------------------------------------------------------------------ internals
     def _finish(self, out: np.ndarray, raw: np.ndarray | None, violations: ViolationTable, held: bool,
@@ -284,6 +322,24 @@ class Enforcer:
         result = self._hold(raw.shape[0], lim, raw, viol, f"non_finite: {len(viol)} NaN/Inf values", hold_target)
         self._last_horizon = raw.shape[0]
         return result
+
+
+_NO_BUF = np.empty((0, 0))
+_MODE_CODES = {"monitor": 0, "clip": 1, "scale": 2, "reject": 3}
+
+
+def _pack_limits(lim: Limits, max_jerk: np.ndarray | None, mode: str) -> tuple[np.ndarray, np.ndarray]:
+    """The (9, D) limit rows and int64 flags of ``enforce_jit.enforce_kernel`` (inf = no limit)."""
+    inf = np.full(lim.lo.shape, np.inf)
+    rows = (lim.lo, lim.hi, lim.v, inf if lim.a is None else lim.a, inf if max_jerk is None else max_jerk,
+            lim.lo_l, lim.hi_l, lim.v_l, inf if lim.a_l is None else lim.a_l)
+    flags = (lim.a is not None, max_jerk is not None, _MODE_CODES[mode], lim.out_type is np.float32)
+    return np.ascontiguousarray(np.vstack(rows), dtype=np.float64), np.array(flags, dtype=np.int64)
+
+
+def _table(buf: dict[str, np.ndarray], n: int, chunk_index: int, step_start: int) -> ViolationTable:
+    ints, floats = buf["rec_i"][:, :n].copy(), buf["rec_f"][:, :n].copy()  # the buffers are reused
+    return ViolationTable.of(step_start, chunk_index, ints[0], ints[1], ints[2], floats[0], floats[1], floats[2])
 
 
 def _check_target(target: Any, dim: int) -> np.ndarray:

@@ -30,12 +30,14 @@ from typing import Any
 
 import numpy as np
 
+from safecontract.proxy import jit
 from safecontract.proxy.calibration_report import CalibrationReport
 from safecontract.proxy.chunk_report import WIRE_VIOLATION_LIMIT, ChunkReport, json_float
 from safecontract.proxy.conformal import ConformalScorer
 from safecontract.proxy.contract import Contract
 from safecontract.proxy.enforce import Enforcer, NoSafeActionError
 from safecontract.proxy.guard_alarms import DetectorConfig, GuardDetectors
+from safecontract.proxy.guard_kernels import CompiledObserver, compiled_observer
 from safecontract.proxy.modes import check_mode
 from safecontract.proxy.monitors import MonitorConfig, StreamingMonitors
 from safecontract.proxy.violations import ViolationTable
@@ -54,6 +56,8 @@ class SafetyGuard:
         else from the contract's soft velocity limit).
     scorer: conformal scorer for p-values (default: the contract's soft tier scorer, if any).
     detector: which alarm statistic raises alarms (default: the contract's calibrated one).
+    backend: "auto" (default), "numpy" or "numba": who computes enforcement, monitors, p-values and the
+        alarm (``safecontract.proxy.jit``; the outputs are the same, the compiled kernels are faster).
     """
 
     def __init__(
@@ -65,8 +69,10 @@ class SafetyGuard:
         monitor_config: MonitorConfig | None = None,
         scorer: ConformalScorer | None = None,
         detector: DetectorConfig | None = None,
+        backend: str = "auto",
     ) -> None:
         check_mode(mode)
+        self.backend = jit.select(backend)
         if executed_steps is not None and executed_steps < 1:
             raise ValueError(f"executed_steps must be >= 1 or None; got {executed_steps}")
         if contract is None and mode != "monitor":
@@ -87,6 +93,7 @@ class SafetyGuard:
         self._enforcer: Enforcer | None = None
         self._monitors: StreamingMonitors | None = None
         self._detectors = GuardDetectors(contract, self.detector_config)
+        self._observer: CompiledObserver | None | bool = None  # built once the kernels are loaded; False = never
         self._last_horizon = 1
         self._last_monitors: dict[str, float] = {}
         #: the calibration report when the guard was built by `from_demos`, else None
@@ -111,6 +118,7 @@ class SafetyGuard:
         executed_steps: int | None = None,
         name: str = "contract",
         state_key: str | None = None,
+        backend: str = "auto",
         **calibrate_kwargs: Any,
     ) -> SafetyGuard:
         """Calibrate a contract from demonstration episodes ((T_i, D) arrays) and build a guard.
@@ -120,7 +128,8 @@ class SafetyGuard:
         check_mode(mode)
         contract, report = calibrate_contract(episodes, alpha=alpha, beta=beta, seed=seed, envelope=envelope,
                                               name=name, state_key=state_key, **calibrate_kwargs)
-        guard = cls(contract, mode, executed_steps=executed_steps, detector=DetectorConfig(alpha=alpha))
+        guard = cls(contract, mode, executed_steps=executed_steps, detector=DetectorConfig(alpha=alpha),
+                    backend=backend)
         guard.calibration_report = report
         return guard
 
@@ -166,7 +175,8 @@ class SafetyGuard:
 
         # Monitors see what the policy asked for whenever that is a usable array (also when the
         # chunk was rejected); an invalid chunk (NaN, shape, dtype) updates nothing.
-        raw_ok = _is_valid_raw(arr, self._dim) and arr.shape == enforced.shape
+        # (A chunk the enforcer did not hold was valid: finite, real-numeric, (H, D).)
+        raw_ok = not result.held or (_is_valid_raw(arr, self._dim) and arr.shape == enforced.shape)
         self._last_horizon = horizon
         self._step += k
 
@@ -175,14 +185,15 @@ class SafetyGuard:
         table = result.violations  # sorted by step index: the executed ones come first
         executed = table.head(int(np.searchsorted(table.index, k))) if len(table) else table
         counts = executed.counts()
-        if raw_ok:
-            correction = np.abs(enforced - np.asarray(arr, dtype=np.float64))
-            max_correction = float(correction.max()) if correction.size else 0.0
-        else:
+        n_modified = int(np.count_nonzero(result.modified))
+        if not raw_ok:
             max_correction = float("nan")
-        report = self._report(chunk_index, k, horizon, result.held, result.hold_reason,
-                              int(np.count_nonzero(result.modified)), max_correction, executed, counts,
-                              unexecuted_violations=len(table) - len(executed))
+        elif n_modified:
+            max_correction = float(np.abs(enforced - np.asarray(arr, dtype=np.float64)).max())
+        else:
+            max_correction = 0.0  # every step passed bit-identical
+        report = self._report(chunk_index, k, horizon, result.held, result.hold_reason, n_modified, max_correction,
+                              executed, counts, unexecuted_violations=len(table) - len(executed))
         self._pending = (report, np.asarray(arr[:k], dtype=np.float64) if raw_ok else None)
         self._totals.update(counts)
         self._n_holds += int(result.held)
@@ -207,13 +218,17 @@ class SafetyGuard:
         p_values: list[float] = []
         soft_counts: dict[str, int] = {}
         if raw_exec is not None:
-            self._last_monitors = self._monitors.update(raw_exec) if self._monitors else {}
-            p = self.scorer.p_values(raw_exec) if self.scorer is not None else None
+            self._last_monitors = self._monitors.update_valid(raw_exec) if self._monitors else {}
+            observer = compiled_observer(self)
+            if observer is not None:  # the same results, one compiled call (guard_kernels.py)
+                p, soft_counts, alarm, self._soft_tail = observer.update(self._soft_tail, raw_exec)
+            else:
+                p = self.scorer.p_values(raw_exec) if self.scorer is not None else None
+                soft_counts = self._soft.exceedances(self._soft_tail, raw_exec) if self._soft is not None else {}
+                alarm = self._detectors.update(raw_exec, p)
+                tail = raw_exec[-2:]
+                self._soft_tail = np.concatenate((self._soft_tail, tail))[-2:] if self._soft_tail.size else tail
             p_values = [] if p is None else p.tolist()
-            soft_counts = self._soft.exceedances(self._soft_tail, raw_exec) if self._soft is not None else {}
-            alarm = self._detectors.update(raw_exec, p)
-            tail = raw_exec[-2:]
-            self._soft_tail = np.concatenate((self._soft_tail, tail))[-2:] if self._soft_tail.size else tail
         self._observed_chunk = report.chunk
         report.monitors = dict(self._last_monitors)
         report.p_values = p_values
@@ -339,9 +354,10 @@ class SafetyGuard:
             return None
         contract = self.contract if self.contract is not None else _unbounded_contract(self._dim)
         # invent_first_hold=False: a hold before any executed action needs the robot's own position.
-        self._enforcer = Enforcer(contract, self.mode, executed_steps=self.executed_steps, invent_first_hold=False)
+        self._enforcer = Enforcer(contract, self.mode, executed_steps=self.executed_steps, invent_first_hold=False,
+                                  backend=self.backend)
         config = self._monitor_config or MonitorConfig.for_contract(contract)
-        self._monitors = StreamingMonitors(config, self._dim)
+        self._monitors = StreamingMonitors(config, self._dim, backend=self.backend)
         if self._soft_tail.shape[1] != self._dim:
             self._soft_tail = np.empty((0, self._dim))
         return self._enforcer

@@ -70,8 +70,10 @@ class GuardDetectors:
         self.llr = _llr_cusum(config.alpha, config.p1, config.target_arl0)
         k = config.paper_k
         self.paper = PaperCUSUM(k=config.alpha if k is None else k, h=config.paper_h)
+        self._state: dict[str, Any] | None = None
 
     def reset(self) -> None:
+        self._state = None
         self.llr.reset()
         self.paper.reset()
         if self.episode is not None:
@@ -80,6 +82,7 @@ class GuardDetectors:
     def update(self, raw_executed: np.ndarray, p_values: np.ndarray | None) -> bool:
         """Feed the raw executed steps (K, D) and their p-values (None without a scorer); True if
         the selected statistic alarmed."""
+        self._state = None
         fired = {"episode_cusum": False, "bernoulli_llr_cusum": False, "paper_cusum": False}
         if self.episode is not None:
             fired["episode_cusum"] = self.episode.update(raw_executed)
@@ -89,9 +92,21 @@ class GuardDetectors:
             fired["paper_cusum"] = bool(self.paper.update(exceed))
         return fired[self.kind]
 
+    def changed(self) -> None:
+        """The statistics were updated from outside ``update`` (the compiled observe step)."""
+        self._state = None
+
     def state(self) -> dict[str, Any]:
         """JSON-safe: the selected statistic's ``kind/statistic/threshold/n_alarms`` at the top (what the
-        dashboard plots), every statistic under its own name, and the LLR CUSUM's computed ARL₀."""
+        dashboard plots), every statistic under its own name, and the LLR CUSUM's computed ARL₀.
+
+        Built once per update (every report between two updates shows the same state): a fresh
+        top-level dict each call, whose nested dicts are shared, so treat it as read-only."""
+        if self._state is None:
+            self._state = self._build_state()
+        return dict(self._state)
+
+    def _build_state(self) -> dict[str, Any]:
         llr = {"statistic": json_float(self.llr.statistic), "threshold": json_float(self.llr.threshold),
                "n_alarms": int(self.llr.n_alarms)}
         paper = {"statistic": json_float(self.paper.statistic), "threshold": json_float(self.paper.threshold),

@@ -56,11 +56,11 @@ failure-like value it can take (0 for all, −1 for ``momentum_coherence``), so 
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
 
+from safecontract.proxy import jit
 from safecontract.proxy.monitor_config import MonitorConfig
 from safecontract.proxy.spectral import SpectralKernel, spectral_window_scores
 
@@ -124,14 +124,24 @@ def _jerk_exceeds(j: np.ndarray, jmax: np.ndarray, limit: float | tuple[float, .
 
 
 
-def _new_accumulators() -> dict[str, float]:
-    """The additive per-episode state every metric is finished from (counts are ints)."""
-    return {"rev": 0.0, "jerk_sum": 0.0, "jerk_sq": 0.0, "jerk_viol": 0, "coh_min": math.inf, "coh_n": 0,
-            "ser_sum": 0.0, "hf_sum": 0.0, "ser_n": 0, "tv": 0.0, "vel": 0, "stall": 0, "revf": 0, "revf_n": 0}
+#: The additive per-episode state every metric is finished from, one float64 slot each (counts are
+#: whole numbers): an array, so the compiled kernel (monitors_jit.py) updates the same state in place.
+_ACC_NAMES: tuple[str, ...] = ("rev", "jerk_sum", "jerk_sq", "jerk_viol", "coh_min", "coh_n", "ser_sum", "hf_sum",
+                               "ser_n", "tv", "vel", "stall", "revf", "revf_n")
+(_REV, _JERK_SUM, _JERK_SQ, _JERK_VIOL, _COH_MIN, _COH_N, _SER_SUM, _HF_SUM, _SER_N, _TV, _VEL, _STALL, _REVF,
+ _REVF_N) = range(len(_ACC_NAMES))
 
 
-def _finish(n: int, acc: Mapping[str, float]) -> dict[str, float]:
+def _new_accumulators() -> np.ndarray:
+    """(len(_ACC_NAMES),) zeros, except the running minimum of the coherence (+inf)."""
+    acc = np.zeros(len(_ACC_NAMES))
+    acc[_COH_MIN] = math.inf
+    return acc
+
+
+def _finish(n: int, accumulators: np.ndarray) -> dict[str, float]:
     """Metric values from step count ``n`` and the additive accumulators (shared by offline and streaming)."""
+    acc = dict(zip(_ACC_NAMES, accumulators.tolist(), strict=True))
     n_jerk = max(n - 3, 0)
     n_delta = max(n - 1, 0)
     out = {
@@ -151,7 +161,7 @@ def _finish(n: int, acc: Mapping[str, float]) -> dict[str, float]:
         "jerk_rms": math.sqrt(acc["jerk_sq"] / n_jerk) if n_jerk else 0.0,
         "episode_length": float(n),
     }
-    return {k: float(v) for k, v in out.items()}
+    return out  # every value is a Python float already
 
 
 def episode_metrics(actions: Any, config: MonitorConfig | None = None) -> dict[str, float]:
@@ -170,30 +180,30 @@ def episode_metrics(actions: Any, config: MonitorConfig | None = None) -> dict[s
 
     d = np.diff(a, axis=0)                                                      # (T−1, D)
     if t_len >= 2:
-        acc["tv"] = float(np.abs(d).sum())
-        acc["vel"] = int((np.abs(d) > np.asarray(cfg.max_delta)).any(axis=1).sum())
+        acc[_TV] = float(np.abs(d).sum())
+        acc[_VEL] = int((np.abs(d) > np.asarray(cfg.max_delta)).any(axis=1).sum())
         # Stall: the paper's run counter, literally (one pass over T−1 movements).
         move = np.sqrt(np.einsum("ij,ij->i", d, d))      # ‖Δa_t‖₂, the same rounding as the streaming path
         r = stalled = 0
         for m in move:
             r = r + 1 if m < cfg.stall_threshold else 0
             stalled += r >= cfg.stall_window
-        acc["stall"] = int(stalled)
+        acc[_STALL] = int(stalled)
         # Corrected reversal: per joint, compare each non-zero delta sign with the previous non-zero one.
         s = np.where(np.abs(d) > cfg.reversal_deadband, np.sign(d), 0.0)
         for j in range(dim):
             nz = s[:, j][s[:, j] != 0]
-            acc["revf"] += int((nz[1:] != nz[:-1]).sum())
-            acc["revf_n"] += max(nz.size - 1, 0)
+            acc[_REVF] += int((nz[1:] != nz[:-1]).sum())
+            acc[_REVF_N] += max(nz.size - 1, 0)
     if t_len >= 3:
         sg = np.sign(d)
-        acc["rev"] = float((sg[1:] != sg[:-1]).sum())
+        acc[_REV] = float((sg[1:] != sg[:-1]).sum())
     if t_len >= 4:
         j3 = np.diff(a, n=3, axis=0)                      # a_t − 3a_{t−1} + 3a_{t−2} − a_{t−3}
         jm = np.abs(j3).max(axis=1)
-        acc["jerk_sum"] = float(jm.sum())
-        acc["jerk_sq"] = float((jm * jm).sum())
-        acc["jerk_viol"] = int(_jerk_exceeds(j3, jm, cfg.jerk_limit).sum())
+        acc[_JERK_SUM] = float(jm.sum())
+        acc[_JERK_SQ] = float((jm * jm).sum())
+        acc[_JERK_VIOL] = int(_jerk_exceeds(j3, jm, cfg.jerk_limit).sum())
     w = cfg.momentum_window
     if t_len > w:
         mom = (a[w - 1:-1] - a[:-w]) / (w - 1)
@@ -201,12 +211,12 @@ def episode_metrics(actions: Any, config: MonitorConfig | None = None) -> dict[s
         nm, nc = np.linalg.norm(mom, axis=1), np.linalg.norm(cur, axis=1)
         small = (nm < _COHERENCE_EPS) | (nc < _COHERENCE_EPS)
         cos = np.where(small, 1.0, (mom * cur).sum(axis=1) / np.where(small, 1.0, nm * nc))
-        acc["coh_min"], acc["coh_n"] = float(cos.min()), int(cos.size)
+        acc[_COH_MIN], acc[_COH_N] = float(cos.min()), int(cos.size)
     sw = cfg.spectral_window
     if t_len >= sw:
         windows = np.lib.stride_tricks.sliding_window_view(a, sw, axis=0)     # (T−W+1, D, W)
         ser, hf = spectral_window_scores(windows, cfg)
-        acc["ser_sum"], acc["hf_sum"], acc["ser_n"] = float(ser.sum()), float(hf.sum()), int(ser.size)
+        acc[_SER_SUM], acc[_HF_SUM], acc[_SER_N] = float(ser.sum()), float(hf.sum()), int(ser.size)
     return _finish(t_len, acc)
 
 
@@ -220,8 +230,9 @@ class StreamingMonitors:
     happen in a different order).
     """
 
-    def __init__(self, config: MonitorConfig | None, dim: int) -> None:
-        """config: thresholds (None = defaults); dim: number of joints D."""
+    def __init__(self, config: MonitorConfig | None, dim: int, *, backend: str = "auto") -> None:
+        """config: thresholds (None = defaults); dim: number of joints D; backend: see ``safecontract.proxy.jit``
+        (the compiled kernel keeps the same state, so the two paths may alternate between chunks)."""
         if isinstance(dim, bool) or not isinstance(dim, (int, np.integer)) or dim < 1:
             raise ValueError(f"dim must be an integer >= 1, got {dim!r}")
         self.config = config or MonitorConfig()
@@ -229,6 +240,8 @@ class StreamingMonitors:
         self.config.check_dim(self.dim)
         self._max_delta = np.asarray(self.config.max_delta, dtype=np.float64)
         self._spectral = SpectralKernel(self.config)
+        self.backend = jit.select(backend)
+        self._compiled_args: tuple[np.ndarray, ...] | None = None
         self.reset()
 
     def reset(self) -> None:
@@ -237,7 +250,7 @@ class StreamingMonitors:
         self._tail = np.empty((0, self.dim))
         self._run = 0                                   # stall run counter r
         self._last_sign = np.zeros(self.dim)            # last non-zero delta sign per joint (0 = none yet)
-        self._acc: dict[str, float] = _new_accumulators()
+        self._acc = _new_accumulators()
 
     @property
     def n_steps(self) -> int:
@@ -253,7 +266,10 @@ class StreamingMonitors:
 
         Raises ValueError (state unchanged) on a wrong shape or non-finite values.
         """
-        new = _check_actions(actions, self.dim)
+        return self.update_valid(_check_actions(actions, self.dim))
+
+    def update_valid(self, new: np.ndarray) -> dict[str, float]:
+        """``update`` for a chunk already known to be a finite float64 (K, D) array (the guard's)."""
         k = new.shape[0]
         if k == 0:
             return self.values()
@@ -261,6 +277,9 @@ class StreamingMonitors:
         n0 = self._n
         n1 = n0 + k
         m = self._tail.shape[0]                          # remembered rows = min(n0, history)
+        kernels = jit.kernels() if self.backend != "numpy" else None
+        if kernels is not None:
+            return self._update_compiled(kernels, new, n0, m)
         ext = np.ascontiguousarray(np.concatenate((self._tail, new))) if m else new
         # A per-step quantity with look-back r exists for steps g >= r and needs rows g−r..g. The new steps
         # that have one are the last cnt(r) = n1 − max(n0, r) steps, all inside ext since m >= min(n0, r).
@@ -271,22 +290,22 @@ class StreamingMonitors:
         if c1 > 0:
             d = dd[-c1:]
             ad = np.abs(d)
-            acc["tv"] += float(ad.sum())
-            acc["vel"] += int((ad > self._max_delta).any(axis=1).sum())
+            acc[_TV] += float(ad.sum())
+            acc[_VEL] += int((ad > self._max_delta).any(axis=1).sum())
             self._update_stall(np.sqrt(np.einsum("ij,ij->i", d, d)) < cfg.stall_threshold)
             sg = np.sign(d) if cfg.reversal_deadband == 0 else np.where(ad > cfg.reversal_deadband, np.sign(d), 0.0)
             self._update_reversal_fraction(sg)
         c2 = n1 - max(n0, 2)
         if c2 > 0:   # paper reversal: sign changes between consecutive deltas, zeros included
             sg2 = np.sign(dd[-(c2 + 1):])
-            acc["rev"] += float((sg2[1:] != sg2[:-1]).sum())
+            acc[_REV] += float((sg2[1:] != sg2[:-1]).sum())
         c3 = n1 - max(n0, 3)
         if c3 > 0:   # third differences, iterated exactly as np.diff(a, n=3) does offline
             j3 = np.diff(dd[-(c3 + 2):], n=2, axis=0)
             jm = np.abs(j3).max(axis=1)
-            acc["jerk_sum"] += float(jm.sum())
-            acc["jerk_sq"] += float(np.dot(jm, jm))
-            acc["jerk_viol"] += int(_jerk_exceeds(j3, jm, cfg.jerk_limit).sum())
+            acc[_JERK_SUM] += float(jm.sum())
+            acc[_JERK_SQ] += float(np.dot(jm, jm))
+            acc[_JERK_VIOL] += int(_jerk_exceeds(j3, jm, cfg.jerk_limit).sum())
         cw = n1 - max(n0, w)
         if cw > 0:   # momentum coherence
             e = ext.shape[0]
@@ -296,18 +315,39 @@ class StreamingMonitors:
             nc = np.sqrt(np.einsum("ij,ij->i", cur, cur))
             small = (nm < _COHERENCE_EPS) | (nc < _COHERENCE_EPS)
             cos = np.where(small, 1.0, np.einsum("ij,ij->i", mom, cur) / np.where(small, 1.0, nm * nc))
-            acc["coh_min"] = min(acc["coh_min"], float(cos.min()))
-            acc["coh_n"] += int(cos.size)
+            acc[_COH_MIN] = min(acc[_COH_MIN], float(cos.min()))
+            acc[_COH_N] += int(cos.size)
         sw = cfg.spectral_window
         cs = n1 - max(n0, sw - 1)
         if cs > 0:   # spectral: all new windows through one batched kernel call
             ser, hf = self._spectral(ext[ext.shape[0] - cs - sw + 1:])
-            acc["ser_sum"] += float(ser.sum())
-            acc["hf_sum"] += float(hf.sum())
-            acc["ser_n"] += int(ser.size)
+            acc[_SER_SUM] += float(ser.sum())
+            acc[_HF_SUM] += float(hf.sum())
+            acc[_SER_N] += int(ser.size)
         self._n = n1
         keep = cfg.history
         self._tail = ext[-keep:].copy() if ext.shape[0] > keep else ext.copy()
+        return self.values()
+
+    def _update_compiled(self, kernels: Any, new: np.ndarray, n0: int, m: int) -> dict[str, float]:
+        """``update`` through ``monitors_jit.monitors_kernel`` (same state, same definitions)."""
+        ext = np.concatenate((self._tail, new)) if m else np.array(new, dtype=np.float64, order="C")
+        if self._compiled_args is None:
+            cfg, d = self.config, self.dim
+            per_joint = isinstance(cfg.jerk_limit, tuple)
+            hann, freq, dft_h = kernels.spectral_tables(cfg.spectral_window, cfg.spectral_cutoff_bin)
+            self._compiled_args = (
+                np.array([cfg.stall_threshold, cfg.reversal_deadband, 0.0 if per_joint else cfg.jerk_limit]),
+                np.array([cfg.stall_window, cfg.momentum_window, cfg.spectral_window, int(per_joint)], dtype=np.int64),
+                np.array(np.broadcast_to(self._max_delta, (d,)), dtype=np.float64),
+                np.array(cfg.jerk_limit if per_joint else np.zeros(d), dtype=np.float64), hann, freq, dft_h)
+        cf, ci, md, jl, hann, freq, dft_h = self._compiled_args
+        st = np.array([self._run], dtype=np.int64)
+        kernels.monitors_kernel(ext, m, n0, cf, ci, md, jl, self._acc, st, self._last_sign, hann, freq, dft_h)
+        self._run = int(st[0])
+        self._n = n0 + new.shape[0]
+        keep = self.config.history
+        self._tail = ext[-keep:].copy() if ext.shape[0] > keep else ext
         return self.values()
 
     def _update_stall(self, still: np.ndarray) -> None:
@@ -320,14 +360,14 @@ class StreamingMonitors:
         if still.all():
             # r = r0 + 1 .. r0 + n; stalled where r >= W.
             r0 = self._run
-            self._acc["stall"] += max(0, n - max(0, wn - r0 - 1))
+            self._acc[_STALL] += max(0, n - max(0, wn - r0 - 1))
             self._run = r0 + n
             return
         idx = np.arange(n)
         # r_i = i − (last moving index <= i), or carried r0 + i + 1 when no step has moved yet in the chunk.
         last_move = np.maximum.accumulate(np.where(still, -1, idx))
         run = np.where(last_move >= 0, idx - last_move, self._run + idx + 1)
-        self._acc["stall"] += int((run >= wn).sum())
+        self._acc[_STALL] += int((run >= wn).sum())
         self._run = int(run[-1])
 
     def _update_reversal_fraction(self, s: np.ndarray) -> None:
@@ -337,8 +377,8 @@ class StreamingMonitors:
             # Common case (continuous actions): the previous non-zero sign is simply the previous row.
             prev = np.vstack((self._last_sign, s[:-1]))
             opp = prev != 0
-            acc["revf"] += int((opp & (s != prev)).sum())
-            acc["revf_n"] += int(opp.sum())
+            acc[_REVF] += int((opp & (s != prev)).sum())
+            acc[_REVF_N] += int(opp.sum())
             self._last_sign = s[-1].copy()
             return
         stack = np.vstack((self._last_sign, s))                                  # (n + 1, D)
@@ -347,6 +387,6 @@ class StreamingMonitors:
         filled = np.take_along_axis(stack, fill, axis=0)
         prev = filled[:-1]
         opp = (s != 0) & (prev != 0)
-        acc["revf"] += int((opp & (s != prev)).sum())
-        acc["revf_n"] += int(opp.sum())
+        acc[_REVF] += int((opp & (s != prev)).sum())
+        acc[_REVF_N] += int(opp.sum())
         self._last_sign = filled[-1].copy()

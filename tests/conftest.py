@@ -34,6 +34,7 @@ SLOW_FILES: frozenset[str] = frozenset(
         "test_aloha.py",
         "test_aloha_proxy.py",
         "test_dashboard_browser.py",
+        "test_demo_run.py",
         "test_docker.py",
         "test_experiment.py",
         "test_lerobot_policy.py",
@@ -47,7 +48,9 @@ SLOW_FILES: frozenset[str] = frozenset(
 # Single slow tests in otherwise fast files: (file name, test function name).
 SLOW_TESTS: frozenset[tuple[str, str]] = frozenset(
     {
-        ("test_packaging.py", "test_built_wheel_contains_every_package_and_the_paper_data"),  # 2-3 s: pip builds a wheel
+        # 2-3 s: pip builds a wheel
+        ("test_packaging.py", "test_built_wheel_contains_every_package_and_the_paper_data"),
+        ("test_dashboard.py", "test_robot_observation_frames_state_and_the_session_panel"),  # 3-8 s: sink + ranking
         ("test_dashboard.py", "test_unreachable_viewer_never_blocks"),  # 12 s: waits out connect timeouts
         ("test_dashboard.py", "test_slow_viewer_never_slows_publishing"),  # 1-3 s per isolation mode
         ("test_stats.py", "test_bootstrap_ci_seeded_and_consistent_with_a_loop"),  # 2.4 s: a Python-loop reference
@@ -61,6 +64,7 @@ INTEGRATION_FILES: frozenset[str] = frozenset(
     {
         "test_aloha_proxy.py",
         "test_dashboard_browser.py",
+        "test_demo_run.py",
         "test_docker.py",
         "test_experiment.py",
         "test_lerobot_through_proxy.py",

@@ -64,7 +64,8 @@ def header_bomb_frame(levels: int = 1000) -> bytes:
 
 
 def adversarial_frames() -> dict[str, bytes]:
-    """Valid or malformed msgpack frames that are expensive to decode naively (up to ~12 MB each)."""
+    """Valid or malformed msgpack frames that are expensive to decode naively (~3-4 MB each, the
+    issue's size; what a frame costs to *receive* grows with its size, whatever its content)."""
     small = 4000  # items per container: under the decoder's per-container limit (4096)
     maps = msgpack.packb({"a": [[{}] * small] * 720})
     return {
@@ -73,7 +74,7 @@ def adversarial_frames() -> dict[str, bytes]:
         "2.9 MB of empty lists, short lists": msgpack.packb({"a": [[[]] * small] * 720}),
         "2.9 MB of small ints, short lists": msgpack.packb({"a": [[0] * small] * 720}),
         "3 MB of distinct short strings": msgpack.packb({"a": [[str(i) for i in range(small)]] * 130}),
-        "12 MB of maps with 1000 keys": msgpack.packb({"a": [{f"k{i}": 0 for i in range(1000)}] * 2000}),
+        "3 MB of maps with 1000 keys": msgpack.packb({"a": [{f"k{i}": 0 for i in range(1000)}] * 500}),
         "4 MB of nested scalars": nested_scalars_frame(),
         "nested length-header bomb": header_bomb_frame(),
         "deep nesting (1000 levels)": b"\x81\xa1a" + b"\x91" * 1000 + b"\xc0",
@@ -286,8 +287,9 @@ class ScriptedUpstream:
                 if delay:
                     await asyncio.sleep(delay)
                 answer = self.answer(index, path)
-                if answer is None:
-                    await asyncio.Future()  # hang: never answer this connection again
+                if answer is None:  # hang: never answer this connection again (until it closes)
+                    await ws.wait_closed()
+                    return
                 if answer is ABORT:
                     ws.transport.abort()
                     return

@@ -267,6 +267,17 @@ def test_rendering_on_gives_a_shadow_free_top_image() -> None:
     assert "get_observation" not in vars(task._task_obj)  # close() undid the patch
 
 
+def test_render_frame_on_request_with_rendering_off(cube_task: AlohaTask) -> None:
+    """The runner's camera option: one top-camera frame when asked, none on ordinary steps."""
+    from safecontract.clients.tasks import camera_frame
+
+    obs = cube_task.reset(1)
+    assert "observation.images.top" not in obs  # rendering stays off for the observations
+    key, frame = camera_frame(cube_task)
+    assert key == "observation.images.top" and frame.shape == (240, 320, 3) and frame.dtype == np.uint8
+    assert frame.std() > 0
+
+
 def test_expert_metadata_and_input_errors() -> None:
     policy = AlohaExpert("insertion", action_horizon=20)
     meta = policy.metadata

@@ -403,3 +403,82 @@ def test_unreachable_viewer_never_blocks(tmp_path: Path) -> None:
     assert time.monotonic() - t0 < 12.0  # drain <= 3 s, flush <= 2 s, the SDK's ~5 s last connect attempt
     logged = read_recording(path)["/sessions/burst/actions/j0"]
     assert 0 < len(logged) <= 5000 * K and len(logged) % K == 0
+
+
+# ---------------------------------------------------------------------------------- what the robot sees
+
+
+def test_robot_observation_frames_state_and_the_session_panel(tmp_path: Path) -> None:
+    """The proxy's camera hook puts the robot's observation bytes on chunk events; the sink decodes
+    them (off the relay) into camera frames and a state plot, and keeps one panel per session:
+    contract, alarm state, and a live monitor ranking once a source has 5 successes and 5 failures."""
+    from safecontract.wire.msgpack_numpy import packb
+
+    bus = EventBus()
+    path = tmp_path / "robot.rrd"
+    contract = Contract.box(lower=-1.0, upper=1.0, max_delta=0.5, dim=D, name="box", joint_names=JOINTS)
+    guard = SafetyGuard(contract, "clip", executed_steps=K)
+    sink = RerunSink(bus, [f"save {path}"], contract=contract, joint_names=JOINTS,
+                     contract_resolver=lambda name, version: contract if name == contract.name else None).start()
+    green = np.zeros((48, 64, 3), np.uint8)
+    green[..., 1] = 200
+    for i in range(12):  # 12 episodes of one source: the even ones succeed and have a low 'sig' monitor
+        sid = f"ep{i:02d}"
+        guard.reset()
+        bus.publish("session_start", sid, {"contract": contract.name, "contract_version": 1, "mode": "clip",
+                                           "exec_steps": K, "path": "/src", "monitor_only": False})
+        for c in range(2):
+            raw = np.full((H, D), 0.01 * c)
+            enforced, report = guard.step(raw)
+            d = report.to_dict()
+            d["monitors"] = {**d["monitors"], "sig": float(i % 2) + 0.01 * i}
+            payload = {"chunk": report.chunk, "raw": raw, "enforced": enforced, "report": d, "proxy_timing": {},
+                       "fault": None}
+            if c == 0:  # the observation bytes exactly as a robot sends them (HWC and LeRobot CHW frames)
+                payload["observation_msgpack"] = packb({"observation.state": np.arange(D, dtype=np.float64) + i,
+                                                        "observation.images.top": green,
+                                                        "observation.image": green.transpose(2, 0, 1).copy()})
+            bus.publish("chunk", sid, payload)
+        if i == 0:
+            bus.publish("alarm", sid, {"chunk": 1, "source": "detector", "message": "change detector alarm",
+                                       "detector": {"statistic": 9.0, "threshold": 5.0, "n_alarms": 1}})
+        bus.publish("outcome", sid, {"success": i % 2 == 0, "steps": 2 * K, "coverage": 0.5, "episode": 0})
+        bus.publish("session_end", sid, {"reason": "robot disconnected", "chunks": 2, "holds": 0, "violations": 0,
+                                         "alarms": int(i == 0), "faulted": False, "duration_s": 1.0})
+    sink.close()
+    assert sink.stats()["errors"] == 0
+    rec = read_recording(path)
+    root = L.session_root("ep00")
+    for key in ("observation.images.top", "observation.image"):
+        frames = rec[f"{root}/camera/{key}"]
+        assert frames.steps == [0] and frames.images[0][0] == "image/jpeg" and frames.images[0][1] > 0
+    state = rec[f"{root}/state"]
+    assert state.steps == [0] and state.values()[0].tolist() == [0.0, 1.0, 2.0]
+    # The panel is logged once per sink batch with the session's latest state.
+    first = rec[f"{root}/panel"].texts[-1]
+    assert "source `/src`" in first and "**Contract:** `box` v1 · mode `clip`" in first
+    assert "hard tier (enforced): waist ∈ [-1, 1]" in first and "velocity ≤ 0.5/step" in first
+    assert "**Alarm state: ALARM** (1 alarm" in first and "1 succeeded, 0 failed" in first
+    assert "**Recommended monitors" in first  # "not ranked yet" or the live ranking: batching decides
+    last = rec[f"{L.session_root('ep11')}/panel"].texts[-1]
+    # 6 ok / 6 failed by then: the live ranking names 'sig' (higher in every failed episode) first.
+    assert "Recommended monitors** (live, this source's 6 ok / 6 failed episodes)" in last
+    assert "best AUROC: sig 1.00" in last
+    assert "quiet, no alarm" in last
+
+
+def test_panel_states_the_alarm_guarantee_and_stored_recommendations() -> None:
+    from safecontract.dashboard.panel import SessionPanel, contract_summary, markdown
+
+    contract = demo_guard(4).contract.to_dict()
+    contract["metadata"] = {**contract.get("metadata", {}), "recommended_monitors": {"/src": ["stall_rate"]}}
+    summary = contract_summary(contract)
+    assert len(repr(summary)) < 2000  # the alarm's calibration arrays stay behind
+    text = markdown(SessionPanel("s1", source="/src", contract="c", version=3, mode="clip", contract_dict=summary),
+                    None)
+    alarm = contract["alarm"]
+    assert f"alarm `{alarm['kind']}`" in text and f"from {alarm['n_episodes']} held-out demo episodes" in text
+    assert "**Recommended monitors** (stored with the contract): stall_rate" in text
+    assert "quiet, no alarm" in text
+    monitor_only = markdown(SessionPanel("s2"), None)
+    assert "monitor-only" in monitor_only

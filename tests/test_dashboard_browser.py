@@ -5,7 +5,9 @@ the sink serves the live recording on 127.0.0.1, and headless Chromium (Debian p
 the DevTools protocol with ``websockets``) opens the printed URL. The test passes only when the
 viewer page loaded (title, canvas, no error page) **and** drew the recording: the screenshot must
 contain the enforced-action colour and the bound colour of our blueprint's plots, which the empty
-viewer or an error page never shows. The screenshot is kept as test-artifacts/dashboard_web.png.
+viewer or an error page never shows, and the robot's camera frame (a flat magenta image it sends in
+its observations, which the proxy's camera hook hands to the sink undecoded): what the robot sees.
+The screenshot is kept as test-artifacts/dashboard_web.png.
 """
 
 from __future__ import annotations
@@ -44,6 +46,7 @@ H, D, K = 10, 4, 5
 LOAD_TIMEOUT_S = 40.0
 ENFORCED_RGB = (31, 119, 180)  # sink._COLORS["enforced"]
 BOUND_RGB = (214, 39, 40)  # sink._COLORS["lower"/"upper"]
+CAMERA_RGB = (230, 30, 230)  # the robot's camera frame (no plot or UI element has this colour)
 
 
 def chromium_binary() -> str:
@@ -132,8 +135,12 @@ def test_live_web_viewer_shows_the_recording(tmp_path: Path) -> None:
             try:
                 assert sink.web_url is not None and sink.web_url.startswith("http://127.0.0.1:")
                 robot = WebsocketClientPolicy(srv.ws_url)
+                frame = np.empty((48, 64, 3), np.uint8)
+                frame[:] = CAMERA_RGB
                 for i in range(40):
-                    robot.infer({"state": np.full(D, 0.01 * i, dtype=np.float32)})
+                    robot.infer({"observation.state": np.full(D, 0.01 * i, dtype=np.float32),
+                                 "observation.images.top": frame})
+                    time.sleep(0.03)  # ~1.2 s of chunks: the hook samples observations at 2 Hz
                 robot._ws.close()
                 deadline = time.monotonic() + 10
                 while sink.stats()["taken"] < bus.published and time.monotonic() < deadline:
@@ -150,7 +157,7 @@ def test_live_web_viewer_shows_the_recording(tmp_path: Path) -> None:
                     cdp.call("Emulation.setDeviceMetricsOverride", width=1400, height=1000, deviceScaleFactor=1,
                              mobile=False)
                     cdp.call("Page.navigate", url=sink.web_url)
-                    png, state, counts = b"", {}, (0, 0, 0.0)
+                    png, state, counts = b"", {}, (0, 0, 0.0, 0)
                     deadline = time.monotonic() + LOAD_TIMEOUT_S
                     while time.monotonic() < deadline:
                         time.sleep(2.0)
@@ -160,8 +167,9 @@ def test_live_web_viewer_shows_the_recording(tmp_path: Path) -> None:
                         ) or {}
                         png = base64.b64decode(cdp.call("Page.captureScreenshot", format="png")["data"])
                         img = np.asarray(Image.open(io.BytesIO(png)).convert("RGB"))
-                        counts = (colour_pixels(img, ENFORCED_RGB), colour_pixels(img, BOUND_RGB), float(img.std()))
-                        if counts[0] > 500 and counts[1] > 200 and counts[2] > 10:
+                        counts = (colour_pixels(img, ENFORCED_RGB), colour_pixels(img, BOUND_RGB), float(img.std()),
+                                  colour_pixels(img, CAMERA_RGB))
+                        if counts[0] > 500 and counts[1] > 200 and counts[2] > 10 and counts[3] > 300:
                             break
                     (ARTIFACTS / "dashboard_web.png").write_bytes(png)
                 finally:
@@ -179,9 +187,11 @@ def test_live_web_viewer_shows_the_recording(tmp_path: Path) -> None:
     assert state.get("canvases", 0) >= 1, state
     assert "error" not in state.get("text", "").lower(), state
     assert state.get("href", "").startswith("http://127.0.0.1:"), state
-    enforced_px, bound_px, std = counts
+    enforced_px, bound_px, std, camera_px = counts
     assert std > 10, f"screenshot is (nearly) uniform: std={std:.1f}"
     assert enforced_px > 500 and bound_px > 200, (
         f"viewer did not draw the recording within {LOAD_TIMEOUT_S:g} s: enforced-colour px={enforced_px}, "
         f"bound-colour px={bound_px}; JS exceptions: {cdp.exceptions}; see {ARTIFACTS / 'dashboard_web.png'}"
     )
+    assert camera_px > 300, (f"the robot's camera frame is not on screen (camera-colour px={camera_px}); "
+                             f"see {ARTIFACTS / 'dashboard_web.png'}")

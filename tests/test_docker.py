@@ -117,7 +117,7 @@ def docker_compose() -> str:
 
 def run(cmd: list[str], *, env: dict[str, str] | None = None, cwd: Path | None = None,
         timeout: float = 120) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=cwd, timeout=timeout)
+    return subprocess.run(cmd, check=False, capture_output=True, text=True, env=env, cwd=cwd, timeout=timeout)
 
 
 # ----------------------------------------------------------------------------- Dockerfile parsing
@@ -257,7 +257,8 @@ def test_base_images_are_pinned_python_slim(role: str) -> None:
             continue  # FROM an earlier stage
         match = BASE_IMAGE.match(image)
         assert match, f"{role}: base image {image!r} is not an exact python:3.12.N-slim-bookworm tag"
-        assert match.group(1) == want_minor, f"{role}: base image Python {match.group(1)} != .python-version {want_minor}"
+        assert match.group(1) == want_minor, (
+            f"{role}: base image Python {match.group(1)} != .python-version {want_minor}")
         images.add(image)
         if len(parts) == 3 and parts[1].upper() == "AS":
             names.add(parts[2])
@@ -436,7 +437,7 @@ def test_requirements_script_refuses_unpinned_and_unknown(tmp_path: Path) -> Non
 
 
 class _Handler(http.server.BaseHTTPRequestHandler):
-    def do_GET(self) -> None:  # noqa: N802 (http.server API)
+    def do_GET(self) -> None:
         status = {"/healthz": 200, "/empty": 204}.get(self.path, 503)
         body = b"" if status == 204 else b"OK\n"
         self.send_response(status)
@@ -889,11 +890,13 @@ def test_images_and_builds_match_the_dockerfiles() -> None:
         role = SERVICE_ROLE[name]
         assert s["image"].split(":", 1)[1].startswith(version), f"{name}: image tag {s['image']} != version {version}"
         if "build" in s:
-            assert (COMPOSE.parent / s["build"]["context"]).resolve() == REPO, f"{name}: build context must be the repo root"
+            context = (COMPOSE.parent / s["build"]["context"]).resolve()
+            assert context == REPO, f"{name}: build context must be the repo root"
             assert (REPO / s["build"]["dockerfile"]).resolve() == DOCKERFILES[role].resolve()
             args = s["build"].get("args", {})
             defaults = arg_defaults(DOCKERFILES[role])
-            assert set(args) <= set(defaults), f"{name}: build args {set(args) - set(defaults)} unknown to the Dockerfile"
+            assert set(args) <= set(defaults), (
+                f"{name}: build args {set(args) - set(defaults)} unknown to the Dockerfile")
     # A service without a build reuses an image another service builds.
     built = {s["image"] for s in svc.values() if "build" in s}
     assert all(s["image"] in built for s in svc.values())
@@ -1001,7 +1004,8 @@ def test_volume_mount_points_are_owned_by_the_image_user() -> None:
             created.update(m.group(1).split())
         for target, (_, read_only) in mounts(s).items():
             if not read_only:
-                assert target in created, f"{name}: {target} is not created for the image user in {DOCKERFILES[role].name}"
+                assert target in created, (
+                    f"{name}: {target} is not created for the image user in {DOCKERFILES[role].name}")
 
 
 # ----------------------------------------------------------------------------- the Rerun viewer service
@@ -1027,7 +1031,8 @@ def test_viewer_flags_exist_in_the_rerun_cli(rerun_cli: str, name: str) -> None:
     grpc_port, web_port = int(flag(args, "--port")), int(flag(args, "--web-viewer-port"))
     assert flag(args, "--bind") == "0.0.0.0"
     assert sorted(c for _, _, c in published(svc)) == sorted([grpc_port, web_port])
-    assert all(h == c for _, h, c in published(svc)), "the viewer page tells the browser the gRPC port: keep host = container"
+    assert all(h == c for _, h, c in published(svc)), (
+        "the viewer page tells the browser the gRPC port: keep host = container")
     assert urlsplit(healthcheck_url(svc)).port == web_port
 
 

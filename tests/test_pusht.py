@@ -200,3 +200,20 @@ def test_record_demos_drops_failures_unless_kept(tmp_path) -> None:
     assert [e.shape for e in load_episodes(tmp_path / "kept.npz")] == [(20, 2)]
     with pytest.raises(ValueError):
         save_demos(tmp_path / "x.txt", [np.zeros((3, 2))])
+
+
+def test_render_frame_is_the_scene_at_the_camera_size() -> None:
+    from safecontract.clients.tasks import camera_frame
+
+    task = PushTTask(camera_size=(96, 128))
+    try:
+        task.reset(0)
+        key, frame = camera_frame(task)
+        assert key == "observation.image" and frame.shape == (96, 128, 3) and frame.dtype == np.uint8
+        assert frame.std() > 5  # the T, the goal and the agent are drawn, not a blank image
+        first = frame.copy()
+        for _ in range(5):
+            task.step(np.array([400.0, 400.0]))
+        assert not np.array_equal(camera_frame(task)[1], first)  # the agent moved
+    finally:
+        task.close()

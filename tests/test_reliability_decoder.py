@@ -28,7 +28,15 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from safecontract.wire.msgpack_numpy import DEFAULT_LIMITS, STEP_BYTES, DecodeError, decode_steps, packb, unpackb
+from safecontract.wire.msgpack_numpy import (
+    DEFAULT_LIMITS,
+    STEP_BYTES,
+    DecodeError,
+    WireLimits,
+    decode_steps,
+    packb,
+    unpackb,
+)
 
 sys.path.insert(0, str(Path(__file__).parent))
 from reliability_kit import adversarial_frames
@@ -297,3 +305,66 @@ def test_adversarial_frames_decode_in_bounded_steps() -> None:
     assert _outcome(frame)[0] == "error"
     assert time.perf_counter() - t0 < STEP_LIMIT_S
     assert DEFAULT_LIMITS.max_containers <= 1 << 14 and DEFAULT_LIMITS.max_items <= 1 << 18
+
+
+def _reason(frame: object, **kw: object) -> str:
+    with pytest.raises(DecodeError) as err:
+        unpackb(frame, **kw)  # type: ignore[arg-type]
+    return err.value.reason
+
+
+# --------------------------------------------------------------------------------------- the limits themselves
+
+
+def _drive(steps) -> tuple[object, int]:
+    n = 0
+    while True:
+        try:
+            next(steps)
+            n += 1
+        except StopIteration as done:
+            return done.value, n
+
+
+def test_total_containers_and_items_are_bounded_while_decoding() -> None:
+    limits = WireLimits(max_containers=10, max_items=50)
+    assert unpackb(packb([[i] for i in range(9)]), limits=limits) == [[i] for i in range(9)]  # 10 containers
+    assert "too many maps and arrays" in _reason(packb([[i] for i in range(10)]), limits=limits)
+    assert "too many items" in _reason(packb([list(range(30)), list(range(30))]), limits=limits)
+    # The frame: 2.9 MB of empty maps. Refused by the per-container limit before any map is built,
+    # and, split into short lists, by the container count after max_containers maps, not 2.88 M.
+    assert "longer than allowed" in _reason(msgpack.packb({"a": [[{}] * 65_535] * 44}))
+    assert "too many maps and arrays" in _reason(msgpack.packb({"a": [[{}] * 4000] * 720}))
+    # An ndarray map counts as one container with four items: a normal observation is far from the bounds.
+    obs = {"images": {f"cam{i}": np.zeros((4, 4, 3), np.uint8) for i in range(8)}, "state": np.zeros(14, np.float32)}
+    assert packb(unpackb(packb(obs))) == packb(obs)
+
+
+def test_declared_lengths_cannot_exceed_the_frame() -> None:
+    # 3 kB of nested "array of 65535" headers: msgpack would allocate every declared list up front.
+    assert "longer than allowed" in _reason(b"\xdc\xff\xff" * 1000 + b"\x00" * 62_000)
+    assert "longer than allowed" in _reason(b"\x81\xa1a" + b"\xdd\xff\xff\xff\xff" * 1000)
+    assert unpackb(packb([0] * 4096)) == [0] * 4096  # the default per-container limit itself is fine
+
+
+@pytest.mark.parametrize("step", [1, 3, 64, 1 << 20])
+def test_decode_steps_equals_unpackb(step: int) -> None:
+    doc = {"state": np.arange(6, dtype=np.float32), "prompt": "x" * 300, "nested": [[1, 2], {"a": [3] * 50}]}
+    frame = packb(doc)
+    value, n = _drive(decode_steps(frame, step_bytes=step))
+    assert packb(value) == packb(unpackb(frame)) == frame
+    assert n == (0 if step >= len(frame) else -(-len(frame) // step) - 1)  # one yield between steps
+    for bad in (frame + b"\x00", frame[:-1], b"\xc1" * 10):
+        with pytest.raises(DecodeError):
+            _drive(decode_steps(bad, step_bytes=step))
+        with pytest.raises(DecodeError):
+            unpackb(bad)
+
+
+def test_decode_steps_bounds_each_step_of_a_large_frame() -> None:
+    frame = msgpack.packb({"a": [[0] * 4000] * 100})  # 400 k ints > max_items, 400 kB
+    steps = decode_steps(frame, step_bytes=64 * 1024)
+    with pytest.raises(DecodeError, match="too many items"):
+        _drive(steps)
+    value, n = _drive(decode_steps(packb({"img": np.zeros(1 << 20, np.uint8)}), step_bytes=64 * 1024))
+    assert value["img"].shape == (1 << 20,) and n == 16  # a 1 MiB image: 17 steps, 16 yields

@@ -248,3 +248,26 @@ def test_against_the_project_policy_server(tmp_path) -> None:
     assert recs[0]["success"] is True and "error" not in recs[0] and recs[0]["safety"] is None
     arrays = load_episode(tmp_path / "ps", 0)
     np.testing.assert_array_equal(arrays["raw_actions"], arrays["executed_actions"])
+
+
+def test_camera_frames_ride_only_on_the_observations_that_start_a_chunk(tmp_path, policy_server) -> None:
+    """camera=True: every request (a chunk start) carries the robot's rendered frame; no other step renders."""
+    seen: list[dict[str, Any]] = []
+
+    class Recorder(HoldPolicy):
+        def infer(self, obs: dict) -> np.ndarray:
+            seen.append({k: (v.shape, v.dtype) for k, v in obs.items() if isinstance(v, np.ndarray)})
+            return super().infer(obs)
+
+    srv = policy_server(Recorder)
+    records = run(RunConfig(task="pusht", server=srv.url, episodes=1, out=str(tmp_path / "cam"), camera=True,
+                            task_kwargs={"max_steps": 30}), progress=False)
+    assert records[0]["steps"] == 30 and not records[0].get("error")
+    assert len(seen) == 3  # 30 steps, chunks of 10: three requests
+    assert all(s["observation.image"] == ((160, 160, 3), np.dtype(np.uint8)) for s in seen)
+    plain: list[dict[str, Any]] = []
+    seen_before = len(seen)
+    run(RunConfig(task="pusht", server=srv.url, episodes=1, out=str(tmp_path / "plain"),
+                  task_kwargs={"max_steps": 20}), progress=False)
+    plain = seen[seen_before:]
+    assert len(plain) == 2 and all("observation.image" not in s for s in plain)  # off by default

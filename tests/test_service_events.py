@@ -12,7 +12,7 @@ import pytest
 from safecontract.proxy.service.audit_writer import AuditWriter
 from safecontract.proxy.service.auth import Authenticator, AuthResult, parse_authorization, tokens_equal
 from safecontract.proxy.service.config import ProxyConfig, default_db_path
-from safecontract.proxy.service.events import EventBus
+from safecontract.proxy.service.events import Event, EventBus
 from safecontract.proxy.service.store import AUDIT_KINDS, Store, to_jsonable
 
 
@@ -186,16 +186,12 @@ def test_drops_are_counted_per_session_for_the_session_report() -> None:
 # ---------------------------------------------------------------------------------- hardening (issue 14)
 
 
-def _events(n: int, session: str = "s1") -> list:
-    from safecontract.proxy.service.events import Event
-
+def _events(n: int, session: str = "s1") -> list[Event]:
     return [Event(i, "violation", session, 1000.0 + i, {"chunk": i}) for i in range(n)]
 
 
 def test_sessions_left_open_by_a_dead_proxy_are_closed_with_reason_restart(tmp_path) -> None:
     import sqlite3
-
-    from safecontract.proxy.service.events import Event
 
     db = tmp_path / "db.sqlite"
     first = Store(db)
@@ -222,8 +218,6 @@ def test_sessions_left_open_by_a_dead_proxy_are_closed_with_reason_restart(tmp_p
 
 
 def test_audit_retention_deletes_the_oldest_rows(tmp_path) -> None:
-    import time as _time
-
     store = Store(tmp_path / "db.sqlite")
     store.write_events(_events(25))
     assert store.prune_audit(max_rows=10, batch=4) == 15
@@ -231,9 +225,7 @@ def test_audit_retention_deletes_the_oldest_rows(tmp_path) -> None:
     assert len(rows) == 10 and rows[0]["payload"]["chunk"] == 15 and rows[-1]["payload"]["chunk"] == 24
     assert store.prune_audit(max_rows=10) == 0 and store.prune_audit() == 0  # 0 = unbounded
     # By age: every row above is from 1970; rows written "now" stay.
-    from safecontract.proxy.service.events import Event
-
-    store.write_events([Event(99, "violation", "s2", _time.time(), {"chunk": 99})])
+    store.write_events([Event(99, "violation", "s2", time.time(), {"chunk": 99})])
     assert store.prune_audit(max_age_s=3600.0) == 10
     assert [r["session_id"] for r in store.audit()] == ["s2"]
     store.close()
@@ -265,5 +257,5 @@ def test_beyond_loopback_robots_need_the_token_unless_told_otherwise() -> None:
     assert ProxyConfig(upstream="ws://x", host="::1").robot_token_required is False
     with pytest.raises(ValueError, match="insecure-no-robot-token"):
         ProxyConfig(upstream="ws://x", host="192.168.1.5")
-    with pytest.raises(ValueError, match="limit|>= 1"):
+    with pytest.raises(ValueError, match="max_small_body_bytes must be"):
         ProxyConfig(upstream="ws://x", max_small_body_bytes=0)

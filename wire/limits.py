@@ -53,7 +53,7 @@ class WireLimits:
     max_elements: int = 1 << 26
     max_container_len: int = 1 << 12
     max_containers: int = 1 << 14
-    max_items: int = 1 << 18
+    max_items: int = 1 << 17
     max_str_bytes: int = 1 << 20
     max_str_itemsize: int = 4096
     allow_strings: bool = True

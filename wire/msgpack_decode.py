@@ -281,8 +281,11 @@ def decode_steps(data: bytes | bytearray | memoryview, *, limits: WireLimits = D
     if len(data) <= step_bytes:
         return unpackb(data, limits=limits, copy=copy)
     object_hook, list_hook, count = _make_hooks(limits, copy)
+    # read_size: the buffer is allocated once at the frame's size (lazily faulted in), so feeding it
+    # never reallocates and copies what was fed so far (a large frame would otherwise be copied
+    # several times over, each in one uninterruptible memcpy).
     unpacker = msgpack.Unpacker(object_hook=object_hook, list_hook=list_hook, max_buffer_size=len(data),
-                                **_unpack_options(limits, len(data)))
+                                read_size=len(data), **_unpack_options(limits, len(data)))
     view = memoryview(data).cast("B")
     total = len(view)
     for start in range(0, total, step_bytes):

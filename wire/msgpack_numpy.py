@@ -32,8 +32,10 @@ with `DecodeError` (never a crash, never a segfault) unless:
 - bool arrays contain only bytes 0/1, `U` arrays only valid code points (no surrogates), so that no
   decoded value is a numpy object with undefined contents.
 
-Bounded time per call: `unpackb` decodes in one call (its cost is bounded by the limits above,
-except that scalars inside containers that have not closed yet are only counted when they close).
+Bounded time per call: `unpackb` decodes in one call; its cost is bounded by the limits above
+(scalars inside containers that have not closed yet are counted when they close, so at most
+`max_container_len` x 1024 of them, msgpack's nesting limit, go uncounted; a declared length never
+exceeds the frame's size, so headers alone cannot make msgpack allocate).
 `decode_steps` is the same decoder as a generator that consumes at most `step_bytes` of input
 (128 KiB: a few ms of work, whatever the bytes are) between yields, so an event loop can serve
 others between steps (``safecontract.proxy.service.cooperative``) and stop at a deadline.

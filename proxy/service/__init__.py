@@ -3,7 +3,7 @@
 The transport seam: ``gateway.SessionGateway`` opens a robot's ``robot_session.GuardedSession``
 (guard, watchdog, holds, latching, events; no I/O framing); ``transports/openpi_ws`` is the openpi
 WebSocket adapter; ``upstream`` the policy-server side (``OpenpiUpstreamConnector``). The steps to
-add a transport are at the top of ``robot_session``.
+add a transport are in ``transports/__init__``.
 
 Other modules: ``config`` (ProxyConfig, the one home of the defaults), ``components``
 (ProxyService: what one app owns), ``app`` (create_app), ``routes/`` (one REST router per

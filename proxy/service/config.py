@@ -60,7 +60,11 @@ class ProxyConfig:
     insecure_no_token: bool = False  # allow mutating REST calls when no token is configured
     db_path: Path | str = ":memory:"
     hold_horizon: int = 50  # hold length when no chunk has been seen yet (openpi's usual H)
-    max_frame_bytes: int = 64 * 1024 * 1024  # robot/upstream frame cap (wire limit)
+    max_frame_bytes: int = 64 * 1024 * 1024  # robot frame cap (wire limit)
+    # An upstream answer is an action chunk plus timing (a (50, 14) float32 chunk is 2.8 kB): a far
+    # smaller cap keeps a hostile or broken policy server from making the proxy receive and copy
+    # tens of MB inside one robot's deadline (websockets refuses the frame from its header).
+    max_upstream_frame_bytes: int = 4 * 1024 * 1024
     # REST bodies (routes/bodies.py): read only after the token check; over the limit -> 413.
     max_calibration_bytes: int = 512 * 1024 * 1024  # POST /v1/contracts/{name}/calibrate
     max_contract_bytes: int = 8 * 1024 * 1024  # PUT /v1/contracts/{name} (a calibrated one: ~200 kB)
@@ -102,7 +106,8 @@ class ProxyConfig:
                 f"(--token T or {TOKEN_ENV}; robots send 'Authorization: Api-Key T'), or pass "
                 "--insecure-no-robot-token to serve robots that send none"
             )
-        for name in ("max_calibration_bytes", "max_contract_bytes", "max_select_bytes", "max_small_body_bytes"):
+        for name in ("max_calibration_bytes", "max_contract_bytes", "max_select_bytes", "max_small_body_bytes",
+                     "max_frame_bytes", "max_upstream_frame_bytes"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1 byte, got {getattr(self, name)}")
         if not (self.body_idle_timeout > 0 and self.body_timeout > 0):
@@ -116,8 +121,13 @@ class ProxyConfig:
         (unless ``insecure_no_robot_token``)."""
         return self.require_robot_token or (not is_loopback(self.host) and not self.insecure_no_robot_token)
 
-    def wire_limits(self) -> WireLimits:
-        """The decoder limits of robot and upstream frames (the frame cap is ``max_frame_bytes``)."""
+    def wire_limits(self, *, upstream: bool = False) -> WireLimits:
+        """The decoder limits of robot frames, or of upstream frames: ``max_upstream_frame_bytes`` and
+        a tighter structure (an answer is an action array and a few timing maps; a metadata frame a
+        small map), which bounds what a hostile answer can cost inside the deadline to a few ms."""
+        if upstream:
+            return WireLimits(max_frame_bytes=self.max_upstream_frame_bytes, max_container_len=1024,
+                              max_containers=4096, max_items=1 << 16)
         return WireLimits(max_frame_bytes=self.max_frame_bytes)
 
     def with_(self, **changes: object) -> ProxyConfig:

@@ -1,6 +1,6 @@
 """Opening robot sessions: robot token, contract, upstream connection, guard, ``session_start``.
 
-``SessionGateway`` is the half of the transport seam (see robot_session.py for the steps to add a
+``SessionGateway`` is the half of the transport seam (see transports/__init__.py for the steps to add a
 transport) that exists before a session does. Per arriving robot, ``open``:
 
 1. checks the robot token when ``config.robot_token_required`` (``--require-robot-token``, or a

@@ -20,6 +20,7 @@ any other exception is a bug and becomes the route's 500. Bodies are bounded: JS
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import logging
 import multiprocessing
@@ -172,7 +173,10 @@ def select_job(body: JobInput) -> Any:
 
 
 def _warm() -> int:
-    """Imported in the child at start: the guard core, so the first job does not pay for it."""
+    """The child's start: a lower CPU priority (robots first: on a busy machine the scheduler
+    prefers the proxy's event loop to a calibration), then the guard core, imported once."""
+    with contextlib.suppress(OSError):
+        os.nice(10)
     import safecontract.proxy.guard
     import safecontract.proxy.select  # noqa: F401
 

@@ -5,25 +5,7 @@ the session answers each robot request. Neither knows anything of WebSockets, St
 bytes are framed: a transport (``transports/``) frames bytes and calls them, like openpi's
 ``WebsocketPolicyServer(policy)`` calls ``policy.infer``.
 
-How to add a transport (e.g. an OpenVLA-style ``POST /act``):
-
-1. Write ``transports/<protocol>.py``. It decodes and validates the robot's bytes and encodes the
-   answers; nothing else.
-2. On a robot's arrival: ``session = await gateway.open(authorization=..., path=..., peer=...,
-   surface=...)``. On ``SessionRefused`` answer with ``exc.status`` / ``exc.message`` (no session
-   exists). If the protocol greets with metadata, send ``session.hello()``.
-3. Per request: a frame that does not decode -> ``session.robot_frame_rejected(message)``, then
-   the protocol's error. Otherwise ``answer = await session.answer(observation, payload,
-   received_at=clock())`` (``payload``: the robot's bytes, forwarded verbatim to the upstream;
-   ``observation``: the decoded map). ``NoSafeHold`` -> the protocol's error (openpi: one text
-   frame, close 1011), never an action. Else encode ``answer.response`` (the upstream's map with
-   ``actions`` = the enforced (H, D) chunk, ``safety``, ``proxy_timing``), send it, then call
-   ``session.after_send(answer)`` (monitoring and events run after the send, never before it).
-4. When the robot leaves: ``await session.close(reason)`` (always, in a ``finally``).
-5. An upstream of another protocol: implement ``UpstreamConnector`` / ``UpstreamClient``
-   (upstream.py) and hand it to the ``SessionGateway``.
-6. Mount the transport in ``app.py`` and test it with that protocol's real client
-   (tests/test_service_relay.py does it for openpi-client).
+How to add a transport: ``transports/__init__.py``.
 
 Watchdog (faults): no decoded answer within ``upstream_timeout`` (the deadline covers the exchange
 *and* the decode of the answer, which yields to the event loop every few ms, so a huge answer
@@ -34,9 +16,8 @@ connection is dropped (a late answer would break one-in/one-out), a ``fault`` an
 event are raised and the fault **latches**: every later request is answered with a hold without
 contacting the upstream until ``reset()`` (REST ``POST /v1/sessions/{id}/reset``) reconnects.
 A chunk the guard itself holds (NaN/Inf, wrong shape, reject mode) is not a fault and does not latch.
-``reset()`` connects *without* the session lock (a hung upstream can take the whole connect timeout):
-meanwhile every robot request is answered at once with the latched hold; the lock is taken only to
-swap the new connection in. Resets of one session are serialised among themselves.
+``reset()`` reconnects *without* the session lock (a hung upstream can take the whole connect
+timeout; robots keep getting latched holds at once) and takes it only to swap the connection in.
 An observation carrying ``"reset": True`` starts a new guard episode; it does not clear a latch.
 
 Holds never jump: each observation's ``obs[guard.state_key]`` (the robot's own current position,

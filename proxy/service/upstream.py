@@ -64,7 +64,8 @@ class UpstreamClient(Protocol):
     def is_open(self) -> bool: ...
 
     async def exchange(self, payload: bytes) -> bytes | str:
-        """Send the robot's request bytes, return the raw answer. Raises UpstreamClosed."""
+        """Send the robot's request bytes, return the raw answer. Raises UpstreamClosed, or
+        UpstreamFault for an answer over the upstream frame limit."""
         ...
 
     async def parse(self, answer: bytes | str) -> Any:
@@ -113,6 +114,9 @@ class OpenpiUpstream:
             await self._conn.send(payload)
             return await self._conn.recv()
         except websockets.exceptions.ConnectionClosed as exc:
+            if exc.rcvd is None and exc.sent is not None and exc.sent.code == 1009:  # we refused it: too big
+                raise UpstreamFault("invalid_response", f"upstream answer is larger than the "
+                                    f"{self._limits.max_frame_bytes}-byte limit") from exc
             code = exc.rcvd.code if exc.rcvd is not None else None
             raise UpstreamClosed(f"upstream connection closed (code {code})") from exc
         except OSError as exc:
@@ -140,7 +144,7 @@ class OpenpiUpstreamConnector:
 
     def __init__(self, config: ProxyConfig) -> None:
         self.config = config
-        self.limits = config.wire_limits()
+        self.limits = config.wire_limits(upstream=True)
         self._background: set[asyncio.Task[Any]] = set()
 
     def url_for(self, path: str | None) -> str:
@@ -165,7 +169,7 @@ class OpenpiUpstreamConnector:
                 conn = await connect(
                     url,
                     compression=None,
-                    max_size=self.config.max_frame_bytes,
+                    max_size=self.limits.max_frame_bytes,
                     ping_interval=None,
                     open_timeout=timeout,
                     close_timeout=1.0,

@@ -116,6 +116,8 @@ class PushTPlanner:
         gx, gy, gth = GOAL_POSE
         c, s = math.cos(gth), math.sin(gth)
         self._goal_pts = self._u @ np.array([[c, s], [-s, c]]) + np.array([gx, gy])
+        self._cost_cols = tuple(np.ascontiguousarray(a) for a in (self._u[:, 0], self._u[:, 1],
+                                                                   self._goal_pts[:, 0], self._goal_pts[:, 1]))
         self._goal_geom = t_polygon_world(gx, gy, gth)
         self._goal_area = float(self._goal_geom.area)
         self.last_plan_ms: float = 0.0
@@ -124,11 +126,12 @@ class PushTPlanner:
     def cost(self, x: float, y: float, ang: float) -> float:
         """Pose cost J (px): mean point distance to the goal pose + angle_weight * |angle error|."""
         c, s = math.cos(ang), math.sin(ang)
-        u = self._u
-        dx = c * u[:, 0] - s * u[:, 1] + x - self._goal_pts[:, 0]
-        dy = s * u[:, 0] + c * u[:, 1] + y - self._goal_pts[:, 1]
+        u0, u1, g0, g1 = self._cost_cols  # contiguous columns: the same floats as u[:, 0] etc.
+        dx = c * u0 - s * u1 + x - g0
+        dy = s * u0 + c * u1 + y - g1
         angle_error = abs(wrap_angle(ang - GOAL_POSE[2]))
-        return float(np.mean(np.sqrt(dx * dx + dy * dy))) + self.config.angle_weight * angle_error
+        # sum / n is exactly np.mean (the same pairwise add.reduce, then one division), with less overhead.
+        return float(np.sqrt(dx * dx + dy * dy).sum() / dx.size) + self.config.angle_weight * angle_error
 
     def coverage(self, x: float, y: float, ang: float) -> float:
         """The env's coverage: area(goal T & block T) / area(goal T)."""

@@ -231,16 +231,18 @@ class PushTSimulator:
     def step(self, tx: float, ty: float) -> None:
         """One control step toward target (tx, ty): the env's PD law, same float operation order."""
         cp, agent, space = self._cp, self._agent_ptr, self._space_ptr
-        v = cp.cpBodyGetVelocity(agent)
-        vx, vy = v.x, v.y
+        v, p = cp.cpBodyGetVelocity(agent), cp.cpBodyGetPosition(agent)
+        vx, vy, px, py = v.x, v.y, p.x, p.y
         for _ in range(N_SUBSTEPS):
-            p = cp.cpBodyGetPosition(agent)
-            # A kinematic body keeps the velocity it is given, so vx, vy are what the env reads back.
-            ax = K_P * (tx - p.x) + K_V * (0.0 - vx)
-            ay = K_P * (ty - p.y) + K_V * (0.0 - vy)
+            # A kinematic body keeps the velocity it is given, and Chipmunk moves it by exactly
+            # p + v * dt (cpBodyUpdatePosition; its bias velocity stays 0), so the agent's state is
+            # mirrored here in the same float operations instead of being read back every substep.
+            ax = K_P * (tx - px) + K_V * (0.0 - vx)
+            ay = K_P * (ty - py) + K_V * (0.0 - vy)
             vx, vy = vx + ax * DT, vy + ay * DT
             cp.cpBodySetVelocity(agent, (vx, vy))
             cp.cpSpaceStep(space, DT)
+            px, py = px + vx * DT, py + vy * DT
 
     def block_pose(self) -> tuple[float, float, float]:
         cp, b = self._cp, self._block_ptr

@@ -1,0 +1,391 @@
+"""Compiled enforcement kernel (numba): violation records and the clip / scale recurrences in one call.
+
+Imported only through ``safecontract.proxy.jit`` (this module imports numba). ``enforce_kernel`` is a
+line-by-line port of the numpy reference (``violations.detect_violations`` and
+``enforce_kernels.clip_chunk`` / ``scale_chunk`` with their per-step functions): the same float
+operations in the same order, so its results are bit-identical (``tests/test_kernels.py``).
+Python's ``min``/``max`` and numpy's ``clip`` are spelled out (``_mn``/``_mx``/``_clip``) so that
+ties resolve exactly as in the reference.
+
+Arguments (all C-contiguous float64 unless said): ``raw`` (H, D); ``hist`` (k <= 3, D) the carried
+executed actions; ``lim`` (9, D) rows = lo, hi, v, a, jerk (true limits; inf where none), lo_l,
+hi_l, v_l, a_l (internal limits, see ``enforce_kernels.Limits``); ``flags`` int64 = (has_accel,
+has_jerk, mode 0 monitor / 1 clip / 2 scale / 3 reject, round_to_float32); outputs ``out`` (H, D),
+``rec_i`` int64 (3, 4·H·D) rows = index, joint, kind and ``rec_f`` (3, 4·H·D) rows = value,
+limit, magnitude. Returns the number of records (sorted by index, joint, kind), or -1 when ``raw``
+has a NaN/Inf (nothing written; the caller's non-finite path handles it).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+__all__ = ["enforce_kernel"]
+
+_OPTS = dict(cache=True, nogil=True, error_model="numpy")
+_INF = math.inf
+
+
+@njit(**_OPTS)
+def _mx(a: float, b: float) -> float:  # Python's max(a, b)
+    return b if b > a else a
+
+
+@njit(**_OPTS)
+def _mn(a: float, b: float) -> float:  # Python's min(a, b)
+    return b if b < a else a
+
+
+@njit(**_OPTS)
+def _clip(x: float, lo: float, hi: float) -> float:  # numpy's clip for floats: MIN(MAX(x, lo), hi)
+    m = x if x > lo else lo
+    return m if m < hi else hi
+
+
+@njit(**_OPTS)
+def _brake_limit(room: float, a: float) -> float:
+    if room <= 0.0:
+        return 0.0
+    if not math.isfinite(a):
+        return room
+    if a <= 0.0:
+        return 0.0
+    n = math.floor((math.sqrt(1.0 + 8.0 * room / a) - 1.0) / 2.0)
+    return room / (n + 1) + a * n / 2.0
+
+
+@njit(**_OPTS)
+def _brake_limit_vec(room: float, a: float) -> float:  # enforce_kernels._brake_limit_vec, one element
+    room = room if room >= 0.0 else 0.0
+    if a == _INF:
+        return room
+    if not a > 0.0:
+        return 0.0
+    n = np.floor((np.sqrt(1.0 + 8.0 * room / a) - 1.0) / 2.0)
+    return room / (n + 1.0) + a * n / 2.0
+
+
+@njit(**_OPTS)
+def _soft_interval(p: float, has_u: bool, u: float, lo: float, hi: float, a: float) -> tuple[float, float]:
+    if has_u:
+        sl, sh = u - a, u + a
+    else:
+        sl, sh = -_INF, _INF
+    if lo <= p <= hi:
+        bl = -_brake_limit(p - lo, a)
+        bh = _brake_limit(hi - p, a)
+        if sl > bh:
+            return sl, sl
+        if sh < bl:
+            return sh, sh
+        sl, sh = _mx(sl, bl), _mn(sh, bh)
+    return sl, sh
+
+
+@njit(**_OPTS)
+def _clip_step(r: float, has_p: bool, p: float, has_pp: bool, pp: float, lo: float, hi: float, v: float,
+               a: float, v_true: float, a_true: float) -> float:
+    b = lo if r < lo else (hi if r > hi else r)
+    if not has_p:
+        return b
+    d = r - p
+    if a != _INF:
+        u = p - pp if has_pp else 0.0
+        sl, sh = _soft_interval(p, has_pp, u, lo, hi, a)
+        if b == r and abs(d) <= v_true and (not has_pp or abs(d - u) <= a_true) and sl <= d <= sh:
+            return r
+        b = _mn(_mx(b, p + sl), p + sh)
+    elif b == r and abs(d) <= v_true:
+        return r
+    x = _mn(_mx(b, p - v), p + v)
+    return lo if x < lo else (hi if x > hi else x)
+
+
+@njit(**_OPTS)
+def _detect(ext: np.ndarray, k: int, lim: np.ndarray, has_a: bool, has_j: bool, rec_i: np.ndarray,
+            rec_f: np.ndarray) -> int:
+    """violations.detect_violations; ``ext`` = [hist; raw] (k history rows)."""
+    d = ext.shape[1]
+    h = ext.shape[0] - k
+    n = 0
+    for t in range(h):
+        e = k + t
+        for j in range(d):
+            x = ext[e, j]
+            lo, hi = lim[0, j], lim[1, j]
+            if x < lo or x > hi:
+                side = lo if x < lo else hi
+                rec_i[0, n], rec_i[1, n], rec_i[2, n] = t, j, 0
+                rec_f[0, n], rec_f[1, n], rec_f[2, n] = x, side, abs(x - side)
+                n += 1
+            if e < 1:
+                continue
+            e1 = ext[e - 1, j]
+            d1 = x - e1
+            if abs(d1) > lim[2, j]:
+                rec_i[0, n], rec_i[1, n], rec_i[2, n] = t, j, 1
+                rec_f[0, n], rec_f[1, n], rec_f[2, n] = d1, lim[2, j], abs(d1) - lim[2, j]
+                n += 1
+            if e < 2:
+                continue
+            e2 = ext[e - 2, j]
+            d1p = e1 - e2
+            d2 = d1 - d1p
+            if has_a and abs(d2) > lim[3, j]:
+                rec_i[0, n], rec_i[1, n], rec_i[2, n] = t, j, 2
+                rec_f[0, n], rec_f[1, n], rec_f[2, n] = d2, lim[3, j], abs(d2) - lim[3, j]
+                n += 1
+            if e < 3 or not has_j:
+                continue
+            d2p = d1p - (e2 - ext[e - 3, j])
+            d3 = d2 - d2p
+            if abs(d3) > lim[4, j]:
+                rec_i[0, n], rec_i[1, n], rec_i[2, n] = t, j, 3
+                rec_f[0, n], rec_f[1, n], rec_f[2, n] = d3, lim[4, j], abs(d3) - lim[4, j]
+                n += 1
+    return n
+
+
+@njit(**_OPTS)
+def _needs_work(ext: np.ndarray, k: int, lim: np.ndarray, has_a: bool, bad: np.ndarray) -> None:
+    """enforce_kernels.needs_work, element by element (same arithmetic)."""
+    d = ext.shape[1]
+    h = ext.shape[0] - k
+    for t in range(h):
+        e = k + t
+        for j in range(d):
+            x = ext[e, j]
+            b = x < lim[0, j] or x > lim[1, j]
+            if e >= 1:
+                prev = ext[e - 1, j]
+                dd = x - prev
+                b = b or abs(dd) > lim[2, j]
+                if has_a:
+                    up = _brake_limit_vec(lim[6, j] - prev, lim[8, j]) * (1.0 - 1e-9)
+                    dn = _brake_limit_vec(prev - lim[5, j], lim[8, j]) * (1.0 - 1e-9)
+                    b = b or dd > up or -dd > dn
+                if has_a and e >= 2:
+                    d2 = dd - (prev - ext[e - 2, j])
+                    b = b or abs(d2) > lim[3, j]
+            bad[t, j] = b
+
+
+@njit(**_OPTS)
+def _clip_chunk(raw: np.ndarray, hist: np.ndarray, ext: np.ndarray, lim: np.ndarray, has_a: bool, round32: bool,
+                out: np.ndarray, bad: np.ndarray) -> None:
+    """enforce_kernels.clip_chunk: per joint, computed only from its flagged steps on (the jumps of the
+    reference skip only steps where the recurrence is the identity, so per joint equals per step)."""
+    h, d = raw.shape
+    k = hist.shape[0]
+    _needs_work(ext, k, lim, has_a, bad)
+    for j in range(d):
+        nxt = 0
+        while nxt < h and not bad[nxt, j]:
+            nxt += 1
+        if nxt >= h:
+            continue
+        lo, hi, v, vt = lim[5, j], lim[6, j], lim[7, j], lim[2, j]
+        a = lim[8, j] if has_a else _INF
+        at = lim[3, j] if has_a else _INF
+        t = nxt
+        while t < h:
+            if t >= 1:
+                has_p, p = True, out[t - 1, j]
+            else:
+                has_p, p = k >= 1, (hist[k - 1, j] if k >= 1 else 0.0)
+            if t >= 2:
+                has_pp, pp = True, out[t - 2, j]
+            elif t == 1:
+                has_pp, pp = k >= 1, (hist[k - 1, j] if k >= 1 else 0.0)
+            else:
+                has_pp, pp = k >= 2, (hist[k - 2, j] if k >= 2 else 0.0)
+            r = raw[t, j]
+            y = _clip_step(r, has_p, p, has_pp, pp, lo, hi, v, a, vt, at)
+            if round32 and y != r:
+                y = np.float64(np.float32(y))
+            out[t, j] = y
+            if y == r and (not has_a or t == 0 or out[t - 1, j] == raw[t - 1, j]):
+                t += 1
+                while t < h and not bad[t, j]:
+                    t += 1
+            else:
+                t += 1
+
+
+@njit(**_OPTS)
+def _scale_chunk(raw: np.ndarray, hist: np.ndarray, ext: np.ndarray, lim: np.ndarray, has_a: bool, round32: bool,
+                 out: np.ndarray, bad: np.ndarray) -> None:
+    """enforce_kernels.scale_chunk with _scale_step (one factor per step, vector over joints)."""
+    h, d = raw.shape
+    k = hist.shape[0]
+    _needs_work(ext, k, lim, has_a, bad)
+    flagged = np.zeros(h, dtype=np.bool_)
+    for t in range(h):
+        for j in range(d):
+            if bad[t, j]:
+                flagged[t] = True
+                break
+    t = 0
+    while t < h and not flagged[t]:
+        t += 1
+    sl = np.empty(d)
+    sh = np.empty(d)
+    dv = np.empty(d)
+    x = np.empty(d)
+    while t < h:
+        if t >= 1:
+            has_p, pr = True, out[t - 1]
+        else:
+            has_p, pr = k >= 1, hist[k - 1] if k >= 1 else raw[0]
+        if t >= 2:
+            has_pp, ppr = True, out[t - 2]
+        elif t == 1:
+            has_pp, ppr = k >= 1, hist[k - 1] if k >= 1 else raw[0]
+        else:
+            has_pp, ppr = k >= 2, hist[k - 2] if k >= 2 else raw[0]
+        _scale_step(raw[t], has_p, pr, has_pp, ppr, lim, has_a, sl, sh, dv, x)
+        same = True
+        for j in range(d):
+            y = np.float64(np.float32(x[j])) if round32 else x[j]
+            out[t, j] = y
+            same = same and y == raw[t, j]
+        if same and (not has_a or t == 0 or _rows_equal(out, raw, t - 1)):
+            t += 1
+            while t < h and not flagged[t]:
+                t += 1
+        else:
+            t += 1
+
+
+@njit(**_OPTS)
+def _rows_equal(a: np.ndarray, b: np.ndarray, t: int) -> bool:
+    for j in range(a.shape[1]):
+        if a[t, j] != b[t, j]:
+            return False
+    return True
+
+
+@njit(**_OPTS)
+def _scale_step(r: np.ndarray, has_p: bool, p: np.ndarray, has_pp: bool, pp: np.ndarray, lim: np.ndarray,
+                has_a: bool, sl: np.ndarray, sh: np.ndarray, dv: np.ndarray, x: np.ndarray) -> None:
+    """enforce_kernels._scale_step; writes the step into ``x`` (sl, sh, dv: scratch)."""
+    n = r.shape[0]
+    for j in range(n):
+        x[j] = _clip(r[j], lim[5, j], lim[6, j])  # b
+    if not has_p:
+        return
+    in_bounds = True
+    ok_v = True
+    for j in range(n):
+        dv[j] = x[j] - p[j]
+        in_bounds = in_bounds and x[j] == r[j]
+        ok_v = ok_v and abs(dv[j]) <= lim[2, j]
+    if has_a:
+        ok_a = True
+        for j in range(n):
+            u = p[j] - pp[j] if has_pp else 0.0
+            sl[j], sh[j] = _soft_interval(p[j], has_pp, u, lim[5, j], lim[6, j], lim[8, j])
+            if has_pp and not abs(dv[j] - u) <= lim[3, j]:
+                ok_a = False
+            if not (sl[j] <= dv[j] and dv[j] <= sh[j]):
+                ok_a = False
+        if in_bounds and ok_v and ok_a:
+            for j in range(n):
+                x[j] = r[j]
+            return
+    elif in_bounds and ok_v:
+        for j in range(n):
+            x[j] = r[j]
+        return
+    s_v = _INF
+    for j in range(n):
+        ad = abs(dv[j])
+        s_v = min(s_v, lim[7, j] / ad if ad > lim[7, j] else 1.0)
+    if not has_a:
+        if s_v < 1.0:
+            for j in range(n):
+                x[j] = p[j] + s_v * dv[j]
+    else:
+        s_lo, s_hi = 0.0, s_v
+        blocked = False
+        for j in range(n):
+            if dv[j] == 0 and (sl[j] > 0 or sh[j] < 0):
+                blocked = True
+        if blocked:
+            s_lo, s_hi = 1.0, 0.0
+        else:
+            lo_pos, hi_pos, lo_neg, hi_neg = -_INF, _INF, -_INF, _INF
+            any_pos = any_neg = False
+            for j in range(n):
+                if dv[j] > 0:
+                    any_pos = True
+                    lo_pos = max(lo_pos, sl[j] / dv[j])
+                    hi_pos = min(hi_pos, sh[j] / dv[j])
+                elif dv[j] < 0:
+                    any_neg = True
+                    lo_neg = max(lo_neg, sh[j] / dv[j])
+                    hi_neg = min(hi_neg, sl[j] / dv[j])
+            if any_pos:
+                s_lo, s_hi = _mx(s_lo, lo_pos), _mn(s_hi, hi_pos)
+            if any_neg:
+                s_lo, s_hi = _mx(s_lo, lo_neg), _mn(s_hi, hi_neg)
+        if s_lo <= s_hi:
+            if s_hi < 1.0:
+                for j in range(n):
+                    x[j] = p[j] + s_hi * dv[j]
+        else:
+            for j in range(n):
+                x[j] = _npmin(_npmax(x[j], p[j] + sl[j]), p[j] + sh[j])
+    for j in range(n):
+        v = lim[7, j]
+        x[j] = _clip(_npmin(_npmax(x[j], p[j] - v), p[j] + v), lim[5, j], lim[6, j])
+
+
+@njit(**_OPTS)
+def _npmax(a: float, b: float) -> float:  # np.maximum (no NaN here)
+    return a if a >= b else b
+
+
+@njit(**_OPTS)
+def _npmin(a: float, b: float) -> float:  # np.minimum (no NaN here)
+    return a if a <= b else b
+
+
+@njit(**_OPTS)
+def enforce_kernel(raw: np.ndarray, hist: np.ndarray, lim: np.ndarray, flags: np.ndarray, out: np.ndarray,
+                   rec_i: np.ndarray, rec_f: np.ndarray, bad: np.ndarray) -> int:
+    """Records + enforcement of one finite chunk (module docstring); ``bad`` (H, D) bool scratch."""
+    h, d = raw.shape
+    for t in range(h):
+        for j in range(d):
+            if not math.isfinite(raw[t, j]):
+                return -1
+    has_a, has_j, mode, round32 = flags[0] != 0, flags[1] != 0, flags[2], flags[3] != 0
+    k = hist.shape[0]
+    ext = np.empty((k + h, d))
+    ext[:k] = hist
+    ext[k:] = raw
+    n = _detect(ext, k, lim, has_a, has_j, rec_i, rec_f)
+    out[:, :] = raw
+    if n > 0:
+        if mode == 1:
+            _clip_chunk(raw, hist, ext, lim, has_a, round32, out, bad)
+        elif mode == 2:
+            _scale_chunk(raw, hist, ext, lim, has_a, round32, out, bad)
+    return n
+
+
+def warm() -> None:
+    """Compile (or load from numba's cache) and run the kernel once on the production signature."""
+    raw = np.array([[0.0, 2.0], [0.5, 0.5], [3.0, -1.0]])
+    lim = np.array([[-1.0, -1.0], [1.0, 1.0], [0.6, 0.6], [0.5, 0.5], [_INF, _INF],
+                    [-1.0, -1.0], [1.0, 1.0], [0.6, 0.6], [0.5, 0.5]])
+    for mode in (1, 2):
+        for hist in (np.zeros((0, 2)), np.zeros((3, 2))):
+            out = np.empty_like(raw)
+            rec_i, rec_f = np.empty((3, 24), dtype=np.int64), np.empty((3, 24))
+            enforce_kernel(raw, hist, lim, np.array([1, 1, mode, 0], dtype=np.int64), out, rec_i, rec_f,
+                           np.empty(raw.shape, dtype=np.bool_))

@@ -1,0 +1,146 @@
+"""The guard's observe step through the compiled kernel (``alarm_jit.observe_kernel``).
+
+``CompiledObserver`` packs the parameters of the guard's conformal scorer, soft tier and alarm
+statistics into the kernel's arrays once, and per chunk moves the statistics' state (kept on the
+numpy objects: ``EpisodeAlarm``, the two integer CUSUMs, the guard's tail) in and out, so the
+numpy path and the compiled one can alternate between chunks. It gives what the numpy path gives:
+the position p-values, ``SoftTier.exceedances`` and ``GuardDetectors.update``'s alarm.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from safecontract.proxy import jit
+from safecontract.proxy.conformal import ConformalScorer
+from safecontract.proxy.guard_alarms import GuardDetectors
+
+__all__ = ["CompiledObserver", "compiled_observer"]
+
+_SOFT_KINDS = ("bounds", "velocity", "acceleration")
+_KIND_BIT = {"episode_cusum": 1, "bernoulli_llr_cusum": 2, "paper_cusum": 4}
+
+
+def _p_table(scorer: ConformalScorer) -> np.ndarray:
+    """p-value at every searchsorted rank i = 0..len(scores): ``ConformalScorer.p_values_from_scores``' formula."""
+    i = np.arange(scorer.cal_scores.size + 1)
+    below = np.where(i > 0, scorer.ranks[np.maximum(i - 1, 0)], 0)
+    return (1.0 + (scorer.n_cal - below)) / (scorer.n_cal + 1.0)
+
+
+def compiled_observer(guard: Any) -> CompiledObserver | None:
+    """The guard's compiled observe step once the kernels are loaded (None: the numpy path, for now or
+    for good), built on first use and kept in ``guard._observer`` (False = never)."""
+    if guard._observer is None and guard.backend != "numpy" and guard.contract is not None:
+        kernels = jit.kernels()
+        if kernels is None:
+            return None
+        ep = guard._detectors.episode
+        # One position scorer feeds both the p-values and the alarm's evidence in the kernel.
+        same_scorer = ep is None or ep.model.position is guard.scorer
+        guard._observer = (CompiledObserver(kernels, guard.scorer, guard._soft, guard._detectors, guard.dim)
+                           if same_scorer else False)
+    return guard._observer or None
+
+
+class CompiledObserver:
+    """One guard's packed kernel arguments (see ``alarm_jit`` for the layout)."""
+
+    def __init__(self, kernels: Any, scorer: ConformalScorer | None, soft: Any, detectors: GuardDetectors,
+                 dim: int) -> None:
+        self._kernel = kernels.observe_kernel
+        self.detectors = detectors
+        ep = detectors.episode
+        model = ep.model if ep is not None else None
+        inf = np.full(dim, np.inf)
+        ones = np.ones(dim)
+        hard = model.hard if model is not None else None
+        rows = [scorer.mu if scorer is not None else np.zeros(dim), scorer.sigma if scorer is not None else ones,
+                model.velocity.sigma if model is not None else ones,
+                model.acceleration.sigma if model is not None else ones]
+        rows += [inf * -1, inf, inf, inf] if hard is None else [
+            hard.lower, hard.upper, hard.max_delta, inf if hard.max_accel is None else hard.max_accel]
+        rows += [inf * -1, inf, inf, inf] if soft is None else [
+            soft.lower, soft.upper, soft.max_delta, inf if soft.max_accel is None else soft.max_accel]
+        self.vecs = np.ascontiguousarray(np.vstack(rows), dtype=np.float64)
+        w = model.weights if model is not None else {}
+        thr = ep.threshold if ep is not None else None
+        self.pf = np.array([model.stall_threshold if model else 0.0, model.drift if model else 0.0,
+                            model.hard_evidence if model else 0.0, np.inf if thr is None else thr,
+                            detectors.config.alpha, *(float(w.get(f, 0.0)) for f in
+                                                      ("position", "velocity", "acceleration", "stall"))])
+        llr, paper = detectors.llr.lattice, detectors.paper.lattice
+        pi = [int(scorer is not None), int(hard is not None), int(ep is not None), int(soft is not None),
+              llr["up"], llr["down"], llr["alarm_units"], paper["up"], paper["down"], paper["alarm_units"]]
+        cal, tab = [], []
+        off = t_off = 0
+        scorers = (scorer, *((model.velocity, model.acceleration, model.stall) if model is not None else (None,) * 3))
+        for f, sc in enumerate(scorers):
+            if sc is None:
+                pi += [off, 0, 0, t_off]
+                tab.append(np.zeros(1))
+                t_off += 1
+                continue
+            p = _p_table(sc)
+            table = np.concatenate((p, -np.log(p))) if f == 0 else -np.log(p)
+            pi += [off, sc.cal_scores.size, sc.n_cal, t_off]
+            cal.append(sc.cal_scores)
+            tab.append(table)
+            off += sc.cal_scores.size
+            t_off += table.size
+        self.pi = np.array(pi, dtype=np.int64)
+        self.cal = np.ascontiguousarray(np.concatenate(cal) if cal else np.zeros(1), dtype=np.float64)
+        self.tab = np.ascontiguousarray(np.concatenate(tab), dtype=np.float64)
+        self.has_scorer = scorer is not None
+        self.has_soft = soft is not None
+        self._bit = _KIND_BIT[detectors.kind]
+        self._sf = np.zeros(2)
+        self._si = np.zeros(9, dtype=np.int64)
+        self._steps = np.empty((3, 64), dtype=np.int64)
+        self._soft = np.zeros(3, dtype=np.int64)
+
+    def update(self, tail: np.ndarray, raw_exec: np.ndarray) -> tuple[np.ndarray | None, dict[str, int], bool, np.ndarray]:
+        """(p-values or None, soft exceedances, alarm of the selected statistic, new tail (<= 2, D)).
+
+        ``raw_exec``: (K >= 1, D) finite float64 (validated by the guard); ``tail``: the <= 2 raw
+        executed steps before it.
+        """
+        m = tail.shape[0]
+        ext = np.concatenate((tail, raw_exec)) if m else np.array(raw_exec, dtype=np.float64, order="C")
+        k = raw_exec.shape[0]
+        det = self.detectors
+        ep, llr, paper = det.episode, det.llr, det.paper
+        sf, si = self._sf, self._si
+        if ep is not None:
+            sf[0], sf[1] = ep._s, ep.maximum
+            si[0], si[1], si[2] = ep._run, ep.n_alarms, ep.n_steps
+        si[3], si[4], si[5], si[6], si[7], si[8] = (llr._s, llr.n_alarms, llr.n_steps, paper._s, paper.n_alarms,
+                                                    paper.n_steps)
+        before = si.tolist()
+        out_p = np.empty(k)
+        steps = self._steps if self._steps.shape[1] >= k else np.empty((3, k), dtype=np.int64)
+        self._steps = steps
+        soft = self._soft
+        fired = self._kernel(ext, m, self.vecs, self.pf, self.pi, self.cal, self.tab, sf, si, out_p, steps, soft)
+        after = si.tolist()
+        new_tail = ext[-2:].copy()
+        det.changed()
+        if ep is not None:
+            ep._s, ep.maximum = float(sf[0]), float(sf[1])
+            ep._run, ep.n_alarms, ep.n_steps = after[0], after[1], after[2]
+            ep._tail = new_tail  # never written to in place (update concatenates)
+            if after[1] > before[1]:
+                ep.alarm_steps.extend(steps[0, :after[1] - before[1]].tolist())
+        if self.has_scorer:
+            for obj, base, row in ((llr, 3, 1), (paper, 6, 2)):
+                obj._s, obj.n_alarms, obj.n_steps = after[base], after[base + 1], after[base + 2]
+                if after[base + 1] > before[base + 1]:
+                    obj.alarm_steps.extend(steps[row, :after[base + 1] - before[base + 1]].tolist())
+        counts: dict[str, int] = {}
+        if self.has_soft:
+            b, v, a = soft.tolist()
+            if b or v or a:
+                counts = {kind: n for kind, n in zip(_SOFT_KINDS, (b, v, a), strict=True) if n}
+        return (out_p if self.has_scorer else None), counts, bool(fired & self._bit), new_tail
