@@ -1,7 +1,8 @@
 """Dashboard overhead benchmark: proxy round trip with the Rerun sink off and on, in the same run.
 
     python -m safecontract.bench dashboard [--requests 2000] [--sessions 8] [--hz 10] [--duration 10]
-                                           [--outputs web save] [--exec-steps K] [--isolation process|thread] [--json]
+                                           [--outputs web save] [--exec-steps K] [--isolation process|thread]
+                                           [--camera] [--json]
 
 One process tree, one run:
 
@@ -18,6 +19,8 @@ Part 1 (sequential, back to back: the highest chunk rate, where the sink must dr
 per proxy in alternating blocks (off, on, off, ...), so machine drift hits both alike.
 Part 2 (paced): ``--sessions`` robots at ``--hz`` each for ``--duration`` s per proxy, in
 ``--rounds`` alternating off/on rounds.
+``--camera``: every observation also carries a 160x160 RGB frame, as the demo's robots send (the proxy
+forwards it verbatim and its camera hook puts 2 Hz of them on the sink's events, undecoded).
 Printed: median and p99 per proxy and the relative difference (target: within 5 %), plus the
 sink's counters (events logged, dropped).
 """
@@ -34,6 +37,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 
 from safecontract.proxy.modes import MODES
 
@@ -129,6 +133,11 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             urls[name] = f"ws://127.0.0.1:{port}"
             web_url = web_url or url
         reqs = _requests(args.requests + args.warmup, args.exec_steps or H, seed=args.seed + 1)
+        if args.camera:
+            # What `safecontract sim --camera` robots send: a rendered frame with every observation;
+            # the proxy's camera hook hands (2 Hz of) them to the sink undecoded.
+            frame = np.random.default_rng(args.seed).integers(0, 256, (160, 160, 3), dtype=np.uint8)
+            reqs = [{**r, "observation.image": frame} for r in reqs]
         seq = _alternating(urls, reqs, args.warmup, args.block)
         # Alternating rounds (off, on, off, on, ...) so load from the rest of the machine hits both alike.
         paced_ms: dict[str, list[float]] = {"off": [], "on": []}
@@ -170,7 +179,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
 
 def _print(res: dict[str, Any]) -> None:
     def row(name: str, s: dict[str, float]) -> str:
-        return f"  {name:<12} n={s['n']:>6}  median {s['median_ms']:7.3f} ms  p99 {s['p99_ms']:7.3f} ms  max {s['max_ms']:8.2f} ms"
+        return (f"  {name:<12} n={s['n']:>6}  median {s['median_ms']:7.3f} ms  p99 {s['p99_ms']:7.3f} ms  "
+                f"max {s['max_ms']:8.2f} ms")
 
     s, p, k = res["sequential"], res["paced"], res["sink"]
     print(f"SafeContract dashboard benchmark: (50, 14) float32 chunks, mode {res['mode']}, exec_steps "
@@ -201,8 +211,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--mode", choices=MODES, default="clip")
     p.add_argument("--exec-steps", type=int, default=None, help="proxy --exec-steps (default: all 50)")
-    p.add_argument("--outputs", nargs="+", choices=["web", "save"], default=["web", "save"], help="sink outputs when on")
+    p.add_argument("--outputs", nargs="+", choices=["web", "save"], default=["web", "save"],
+                   help="sink outputs when on")
     p.add_argument("--isolation", choices=["process", "thread"], default="process", help="RerunSink isolation")
+    p.add_argument("--camera", action="store_true",
+                   help="every observation also carries a 160x160 RGB camera frame (the demo's robots)")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     args = p.parse_args(argv)
     res = run(args)

@@ -21,6 +21,8 @@ Part 3 (load, issue 14): ``--load-robots`` robots in a closed loop (each sends i
 soon as the previous answer arrived), ``--load-requests`` each, direct then through the proxy:
 throughput (requests/s), latency percentiles and failed robots (0 expected). This is where the
 64-robot load lives; the reliability suite (tests/test_reliability_*.py) keeps to bounded checks.
+Part 4 (sizes, issue 13; bench/proxy_hop.py): direct, a bare websockets relay hop and the proxy,
+side by side, at observations of ~3 kB, 600 kB and 2.7 MB (``--per-size`` requests each; 0 = skip).
 Printed: median and p99 per path and the added latency (proxy minus direct), plus the proxy's own
 in-process time per chunk from ``proxy_timing`` (total_ms - upstream_ms).
 """
@@ -242,8 +244,15 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     echo = ctx.Process(target=_echo_server, args=(q,), daemon=True)
     echo.start()
     proxy = None
+    relay = None
     try:
         echo_port = q.get(timeout=30)
+        if args.per_size > 0:
+            from safecontract.bench.proxy_hop import relay_server
+
+            relay = ctx.Process(target=relay_server, args=(f"ws://127.0.0.1:{echo_port}", q), daemon=True)
+            relay.start()
+            relay_port = q.get(timeout=30)
         demos = _demos(40, 400, seed=args.seed)
         contract, _report = calibrate(demos, alpha=0.05, seed=args.seed, name="bench")
         tmp = Path(tempfile.mkdtemp(prefix="safecontract-bench-"))
@@ -264,6 +273,12 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         seq = sequential(direct_url, proxy_url, reqs[: args.warmup], reqs[args.warmup :], args.block)
         conc_direct = concurrent(direct_url, reqs, args.sessions, args.hz, args.duration)
         conc_proxy = concurrent(proxy_url, reqs, args.sessions, args.hz, args.duration)
+        by_size = None
+        if args.per_size > 0:
+            from safecontract.bench.proxy_hop import by_size as measure_sizes
+
+            urls = {"direct": direct_url, "relay": f"ws://127.0.0.1:{relay_port}", "proxy": proxy_url}
+            by_size = measure_sizes(urls, reqs, _connect, per_size=min(args.per_size, len(reqs) - 20))
         load = None
         if args.load_robots > 0:
             load = {"direct": closed_loop(direct_url, reqs, args.load_robots, args.load_requests),
@@ -281,6 +296,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                 "added_p99_ms": conc_proxy["p99_ms"] - conc_direct["p99_ms"],
             },
             "load": load,
+            "by_size": by_size,
             "cpus": os.cpu_count(),
             # Other work on the machine inflates every tail number: record how busy it was.
             "loadavg_after": list(os.getloadavg()),
@@ -288,6 +304,9 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     finally:
         if proxy is not None:
             proxy.terminate()
+        if relay is not None:
+            relay.terminate()
+            relay.join(5)
         echo.terminate()
         echo.join(5)
 
@@ -326,6 +345,10 @@ def _print(res: dict[str, Any]) -> None:
         if d["n"] and p["n"]:
             print(f"  proxy throughput {100 * p['throughput_rps'] / d['throughput_rps']:.0f} % of direct, "
                   f"p99 {p['p99_ms'] / d['p99_ms']:.2f} x direct")
+    if res.get("by_size"):
+        from safecontract.bench.proxy_hop import print_rows
+
+        print_rows(res["by_size"])
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -338,6 +361,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--duration", type=float, default=10.0, help="seconds per path (concurrent part)")
     p.add_argument("--load-robots", type=int, default=64, help="closed-loop robots of the load part (0 = skip it)")
     p.add_argument("--load-requests", type=int, default=200, help="requests per robot in the load part")
+    p.add_argument("--per-size", type=int, default=300,
+                   help="requests per path and observation size, direct / relay hop / proxy (0 = skip)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--mode", choices=MODES, default="clip")
     p.add_argument("--exec-steps", type=int, default=None, help="proxy --exec-steps (default: all 50)")

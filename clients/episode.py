@@ -171,10 +171,10 @@ def run_episode(task: SimTask, url: str, index: int, seed: int, *, exec_steps: i
     chunk (the only ones the broker sends) also carries the task's rendered frame under its
     ``camera_key`` (``tasks.camera_frame``), for the proxy's dashboard; other steps render nothing.
     """
-    from safecontract.clients.tasks import camera_frame
-
     from openpi_client.action_chunk_broker import ActionChunkBroker
     from openpi_client.websocket_client_policy import WebsocketClientPolicy
+
+    from safecontract.clients.tasks import camera_frame
 
     t0 = time.perf_counter()
     record: dict[str, Any] = {"index": int(index), "seed": int(seed), "success": False, "steps": 0,

@@ -37,7 +37,7 @@ examples:
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    from safecontract.lab.demo import DEFAULT_EPISODES, DEFAULT_PROFILES
+    from safecontract.lab.demo import DEFAULT_EPISODES, DEFAULT_NOMINAL_EPISODES, DEFAULT_PROFILES
     from safecontract.lab.demos import DEFAULT_DEMOS
 
     p = sub.add_parser("demo", help="the main job: demos, calibration, proxy, episodes, monitor ranking",
@@ -48,6 +48,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    "joint limits from scripted-expert demonstrations")
     p.add_argument("--episodes", type=int, default=DEFAULT_EPISODES,
                    help=f"episodes per source (default {DEFAULT_EPISODES})")
+    p.add_argument("--nominal-episodes", type=int, default=DEFAULT_NOMINAL_EPISODES,
+                   help="episodes of the task's expert alone, the trust numbers' reference row "
+                   f"(default {DEFAULT_NOMINAL_EPISODES}; 0: none)")
     p.add_argument("--seed", type=int, default=0, help="seed of the first episode (episode i uses seed+i; default 0)")
     p.add_argument("--profile", action="append", dest="profiles", metavar="SPEC",
                    help="failure source to run (repeatable): a fault profile of the expert, any policy "
@@ -101,7 +104,11 @@ def run(args: argparse.Namespace) -> int:
     if not (0 < args.alpha < 1 and 0 < args.beta < 1):
         print("error: --alpha and --beta must be in (0, 1)", file=sys.stderr)
         return 2
-    opts = DemoOptions(out=args.out, task=args.task, episodes=args.episodes, seed=args.seed,
+    if args.nominal_episodes < 0:
+        print("error: --nominal-episodes must be >= 0", file=sys.stderr)
+        return 2
+    opts = DemoOptions(out=args.out, task=args.task, episodes=args.episodes, nominal_episodes=args.nominal_episodes,
+                       seed=args.seed,
                        profiles=args.profiles or None, demo_episodes=args.demo_episodes, workers=args.workers,
                        mode=args.mode, alpha=args.alpha, beta=args.beta, policy_server=args.policy_server,
                        rerun=_rerun_outputs(args.rerun), camera=args.camera, cache_dir=args.cache_dir,

@@ -19,9 +19,18 @@ connects (PUT /v1/contracts/NAME or POST /v1/contracts/NAME/calibrate); --contra
 file. Without --contract the proxy runs MONITOR-ONLY (nothing is enforced except NaN/Inf/shape
 holds) and says so loudly.
 
-Watchdog: an upstream that does not answer within --upstream-timeout, disconnects or sends an
-invalid answer makes the proxy answer with a hold (last safe action repeated) and LATCH: holds
-continue, without contacting the upstream, until POST /v1/sessions/ID/reset.
+Watchdog: an upstream that does not answer within --upstream-timeout (its first answer on a
+connection: --first-upstream-timeout, for model warm-up), disconnects or sends an invalid answer
+makes the proxy answer with a hold (last safe action repeated) and LATCH: holds continue, without
+contacting the upstream, until POST /v1/sessions/ID/reset. An upstream ERROR (openpi's traceback
+text frame) is a hold for the request in flight, then that error on the robot's next request (text
+frame, close 1011), as without the proxy; --hold-on-upstream-error keeps holding instead.
+
+openpi behaviour: a robot that arrives before its policy server is accepted and waits (up to
+--upstream-wait s) for the upstream's metadata, as openpi's client waits for a loading server.
+/healthz answers OK to any method (liveness, like openpi); GET /readyz is 200 only while the upstream
+answers its /healthz. proxy_timing: upstream_ms, guard_ms, total_ms and added_ms (received ->
+response built), prev_total_ms / prev_added_ms (the previous request, encode and send included).
 
 Security: binds 127.0.0.1 by default. POST/PUT/DELETE need 'Authorization: Bearer TOKEN' (or
 'Api-Key TOKEN'); the token comes from --token or, better (not visible in ps), the environment
@@ -50,6 +59,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "proxy", help=HELP, description=HELP, epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     p.add_argument("--upstream", required=True, metavar="URL", help="policy server, ws://HOST:PORT")
+    p.add_argument("--openvla-upstream", metavar="URL",
+                   help="an OpenVLA-style server, http://HOST:PORT (deploy.py: POST /act): enables POST /act here")
     p.add_argument("--host", default=d("host"), help="listen address (default %(default)s)")
     p.add_argument("--port", type=int, default=d("port"), help="listen port (default %(default)s; 0 = any free port)")
     p.add_argument("--contract", metavar="NAME_OR_FILE", help="stored contract name or contract JSON file")
@@ -58,6 +69,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="steps of each chunk the robot executes (default: all)")
     p.add_argument("--upstream-timeout", type=float, default=d("upstream_timeout"), metavar="S",
                    help="watchdog deadline per chunk (default %(default)s s)")
+    p.add_argument("--first-upstream-timeout", type=float, default=d("first_upstream_timeout"), metavar="S",
+                   help="deadline of the first answer of each upstream connection (default %(default)s s)")
+    p.add_argument("--upstream-wait", type=float, default=d("upstream_wait"), metavar="S",
+                   help="how long a robot that arrives before its upstream waits for it "
+                        "(default %(default)s s; 0 = refuse it with 503)")
+    p.add_argument("--hold-on-upstream-error", action="store_true",
+                   help="on an upstream error keep answering holds until a REST reset (default: relay the error)")
     p.add_argument("--upstream-connect-timeout", type=float, default=d("upstream_connect_timeout"), metavar="S",
                    help="upstream connect deadline (default %(default)s s)")
     p.add_argument("--hold-horizon", type=int, default=d("hold_horizon"), metavar="H",
@@ -76,7 +94,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--audit-max-age-days", type=float, default=d("audit_max_age_days"), metavar="D",
                    help="audit rows older than this are deleted (default %(default)s; 0 = unbounded)")
     p.add_argument("--max-frame-bytes", type=int, default=d("max_frame_bytes"), metavar="B",
-                   help="largest robot or upstream frame (default %(default)s)")
+                   help="largest robot frame; larger ones get openpi's error (text, close 1011) "
+                        "(default %(default)s)")
     p.add_argument("--max-upstream-frame-bytes", type=int, default=d("max_upstream_frame_bytes"), metavar="B",
                    help="largest policy-server answer or metadata frame (default %(default)s)")
     p.add_argument("--body-idle-timeout", type=float, default=d("body_idle_timeout"), metavar="S",
@@ -120,6 +139,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         config = ProxyConfig(
             upstream=args.upstream,
+            openvla_upstream=args.openvla_upstream,
             host=args.host,
             port=args.port,
             contract=args.contract,
@@ -127,6 +147,9 @@ def run(args: argparse.Namespace) -> int:
             exec_steps=args.exec_steps,
             upstream_timeout=args.upstream_timeout,
             upstream_connect_timeout=args.upstream_connect_timeout,
+            first_upstream_timeout=args.first_upstream_timeout,
+            upstream_wait=args.upstream_wait,
+            hold_on_upstream_error=args.hold_on_upstream_error,
             hold_horizon=args.hold_horizon,
             token=token,
             require_robot_token=args.require_robot_token,

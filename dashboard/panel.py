@@ -27,6 +27,7 @@ from safecontract.dashboard.columns import num
 
 LIVE_RESAMPLES = 300  # bootstrap resamples of the live ranking (small: it reruns as outcomes arrive)
 RERANK_EVERY = 5
+MIN_PER_CLASS = 5  # = proxy.select.MIN_PER_CLASS (tests/test_dashboard.py checks): select refuses fewer
 
 
 @dataclass
@@ -41,12 +42,13 @@ class LiveRanking:
         if not metrics:
             return
         self.episodes.append({"success": bool(success), "metrics": metrics})
-        from safecontract.proxy.select import MIN_PER_CLASS, select_monitors
-
         ok = sum(e["success"] for e in self.episodes)
         # Re-rank when the source first qualifies, then every RERANK_EVERY episodes (each costs ~30 ms).
         due = self.response is None or len(self.episodes) % RERANK_EVERY == 0
         if due and ok >= MIN_PER_CLASS and len(self.episodes) - ok >= MIN_PER_CLASS:
+            # Imported only now: proxy.select pulls in scipy.stats (1-3 s), which most sinks never need.
+            from safecontract.proxy.select import select_monitors
+
             try:
                 self.response = select_monitors({"episodes": self.episodes,
                                                  "bootstrap": {"resamples": LIVE_RESAMPLES, "seed": 0}})
@@ -107,7 +109,8 @@ def _contract_lines(p: SessionPanel) -> list[str]:
     lower, upper, names = d.get("lower"), d.get("upper"), d.get("joint_names")
     if isinstance(lower, list) and isinstance(upper, list) and lower:
         if len(lower) <= 4:
-            labels = names if isinstance(names, list) and len(names) == len(lower) else [f"j{i}" for i in range(len(lower))]
+            ok_names = isinstance(names, list) and len(names) == len(lower)
+            labels = names if ok_names else [f"j{i}" for i in range(len(lower))]
             box = ", ".join(f"{n} ∈ [{_fmt(lo)}, {_fmt(hi)}]" for n, lo, hi in zip(labels, lower, upper, strict=True))
         else:
             box = f"{len(lower)} joints inside their ranges"
@@ -117,7 +120,7 @@ def _contract_lines(p: SessionPanel) -> list[str]:
     soft = d.get("soft")
     if isinstance(soft, dict):
         alpha = soft.get("alpha")
-        lines.append(f"- soft tier (monitored, never changes an action): the conformal box"
+        lines.append("- soft tier (monitored, never changes an action): the conformal box"
                      + (f" at alpha = {alpha}" if alpha is not None else ""))
     alarm = d.get("alarm")
     if isinstance(alarm, dict):
@@ -139,13 +142,13 @@ def _recommended_lines(p: SessionPanel, live: LiveRanking | None) -> list[str]:
     ok, failed = live.counts()
     resp = live.response
     if resp is None:
-        return [f"**Recommended monitors:** not ranked yet for this source: {ok} successful / {failed} failed "
-                "episodes (needs 5 of each)"]
+        return [(f"**Recommended monitors:** not ranked yet for this source: {ok} successful / {failed} failed "
+                 "episodes (needs 5 of each)")]
     ranked = resp.get("ranking") or []
     primary = (resp.get("recommended") or {}).get("primary") or []
     top = ", ".join(f"{m} {resp['monitors'][m]['auroc']:.2f}" for m in ranked[:3])
-    lines = [f"**Recommended monitors** (live, this source's {ok} ok / {failed} failed episodes): "
-             f"{', '.join(primary) if primary else 'none qualifies'}", f"- best AUROC: {top}"]
+    lines = [(f"**Recommended monitors** (live, this source's {ok} ok / {failed} failed episodes): "
+              f"{', '.join(primary) if primary else 'none qualifies'}"), f"- best AUROC: {top}"]
     if any("LENGTH CONFOUND" in w for w in resp.get("warnings", [])):
         lines.append("- ⚠ length confound: episode length alone predicts failure as well")
     return lines

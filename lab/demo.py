@@ -40,6 +40,9 @@ DEFAULT_EPISODES = 20
 #: The length-free check ranks the monitors on every episode's first PREFIX_STEPS steps (the
 #: scripted PushT expert needs >= 80 steps, so every episode is still running at 50).
 PREFIX_STEPS = 50
+#: Episodes of the task's expert alone (the nominal reference row of the trust numbers). The scripted
+#: PushT expert needs ~1 s of CPU per episode; 10 keep the demo inside its time budget.
+DEFAULT_NOMINAL_EPISODES = 10
 BOOTSTRAP = {"resamples": 2000, "seed": 0}
 
 
@@ -48,6 +51,7 @@ class DemoOptions:
     out: Path | None = None
     task: str = "pusht"
     episodes: int = DEFAULT_EPISODES
+    nominal_episodes: int = DEFAULT_NOMINAL_EPISODES  # the task's expert alone: the trust reference (0: none)
     seed: int = 0
     profiles: list[str] | None = None  # None: resolve_sources (learned checkpoints, else synthetic profiles)
     demo_episodes: int = DEFAULT_DEMOS  # enough held-out episodes for the alarm's beta (lab/demos.py)
@@ -145,8 +149,10 @@ def analyse_source(stack: Any, mode: str, run_dir: Path, episodes: int, monitor_
 def run_demo(opts: DemoOptions) -> int:
     from safecontract.clients.runfolder import summarize
     from safecontract.clients.runner import RunConfig, run
-    from safecontract.lab.demo_summary import format_demo_summary, short_error
-    from safecontract.lab.demos import calibration_payload, min_alarm_episodes
+    from safecontract.lab.demo_summary import format_demo_summary, short_error, signature
+    from safecontract.lab.demos import EXPERTS, calibration_payload, min_alarm_episodes
+    from safecontract.lab.experiment.alarms import trust_summary
+    from safecontract.lab.experiment.analysis import finished
     from safecontract.lab.heatmap import write_auroc_heatmap
     from safecontract.lab.stack import LocalStack, ProxySpec
     from safecontract.proxy.calibrate import CalibrationReport
@@ -184,12 +190,14 @@ def run_demo(opts: DemoOptions) -> int:
 
     # 2. services: the policy server hosts its policies in `workers` processes (one core each)
     t0 = time.perf_counter()
+    nominal = EXPERTS.get(opts.task) if opts.nominal_episodes > 0 and not opts.policy_server else None
+    nominal = None if nominal in sources.specs else nominal
     proxies = {opts.mode: ProxySpec(mode=opts.mode, contract=contract_name,
                                     extra_args=tuple(rerun_args(opts.rerun, out)))}
     if opts.policy_server:
         stack = LocalStack(out, upstream=opts.policy_server, proxies=proxies)
     else:
-        stack = LocalStack(out, policies=list(sources.specs), proxies=proxies,
+        stack = LocalStack(out, policies=[*sources.specs, *([nominal] if nominal else [])], proxies=proxies,
                            policy_args=("--processes", str(opts.workers)) if opts.workers > 1 else ())
     results: dict[str, Any] = {"options": json_safe(asdict(opts)), "prefix_steps": PREFIX_STEPS,
                                "sources": {"kind": sources.kind, "headline": sources.headline(),
@@ -220,17 +228,28 @@ def run_demo(opts: DemoOptions) -> int:
             f"state_key: {envelope['state_key']}) ==")
         say(report.format_table())
 
-        # 4. episodes through the proxy; 5. rankings and trust numbers per source
+        # 4. episodes through the proxy (the nominal expert first: the trust reference);
+        # 5. rankings and trust numbers per source
         t_runs = time.perf_counter()
-        for spec in sources.specs:
-            t0 = time.perf_counter()
+
+        def episodes_of(spec: str, n: int, label: str) -> tuple[Path, dict[str, Any]]:
             run_dir = out / "episodes" / _slug(spec)
-            say(f"\n== {spec}: {opts.episodes} episodes through the proxy ==")
-            cfg = RunConfig(task=opts.task, server=stack.robot_url(spec, proxy=opts.mode), episodes=opts.episodes,
+            say(f"\n== {spec}{label}: {n} episodes through the proxy ==")
+            cfg = RunConfig(task=opts.task, server=stack.robot_url(spec, proxy=opts.mode), episodes=n,
                             seed=opts.seed, out=str(run_dir), proxy_api=stack.api(opts.mode), workers=opts.workers,
                             proxy_token=stack.token, camera=opts.camera)
-            records = run(cfg, progress=not opts.quiet)
-            entry: dict[str, Any] = {"run_dir": str(run_dir), "summary": summarize(records),
+            return run_dir, summarize(run(cfg, progress=not opts.quiet))
+
+        if nominal:
+            t0 = time.perf_counter()
+            run_dir, summary = episodes_of(nominal, opts.nominal_episodes, " (nominal: the expert alone)")
+            results["nominal"] = {"spec": nominal, "run_dir": str(run_dir), "summary": summary,
+                                  "trust": trust_summary(finished(run_dir, opts.nominal_episodes)),
+                                  "wall_s": round(time.perf_counter() - t0, 2)}
+        for spec in sources.specs:
+            t0 = time.perf_counter()
+            run_dir, summary = episodes_of(spec, opts.episodes, "")
+            entry: dict[str, Any] = {"run_dir": str(run_dir), "summary": summary,
                                      "description": sources.descriptions.get(spec, "")}
             entry.update(analyse_source(stack, opts.mode, run_dir, opts.episodes, monitor_config))
             entry["wall_s"] = round(time.perf_counter() - t0, 2)
@@ -243,7 +262,9 @@ def run_demo(opts: DemoOptions) -> int:
 
     rows = [(spec, e.get("selection") or {"error": short_error(e.get("selection_error"))})
             for spec, e in results["profiles"].items()]
-    heatmap = write_auroc_heatmap(rows, out / "fig_auroc_heatmap.png",
+    # Outline each source's signature (the best length-normalised monitor under the length confound).
+    best = {spec: sig[0] for spec, sel in rows if "error" not in sel and (sig := signature(sel)) is not None}
+    heatmap = write_auroc_heatmap(rows, out / "fig_auroc_heatmap.png", best=best,
                                   title=f"Monitor AUROC per failure source ({sources.kind} sources, {opts.task})")
     results["heatmap"] = str(heatmap)
     results["timings"] = timings
@@ -273,5 +294,5 @@ def _viewer_url(log_path: Path, wait_s: float = 10.0) -> str | None:
     return None
 
 
-__all__: Sequence[str] = ("DEFAULT_EPISODES", "DEFAULT_PROFILES", "PREFIX_STEPS", "TASK_PROFILES", "DemoOptions",
-                          "analyse_source", "run_demo", "task_envelope")
+__all__: Sequence[str] = ("DEFAULT_EPISODES", "DEFAULT_NOMINAL_EPISODES", "DEFAULT_PROFILES", "PREFIX_STEPS",
+                          "TASK_PROFILES", "DemoOptions", "analyse_source", "run_demo", "task_envelope")

@@ -14,7 +14,12 @@ this order:
    both successes and failures and its own signature. None of them models a real policy architecture,
    and the demo says so.
 
-MEASURED_NOTE
+The synthetic PushT defaults, measured with ``safecontract demo`` (seeds 0-19, clip mode, 50 cached
+demos): noise 10/20 successes, signature ``jerk_violation_rate`` AUROC 0.98 [0.92, 1.00] (0.97 on the
+first 50 steps alone); stall 11/20, signature ``stall_rate`` 0.82 [0.62, 0.98]. The noise's per-episode
+``spread`` is what makes a per-step monitor predictive: with one sigma every episode has the same
+jitter (``docs/results/pusht-stall-noise-50``, sigma 4: jerk_rms AUROC 0.49), and with a narrow spread
+(sigma 20, spread 0.6, this demo's seeds) jerk_rms reached only 0.58 [0.31, 0.86].
 """
 
 from __future__ import annotations

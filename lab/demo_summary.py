@@ -12,7 +12,8 @@
    cannot see the length) is shown beside it;
 4. the finding: whether the sources' signatures differ (the paper's claim);
 5. the trust numbers (issue 12): executed steps the proxy modified, alarms on successful episodes and
-   on failed ones, with Wilson CIs, and the contract's alarm guarantee.
+   on failed ones, with Wilson CIs, and the contract's alarm guarantee; the first row is the nominal
+   reference, the task's expert alone (``results["nominal"]``), when the demo ran it.
 """
 
 from __future__ import annotations
@@ -82,13 +83,21 @@ def short_error(err: str | None) -> str:
     return err
 
 
+def _rows(results: Mapping[str, Any]) -> list[tuple[str, Mapping[str, Any]]]:
+    """(label, entry) of the nominal reference (when it ran) and of every source."""
+    rows: list[tuple[str, Mapping[str, Any]]] = []
+    if results.get("nominal"):
+        rows.append((f"{results['nominal']['spec']} (nominal)", results["nominal"]))
+    return rows + list(results["profiles"].items())
+
+
 def _outcome_table(results: Mapping[str, Any]) -> list[str]:
     from safecontract.proxy.stats import wilson_ci
 
     header = (f"{'source':<40} {'success':>9} {'95% CI':>13} {'steps':>6}  {'violations by kind':<36} "
               f"{'holds':>5} {'alarms':>6}")
     lines = [header, "-" * len(header)]
-    for spec, entry in results["profiles"].items():
+    for spec, entry in _rows(results):
         s = entry["summary"]
         n, k = int(s.get("episodes", 0)), int(s.get("successes", 0))
         lo, hi = wilson_ci(k, n) if n else (float("nan"), float("nan"))
@@ -171,16 +180,21 @@ def trust_lines(results: Mapping[str, Any]) -> list[str]:
     header = (f"{'source':<40} {'steps modified':>20} {'alarms on successes':>22} {'alarms on failures':>22} "
               f"{'lead (median)':>13}")
     lines += [header, "-" * len(header)]
-    for spec, entry in results["profiles"].items():
+    for spec, entry in _rows(results):
         t = entry.get("trust") or {}
         if not t:
             continue
         frac = t.get("steps_modified_fraction")
         mod = f"{t['steps_modified']:,}/{t['executed_steps']:,}" + ("" if frac is None else f" ({100 * frac:.2f}%)")
         lead = (t.get("lead_time_steps") or {}).get("median")
+        lead_text = "-" if lead is None else f"{lead:.0f} steps"
         lines.append(f"{spec:<40} {mod:>20} {_rate(t.get('false_alarms_on_successes')):>22} "
-                     f"{_rate(t.get('detection_on_failures')):>22} {('-' if lead is None else f'{lead:.0f} steps'):>13}")
-    lines.append("(alarms on successes of a fault profile are not all false: a degraded episode may still succeed)")
+                     f"{_rate(t.get('detection_on_failures')):>22} {lead_text:>13}")
+    if results.get("nominal"):
+        lines.append("(nominal: the expert alone, what a healthy policy gets from the proxy; alarms on successes of a "
+                     "fault profile are not all false: a degraded episode may still succeed)")
+    else:
+        lines.append("(alarms on successes of a fault profile are not all false: a degraded episode may still succeed)")
     return lines
 
 
@@ -188,7 +202,8 @@ def format_demo_summary(results: Mapping[str, Any], format_ranking_table: Any) -
     """The whole end-of-demo text (module docstring)."""
     prefix = int(results.get("prefix_steps", 50))
     kind = (results.get("sources") or {}).get("kind", "synthetic")
-    lines = ["", f"== summary ({'synthetic fault profiles of the scripted expert' if kind == 'synthetic' else kind}) =="]
+    what = "synthetic fault profiles of the scripted expert" if kind == "synthetic" else f"{kind} sources"
+    lines = ["", f"== summary ({what}) =="]
     lines += _outcome_table(results)
     for spec, entry in results["profiles"].items():
         desc = entry.get("description") or ""

@@ -3,7 +3,8 @@
 Written by ``safecontract demo`` (``fig_auroc_heatmap.png`` in its run folder) and by
 ``safecontract experiment`` (beside its bar chart), so the paper's finding, that different failure
 sources light up different monitors, is visible at a glance. Colours: a diverging map centred on
-0.5 (no information), red = higher in failed episodes. Each row's best monitor is outlined; a row
+0.5 (no information), red = higher in failed episodes. Each row's best monitor (or the signature the
+caller names, e.g. the demo's length-normalised pick) is outlined; a row
 whose source had too few successes or failures to rank is drawn grey with the reason.
 """
 
@@ -81,7 +82,7 @@ def write_auroc_heatmap(rows: Sequence[tuple[str, Mapping[str, Any]]], path: str
         k = names.index("episode_length")
         ax.axvline(k - 0.5, color="black", lw=1.0)  # the baseline is not a monitor
     ax.set_title(f"{title}\nAUROC [95% bootstrap CI], failure = positive; 0.5 = no information; "
-                 "outlined: each source's best monitor", fontsize=9)
+                 f"outlined: each source's {'signature' if best else 'best monitor'}", fontsize=9)
     sm = plt.cm.ScalarMappable(cmap=cmap, norm=matplotlib.colors.Normalize(0.0, 1.0))
     fig.colorbar(sm, ax=ax, fraction=0.025, pad=0.01, label="AUROC")
     fig.tight_layout()

@@ -120,7 +120,12 @@ class LocalStack:
         return self
 
     def stop(self, grace_s: float = 30.0) -> None:
-        """Stop every process (SIGTERM, then SIGKILL after grace_s). Idempotent."""
+        """Stop every process (SIGTERM, then SIGKILL after grace_s). Idempotent.
+
+        The grace is long because a proxy with a Rerun recording drains its sink and finalises the
+        .rrd on SIGTERM (up to ~15 s on a saturated machine: the sink runs at nice +10); a SIGKILL
+        before that leaves a recording without its footer. Processes that exit sooner are not waited for.
+        """
         procs = list(self._procs.values())[::-1]  # proxies before the policy server
         for p in procs:
             if p.popen.poll() is None:

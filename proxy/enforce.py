@@ -89,6 +89,8 @@ class EnforceResult:
     modified: np.ndarray
     held: bool
     hold_reason: str | None = None
+    #: max |actions - raw| over the chunk when the compiled kernel measured it (None: not measured)
+    max_correction: float | None = None
 
 
 @dataclass
@@ -258,29 +260,37 @@ class Enforcer:
         cap = 4 * raw.size
         buf = self._kbuf
         if buf.get("rec_i", _NO_BUF).shape[1] < cap:
-            buf["rec_i"], buf["rec_f"] = np.empty((3, cap), dtype=np.int64), np.empty((3, cap))
+            buf["rec_i"], buf["rec_f"] = np.empty((5, cap), dtype=np.int64), np.empty((3, cap))
         bad = buf.get("bad")
         if bad is None or bad.shape != raw.shape:
             bad = buf["bad"] = np.empty(raw.shape, dtype=np.bool_)
+            buf["stats"] = np.empty(2)
         out = np.empty_like(raw)
-        n = kernels.enforce_kernel(raw, self._hist, packed[0], packed[1], out, buf["rec_i"], buf["rec_f"], bad)
+        modified = np.empty(h, dtype=np.bool_)
+        stats = buf["stats"]
+        n = kernels.enforce_kernel(raw, self._hist, packed[0], packed[1], step_start, chunk_index, out, buf["rec_i"],
+                                   buf["rec_f"], bad, modified, stats)
         if n < 0:
             return self._non_finite(raw, lim, chunk_index, step_start, hold_target)
         self._last_horizon = h
         if n == 0 or self.mode == "monitor":
-            viol = ViolationTable.empty() if n == 0 else _table(buf, n, chunk_index, step_start)
+            viol = ViolationTable.empty() if n == 0 else _table(buf, n)
             return self._finish(np.array(arr, dtype=out_dtype, copy=True, order="C"), raw, viol, False, None,
-                                unchanged=True)
-        viol = _table(buf, n, chunk_index, step_start)
+                                unchanged=True, max_correction=0.0)
+        viol = _table(buf, n)
         if self.mode == "reject":
             return self._handler(self, _ChunkContext(arr, raw, self._hist, lim, viol, out_dtype, hold_target))
-        return self._finish(out.astype(lim.out_dtype, copy=False), raw, viol, False, None)
+        return self._finish(out.astype(lim.out_dtype, copy=False), raw, viol, False, None, modified=modified,
+                            max_correction=float(stats[1]))
 
     # ------------------------------------------------------------------ internals
     def _finish(self, out: np.ndarray, raw: np.ndarray | None, violations: ViolationTable, held: bool,
-                reason: str | None, unchanged: bool = False) -> EnforceResult:
+                reason: str | None, unchanged: bool = False, *, modified: np.ndarray | None = None,
+                max_correction: float | None = None) -> EnforceResult:
         H = len(out)
-        if unchanged:
+        if modified is not None:
+            pass  # measured by the compiled kernel
+        elif unchanged:
             modified = np.zeros(H, dtype=bool)
         elif raw is not None and raw.shape == out.shape:
             modified = (out != raw).any(axis=1)
@@ -291,7 +301,7 @@ class Enforcer:
             self._hist = out[k - 3:k].astype(np.float64)  # astype copies: the state never aliases output
         else:
             self._hist = np.concatenate([self._hist, out[:k].astype(np.float64)])[-3:]
-        return EnforceResult(out, violations, modified, held, reason)
+        return EnforceResult(out, violations, modified, held, reason, max_correction)
 
     def _hold(self, horizon: int, lim: Limits, raw: np.ndarray | None, violations: ViolationTable,
               reason: str, hold_target: np.ndarray | None) -> EnforceResult:
@@ -329,17 +339,28 @@ _MODE_CODES = {"monitor": 0, "clip": 1, "scale": 2, "reject": 3}
 
 
 def _pack_limits(lim: Limits, max_jerk: np.ndarray | None, mode: str) -> tuple[np.ndarray, np.ndarray]:
-    """The (9, D) limit rows and int64 flags of ``enforce_jit.enforce_kernel`` (inf = no limit)."""
+    """The (11, D) limit rows and int64 flags of ``enforce_jit.enforce_kernel`` (inf = no limit)."""
     inf = np.full(lim.lo.shape, np.inf)
+    a_l = inf if lim.a_l is None else lim.a_l
     rows = (lim.lo, lim.hi, lim.v, inf if lim.a is None else lim.a, inf if max_jerk is None else max_jerk,
-            lim.lo_l, lim.hi_l, lim.v_l, inf if lim.a_l is None else lim.a_l)
+            lim.lo_l, lim.hi_l, lim.v_l, a_l,
+            _room_for(lim.v * (1.0 + 2e-8), a_l), _room_for((lim.v + a_l) * (1.0 + 1e-9), a_l))
     flags = (lim.a is not None, max_jerk is not None, _MODE_CODES[mode], lim.out_type is np.float32)
     return np.ascontiguousarray(np.vstack(rows), dtype=np.float64), np.array(flags, dtype=np.int64)
 
 
-def _table(buf: dict[str, np.ndarray], n: int, chunk_index: int, step_start: int) -> ViolationTable:
+def _room_for(delta: np.ndarray, a: np.ndarray) -> np.ndarray:
+    """(D,) room to a bound from which ``brake_limit(room, a) >= delta``: delta + Σ_k max(0, delta - k·a)
+    (the inverse of brake_limit), widened by 1e-9 for rounding; inf where it is not finite or a <= 0."""
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+        n = np.floor(delta / a)
+        room = (delta + n * delta - a * n * (n + 1.0) / 2.0) * (1.0 + 1e-9)
+    return np.where(np.isfinite(room) & (a > 0) & np.isfinite(a), room, np.inf)
+
+
+def _table(buf: dict[str, np.ndarray], n: int) -> ViolationTable:
     ints, floats = buf["rec_i"][:, :n].copy(), buf["rec_f"][:, :n].copy()  # the buffers are reused
-    return ViolationTable.of(step_start, chunk_index, ints[0], ints[1], ints[2], floats[0], floats[1], floats[2])
+    return ViolationTable(*ints, *floats)
 
 
 def _check_target(target: Any, dim: int) -> np.ndarray:

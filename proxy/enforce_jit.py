@@ -8,11 +8,14 @@ Python's ``min``/``max`` and numpy's ``clip`` are spelled out (``_mn``/``_mx``/`
 ties resolve exactly as in the reference.
 
 Arguments (all C-contiguous float64 unless said): ``raw`` (H, D); ``hist`` (k <= 3, D) the carried
-executed actions; ``lim`` (9, D) rows = lo, hi, v, a, jerk (true limits; inf where none), lo_l,
-hi_l, v_l, a_l (internal limits, see ``enforce_kernels.Limits``); ``flags`` int64 = (has_accel,
+executed actions; ``lim`` (11, D) rows = lo, hi, v, a, jerk (true limits; inf where none), lo_l,
+hi_l, v_l, a_l (internal limits, see ``enforce_kernels.Limits``), and two rooms to the bounds
+beyond which the braking limit cannot bind (``enforce._pack_limits``; they only skip square roots
+whose outcome is certain); ``flags`` int64 = (has_accel,
 has_jerk, mode 0 monitor / 1 clip / 2 scale / 3 reject, round_to_float32); outputs ``out`` (H, D),
-``rec_i`` int64 (3, 4·H·D) rows = index, joint, kind and ``rec_f`` (3, 4·H·D) rows = value,
-limit, magnitude. Returns the number of records (sorted by index, joint, kind), or -1 when ``raw``
+``rec_i`` int64 (5, 4·H·D) rows = step (``step0`` + index), chunk, index, joint, kind and ``rec_f``
+(3, 4·H·D) rows = value, limit, magnitude; ``modified`` (H,) bool and ``stats`` = (steps changed,
+max |out - raw|). Returns the number of records (sorted by index, joint, kind), or -1 when ``raw``
 has a NaN/Inf (nothing written; the caller's non-finite path handles it).
 """
 
@@ -26,6 +29,8 @@ from numba import njit
 __all__ = ["enforce_kernel"]
 
 _OPTS = dict(cache=True, nogil=True, error_model="numpy")
+# Per-step helpers that take arrays are inlined: a call would pay two atomic reference-count updates per array.
+_INLINE = dict(_OPTS, inline="always")
 _INF = math.inf
 
 
@@ -86,15 +91,26 @@ def _soft_interval(p: float, has_u: bool, u: float, lo: float, hi: float, a: flo
 
 
 @njit(**_OPTS)
+def _soft_interval_fast(p: float, has_u: bool, u: float, lo: float, hi: float, a: float, v_true: float,
+                        room_min: float) -> tuple[float, float]:
+    """_soft_interval, skipping the two braking limits (a square root each) when they cannot bind:
+    with |u| <= v_true and at least ``room_min`` to both bounds, both exceed v_true + a (``room_min``
+    is where brake_limit reaches that, with a margin), so the result is the acceleration window."""
+    if has_u and abs(u) <= v_true and hi - p >= room_min and p - lo >= room_min:
+        return u - a, u + a
+    return _soft_interval(p, has_u, u, lo, hi, a)
+
+
+@njit(**_OPTS)
 def _clip_step(r: float, has_p: bool, p: float, has_pp: bool, pp: float, lo: float, hi: float, v: float,
-               a: float, v_true: float, a_true: float) -> float:
+               a: float, v_true: float, a_true: float, room_min: float) -> float:
     b = lo if r < lo else (hi if r > hi else r)
     if not has_p:
         return b
     d = r - p
     if a != _INF:
         u = p - pp if has_pp else 0.0
-        sl, sh = _soft_interval(p, has_pp, u, lo, hi, a)
+        sl, sh = _soft_interval_fast(p, has_pp, u, lo, hi, a, v_true, room_min)
         if b == r and abs(d) <= v_true and (not has_pp or abs(d - u) <= a_true) and sl <= d <= sh:
             return r
         b = _mn(_mx(b, p + sl), p + sh)
@@ -105,8 +121,8 @@ def _clip_step(r: float, has_p: bool, p: float, has_pp: bool, pp: float, lo: flo
 
 
 @njit(**_OPTS)
-def _detect(ext: np.ndarray, k: int, lim: np.ndarray, has_a: bool, has_j: bool, rec_i: np.ndarray,
-            rec_f: np.ndarray) -> int:
+def _detect(ext: np.ndarray, k: int, lim: np.ndarray, has_a: bool, has_j: bool, step0: int, chunk: int,
+            rec_i: np.ndarray, rec_f: np.ndarray) -> int:
     """violations.detect_violations; ``ext`` = [hist; raw] (k history rows)."""
     d = ext.shape[1]
     h = ext.shape[0] - k
@@ -118,7 +134,7 @@ def _detect(ext: np.ndarray, k: int, lim: np.ndarray, has_a: bool, has_j: bool, 
             lo, hi = lim[0, j], lim[1, j]
             if x < lo or x > hi:
                 side = lo if x < lo else hi
-                rec_i[0, n], rec_i[1, n], rec_i[2, n] = t, j, 0
+                rec_i[0, n], rec_i[1, n], rec_i[2, n], rec_i[3, n], rec_i[4, n] = step0 + t, chunk, t, j, 0
                 rec_f[0, n], rec_f[1, n], rec_f[2, n] = x, side, abs(x - side)
                 n += 1
             if e < 1:
@@ -126,7 +142,7 @@ def _detect(ext: np.ndarray, k: int, lim: np.ndarray, has_a: bool, has_j: bool, 
             e1 = ext[e - 1, j]
             d1 = x - e1
             if abs(d1) > lim[2, j]:
-                rec_i[0, n], rec_i[1, n], rec_i[2, n] = t, j, 1
+                rec_i[0, n], rec_i[1, n], rec_i[2, n], rec_i[3, n], rec_i[4, n] = step0 + t, chunk, t, j, 1
                 rec_f[0, n], rec_f[1, n], rec_f[2, n] = d1, lim[2, j], abs(d1) - lim[2, j]
                 n += 1
             if e < 2:
@@ -135,7 +151,7 @@ def _detect(ext: np.ndarray, k: int, lim: np.ndarray, has_a: bool, has_j: bool, 
             d1p = e1 - e2
             d2 = d1 - d1p
             if has_a and abs(d2) > lim[3, j]:
-                rec_i[0, n], rec_i[1, n], rec_i[2, n] = t, j, 2
+                rec_i[0, n], rec_i[1, n], rec_i[2, n], rec_i[3, n], rec_i[4, n] = step0 + t, chunk, t, j, 2
                 rec_f[0, n], rec_f[1, n], rec_f[2, n] = d2, lim[3, j], abs(d2) - lim[3, j]
                 n += 1
             if e < 3 or not has_j:
@@ -143,7 +159,7 @@ def _detect(ext: np.ndarray, k: int, lim: np.ndarray, has_a: bool, has_j: bool, 
             d2p = d1p - (e2 - ext[e - 3, j])
             d3 = d2 - d2p
             if abs(d3) > lim[4, j]:
-                rec_i[0, n], rec_i[1, n], rec_i[2, n] = t, j, 3
+                rec_i[0, n], rec_i[1, n], rec_i[2, n], rec_i[3, n], rec_i[4, n] = step0 + t, chunk, t, j, 3
                 rec_f[0, n], rec_f[1, n], rec_f[2, n] = d3, lim[4, j], abs(d3) - lim[4, j]
                 n += 1
     return n
@@ -163,10 +179,12 @@ def _needs_work(ext: np.ndarray, k: int, lim: np.ndarray, has_a: bool, bad: np.n
                 prev = ext[e - 1, j]
                 dd = x - prev
                 b = b or abs(dd) > lim[2, j]
-                if has_a:
+                # the braking test: skipped when already flagged, or when both rooms are at least
+                # lim[9] (where the braking limit exceeds the velocity limit, so it cannot flag |dd| <= v)
+                if has_a and not b and not (lim[6, j] - prev >= lim[9, j] and prev - lim[5, j] >= lim[9, j]):
                     up = _brake_limit_vec(lim[6, j] - prev, lim[8, j]) * (1.0 - 1e-9)
                     dn = _brake_limit_vec(prev - lim[5, j], lim[8, j]) * (1.0 - 1e-9)
-                    b = b or dd > up or -dd > dn
+                    b = dd > up or -dd > dn
                 if has_a and e >= 2:
                     d2 = dd - (prev - ext[e - 2, j])
                     b = b or abs(d2) > lim[3, j]
@@ -190,6 +208,7 @@ def _clip_chunk(raw: np.ndarray, hist: np.ndarray, ext: np.ndarray, lim: np.ndar
         lo, hi, v, vt = lim[5, j], lim[6, j], lim[7, j], lim[2, j]
         a = lim[8, j] if has_a else _INF
         at = lim[3, j] if has_a else _INF
+        room_min = lim[10, j]
         t = nxt
         while t < h:
             if t >= 1:
@@ -203,7 +222,7 @@ def _clip_chunk(raw: np.ndarray, hist: np.ndarray, ext: np.ndarray, lim: np.ndar
             else:
                 has_pp, pp = k >= 2, (hist[k - 2, j] if k >= 2 else 0.0)
             r = raw[t, j]
-            y = _clip_step(r, has_p, p, has_pp, pp, lo, hi, v, a, vt, at)
+            y = _clip_step(r, has_p, p, has_pp, pp, lo, hi, v, a, vt, at, room_min)
             if round32 and y != r:
                 y = np.float64(np.float32(y))
             out[t, j] = y
@@ -260,7 +279,7 @@ def _scale_chunk(raw: np.ndarray, hist: np.ndarray, ext: np.ndarray, lim: np.nda
             t += 1
 
 
-@njit(**_OPTS)
+@njit(**_INLINE)
 def _rows_equal(a: np.ndarray, b: np.ndarray, t: int) -> bool:
     for j in range(a.shape[1]):
         if a[t, j] != b[t, j]:
@@ -268,7 +287,7 @@ def _rows_equal(a: np.ndarray, b: np.ndarray, t: int) -> bool:
     return True
 
 
-@njit(**_OPTS)
+@njit(**_INLINE)
 def _scale_step(r: np.ndarray, has_p: bool, p: np.ndarray, has_pp: bool, pp: np.ndarray, lim: np.ndarray,
                 has_a: bool, sl: np.ndarray, sh: np.ndarray, dv: np.ndarray, x: np.ndarray) -> None:
     """enforce_kernels._scale_step; writes the step into ``x`` (sl, sh, dv: scratch)."""
@@ -287,7 +306,8 @@ def _scale_step(r: np.ndarray, has_p: bool, p: np.ndarray, has_pp: bool, pp: np.
         ok_a = True
         for j in range(n):
             u = p[j] - pp[j] if has_pp else 0.0
-            sl[j], sh[j] = _soft_interval(p[j], has_pp, u, lim[5, j], lim[6, j], lim[8, j])
+            sl[j], sh[j] = _soft_interval_fast(p[j], has_pp, u, lim[5, j], lim[6, j], lim[8, j], lim[2, j],
+                                               lim[10, j])
             if has_pp and not abs(dv[j] - u) <= lim[3, j]:
                 ok_a = False
             if not (sl[j] <= dv[j] and dv[j] <= sh[j]):
@@ -355,8 +375,9 @@ def _npmin(a: float, b: float) -> float:  # np.minimum (no NaN here)
 
 
 @njit(**_OPTS)
-def enforce_kernel(raw: np.ndarray, hist: np.ndarray, lim: np.ndarray, flags: np.ndarray, out: np.ndarray,
-                   rec_i: np.ndarray, rec_f: np.ndarray, bad: np.ndarray) -> int:
+def enforce_kernel(raw: np.ndarray, hist: np.ndarray, lim: np.ndarray, flags: np.ndarray, step0: int, chunk: int,
+                   out: np.ndarray, rec_i: np.ndarray, rec_f: np.ndarray, bad: np.ndarray, modified: np.ndarray,
+                   stats: np.ndarray) -> int:
     """Records + enforcement of one finite chunk (module docstring); ``bad`` (H, D) bool scratch."""
     h, d = raw.shape
     for t in range(h):
@@ -368,13 +389,24 @@ def enforce_kernel(raw: np.ndarray, hist: np.ndarray, lim: np.ndarray, flags: np
     ext = np.empty((k + h, d))
     ext[:k] = hist
     ext[k:] = raw
-    n = _detect(ext, k, lim, has_a, has_j, rec_i, rec_f)
+    n = _detect(ext, k, lim, has_a, has_j, step0, chunk, rec_i, rec_f)
     out[:, :] = raw
     if n > 0:
         if mode == 1:
             _clip_chunk(raw, hist, ext, lim, has_a, round32, out, bad)
         elif mode == 2:
             _scale_chunk(raw, hist, ext, lim, has_a, round32, out, bad)
+    n_mod = 0
+    worst = 0.0
+    for t in range(h):
+        changed = False
+        for j in range(d):
+            c = abs(out[t, j] - raw[t, j])
+            worst = c if c > worst else worst
+            changed = changed or out[t, j] != raw[t, j]
+        modified[t] = changed
+        n_mod += 1 if changed else 0
+    stats[0], stats[1] = n_mod, worst
     return n
 
 
@@ -382,10 +414,10 @@ def warm() -> None:
     """Compile (or load from numba's cache) and run the kernel once on the production signature."""
     raw = np.array([[0.0, 2.0], [0.5, 0.5], [3.0, -1.0]])
     lim = np.array([[-1.0, -1.0], [1.0, 1.0], [0.6, 0.6], [0.5, 0.5], [_INF, _INF],
-                    [-1.0, -1.0], [1.0, 1.0], [0.6, 0.6], [0.5, 0.5]])
+                    [-1.0, -1.0], [1.0, 1.0], [0.6, 0.6], [0.5, 0.5], [1.0, 1.0], [1.5, 1.5]])
     for mode in (1, 2):
         for hist in (np.zeros((0, 2)), np.zeros((3, 2))):
             out = np.empty_like(raw)
-            rec_i, rec_f = np.empty((3, 24), dtype=np.int64), np.empty((3, 24))
-            enforce_kernel(raw, hist, lim, np.array([1, 1, mode, 0], dtype=np.int64), out, rec_i, rec_f,
-                           np.empty(raw.shape, dtype=np.bool_))
+            rec_i, rec_f = np.empty((5, 24), dtype=np.int64), np.empty((3, 24))
+            enforce_kernel(raw, hist, lim, np.array([1, 1, mode, 0], dtype=np.int64), 0, 0, out, rec_i, rec_f,
+                           np.empty(raw.shape, dtype=np.bool_), np.empty(3, dtype=np.bool_), np.empty(2))

@@ -37,6 +37,7 @@ from safecontract.proxy.conformal import ConformalScorer
 from safecontract.proxy.contract import Contract
 from safecontract.proxy.enforce import Enforcer, NoSafeActionError
 from safecontract.proxy.guard_alarms import DetectorConfig, GuardDetectors
+from safecontract.proxy.guard_inputs import as_array, is_valid_raw, unbounded_contract
 from safecontract.proxy.guard_kernels import CompiledObserver, compiled_observer
 from safecontract.proxy.modes import check_mode
 from safecontract.proxy.monitors import MonitorConfig, StreamingMonitors
@@ -158,7 +159,7 @@ class SafetyGuard:
         t0 = time.perf_counter()
         if self._pending is not None:
             self._observe_pending()  # the caller skipped observe(): never lose a chunk's monitoring
-        arr = _as_array(chunk)
+        arr = as_array(chunk)
         if self._dim is None and arr is not None and arr.ndim == 2 and arr.shape[1] >= 1:
             self._dim = arr.shape[1]
         enforcer = self._ensure_enforcer()
@@ -176,18 +177,20 @@ class SafetyGuard:
         # Monitors see what the policy asked for whenever that is a usable array (also when the
         # chunk was rejected); an invalid chunk (NaN, shape, dtype) updates nothing.
         # (A chunk the enforcer did not hold was valid: finite, real-numeric, (H, D).)
-        raw_ok = not result.held or (_is_valid_raw(arr, self._dim) and arr.shape == enforced.shape)
+        raw_ok = not result.held or (is_valid_raw(arr, self._dim) and arr.shape == enforced.shape)
         self._last_horizon = horizon
         self._step += k
 
         # Violations of steps the robot will not execute (index >= K) are not violations of the
         # robot's motion; they are counted apart. Whole-chunk records (shape, dtype) have index 0.
         table = result.violations  # sorted by step index: the executed ones come first
-        executed = table.head(int(np.searchsorted(table.index, k))) if len(table) else table
+        executed = table.head(int(np.searchsorted(table.index, k))) if len(table) and k < horizon else table
         counts = executed.counts()
         n_modified = int(np.count_nonzero(result.modified))
         if not raw_ok:
             max_correction = float("nan")
+        elif result.max_correction is not None:
+            max_correction = result.max_correction
         elif n_modified:
             max_correction = float(np.abs(enforced - np.asarray(arr, dtype=np.float64)).max())
         else:
@@ -352,7 +355,7 @@ class SafetyGuard:
             return self._enforcer
         if self._dim is None:
             return None
-        contract = self.contract if self.contract is not None else _unbounded_contract(self._dim)
+        contract = self.contract if self.contract is not None else unbounded_contract(self._dim)
         # invent_first_hold=False: a hold before any executed action needs the robot's own position.
         self._enforcer = Enforcer(contract, self.mode, executed_steps=self.executed_steps, invent_first_hold=False,
                                   backend=self.backend)
@@ -361,34 +364,6 @@ class SafetyGuard:
         if self._soft_tail.shape[1] != self._dim:
             self._soft_tail = np.empty((0, self._dim))
         return self._enforcer
-
-
-def _is_valid_raw(arr: np.ndarray | None, dim: int | None) -> bool:
-    return (
-        arr is not None and arr.ndim == 2 and arr.shape[0] >= 1 and arr.shape[1] == dim
-        and arr.dtype.kind in "iuf" and bool(np.isfinite(arr).all())
-    )
-
-
-def _as_array(chunk: Any) -> np.ndarray | None:
-    """The chunk as an ndarray, or None when it cannot even be viewed as one (ragged lists etc.)."""
-    if isinstance(chunk, np.ndarray):
-        return chunk
-    try:
-        return np.asarray(chunk)
-    except (ValueError, TypeError):
-        return None
-
-
-def _unbounded_contract(dim: int) -> Contract:
-    """The contract of a monitor-only guard: no bounds, no velocity limit (validity checks only).
-
-    Contract bounds must be finite, so "no bound" is ±1e30: far beyond any actuator, representable
-    in float32 (so float32 chunks keep their dtype), and with room for the enforcer's tolerances.
-    """
-    big = np.full(dim, 1e30)
-    return Contract(lower=-big, upper=big, max_delta=np.full(dim, np.inf), name="none",
-                    metadata={"monitor_only": True})
 
 
 # Calibration helpers live in guard_calibration.py (they replay episodes through SafetyGuard);

@@ -45,6 +45,14 @@ def compiled_observer(guard: Any) -> CompiledObserver | None:
     return guard._observer or None
 
 
+def _buckets(cal: np.ndarray) -> tuple[int, float, np.ndarray]:
+    """(count B, step, table) with table[b] = #{cal < b·step} for b = 0..B (``alarm_jit._rank``)."""
+    n_b = max(16, 2 * cal.size)
+    step = float(cal[-1]) / n_b if cal[-1] > 0 else 1.0
+    edges = np.arange(n_b + 1, dtype=np.float64) * step
+    return n_b, step, np.searchsorted(cal, edges, side="left").astype(np.int64)
+
+
 class CompiledObserver:
     """One guard's packed kernel arguments (see ``alarm_jit`` for the layout)."""
 
@@ -74,15 +82,22 @@ class CompiledObserver:
         llr, paper = detectors.llr.lattice, detectors.paper.lattice
         pi = [int(scorer is not None), int(hard is not None), int(ep is not None), int(soft is not None),
               llr["up"], llr["down"], llr["alarm_units"], paper["up"], paper["down"], paper["alarm_units"]]
-        cal, tab = [], []
-        off = t_off = 0
+        cal, tab, buckets, bucket_pf, bucket_pi = [], [], [], [], []
+        off = t_off = b_off = 0
         scorers = (scorer, *((model.velocity, model.acceleration, model.stall) if model is not None else (None,) * 3))
         for f, sc in enumerate(scorers):
             if sc is None:
                 pi += [off, 0, 0, t_off]
                 tab.append(np.zeros(1))
                 t_off += 1
+                bucket_pi += [b_off, 0]
+                bucket_pf += [1.0, 1.0]
                 continue
+            b_count, step, b_table = _buckets(sc.cal_scores)
+            bucket_pi += [b_off, b_count]
+            bucket_pf += [step, 1.0 / step]
+            buckets.append(b_table)
+            b_off += b_table.size
             p = _p_table(sc)
             table = np.concatenate((p, -np.log(p))) if f == 0 else -np.log(p)
             pi += [off, sc.cal_scores.size, sc.n_cal, t_off]
@@ -90,7 +105,9 @@ class CompiledObserver:
             tab.append(table)
             off += sc.cal_scores.size
             t_off += table.size
-        self.pi = np.array(pi, dtype=np.int64)
+        self.pi = np.array(pi + bucket_pi, dtype=np.int64)
+        self.pf = np.concatenate((self.pf, bucket_pf))
+        self.buckets = np.concatenate(buckets) if buckets else np.zeros(1, dtype=np.int64)
         self.cal = np.ascontiguousarray(np.concatenate(cal) if cal else np.zeros(1), dtype=np.float64)
         self.tab = np.ascontiguousarray(np.concatenate(tab), dtype=np.float64)
         self.has_scorer = scorer is not None
@@ -123,7 +140,8 @@ class CompiledObserver:
         steps = self._steps if self._steps.shape[1] >= k else np.empty((3, k), dtype=np.int64)
         self._steps = steps
         soft = self._soft
-        fired = self._kernel(ext, m, self.vecs, self.pf, self.pi, self.cal, self.tab, sf, si, out_p, steps, soft)
+        fired = self._kernel(ext, m, self.vecs, self.pf, self.pi, self.cal, self.tab, self.buckets, sf, si, out_p,
+                             steps, soft)
         after = si.tolist()
         new_tail = ext[-2:].copy()
         det.changed()

@@ -90,8 +90,9 @@ class MonitorConfig:
 
     @property
     def history(self) -> int:
-        """Actions a streaming monitor must remember: the longest look-back of any metric."""
-        return max(3, self.momentum_window, self.spectral_window - 1)
+        """Actions a streaming monitor must remember: the longest look-back of any metric (the sliding
+        DFT of the compiled spectral monitors needs the row leaving the window too: W, not W - 1)."""
+        return max(3, self.momentum_window, self.spectral_window)
 
     def check_dim(self, dim: int) -> None:
         """Raise ValueError if a (D,) limit does not match the action dimension ``dim``."""

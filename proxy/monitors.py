@@ -223,7 +223,7 @@ def episode_metrics(actions: Any, config: MonitorConfig | None = None) -> dict[s
 class StreamingMonitors:
     """All metrics of ``episode_metrics``, updated one chunk at a time in O(K·D) per chunk (W, w constant).
 
-    State: the last ``config.history`` actions (a tail of at most max(3, w, W−1) rows), additive
+    State: the last ``config.history`` actions (a tail of at most max(3, w, W) rows), additive
     accumulators, the stall run counter and the last non-zero delta sign per joint. Each update computes
     only the new steps' contributions from [remembered tail + new chunk]; the history is never recomputed.
     Values equal the offline ones on the concatenated stream (counts exactly, sums to rounding: additions
@@ -251,6 +251,7 @@ class StreamingMonitors:
         self._run = 0                                   # stall run counter r
         self._last_sign = np.zeros(self.dim)            # last non-zero delta sign per joint (0 = none yet)
         self._acc = _new_accumulators()
+        self._spectral_state = np.zeros(2, dtype=np.int64)  # compiled path: (slides, valid); 0 = restart
 
     @property
     def n_steps(self) -> int:
@@ -325,25 +326,29 @@ class StreamingMonitors:
             acc[_HF_SUM] += float(hf.sum())
             acc[_SER_N] += int(ser.size)
         self._n = n1
+        self._spectral_state[1] = 0  # the compiled path's sliding DFT does not describe this stream any more
         keep = cfg.history
         self._tail = ext[-keep:].copy() if ext.shape[0] > keep else ext.copy()
         return self.values()
 
     def _update_compiled(self, kernels: Any, new: np.ndarray, n0: int, m: int) -> dict[str, float]:
-        """``update`` through ``monitors_jit.monitors_kernel`` (same state, same definitions)."""
+        """``update`` through ``monitors_jit.monitors_kernel`` (same state, same definitions; its
+        sliding-DFT state is extra, and any numpy update or reset invalidates it)."""
         ext = np.concatenate((self._tail, new)) if m else np.array(new, dtype=np.float64, order="C")
         if self._compiled_args is None:
             cfg, d = self.config, self.dim
             per_joint = isinstance(cfg.jerk_limit, tuple)
-            hann, freq, dft_h = kernels.spectral_tables(cfg.spectral_window, cfg.spectral_cutoff_bin)
+            tables = kernels.spectral_tables(cfg.spectral_window, cfg.spectral_cutoff_bin)
+            dp = (d + 7) // 8 * 8
             self._compiled_args = (
                 np.array([cfg.stall_threshold, cfg.reversal_deadband, 0.0 if per_joint else cfg.jerk_limit]),
                 np.array([cfg.stall_window, cfg.momentum_window, cfg.spectral_window, int(per_joint)], dtype=np.int64),
                 np.array(np.broadcast_to(self._max_delta, (d,)), dtype=np.float64),
-                np.array(cfg.jerk_limit if per_joint else np.zeros(d), dtype=np.float64), hann, freq, dft_h)
-        cf, ci, md, jl, hann, freq, dft_h = self._compiled_args
+                np.array(cfg.jerk_limit if per_joint else np.zeros(d), dtype=np.float64), *tables,
+                np.zeros((2, tables[1].shape[0], dp)), np.zeros((2, dp)))
         st = np.array([self._run], dtype=np.int64)
-        kernels.monitors_kernel(ext, m, n0, cf, ci, md, jl, self._acc, st, self._last_sign, hann, freq, dft_h)
+        kernels.monitors_kernel(ext, m, n0, *self._compiled_args[:4], self._acc, st, self._last_sign,
+                                *self._compiled_args[4:], self._spectral_state)
         self._run = int(st[0])
         self._n = n0 + new.shape[0]
         keep = self.config.history

@@ -4,20 +4,27 @@ Imported only through ``safecontract.proxy.jit`` (this module imports numba). Sa
 definitions as the numpy streaming path (``monitors.py``) and the offline reference: counts and
 comparisons are exact; float sums add in another order (equal to rounding).
 
-Spectral metrics, incrementally: a sliding DFT. For a window ``x_s .. x_{s+W-1}`` and frequency ω,
-``X_ω(s) = Σ_n x_{s+n} e^{-iωn}`` slides as ``X_ω(s+1) = e^{iω} (X_ω(s) - x_s) + x_{s+W} e^{-iω(W-1)}``:
-O(1) per window and frequency instead of O(W). numpy's (symmetric) Hann window is
-``h_n = 1/2 - cos(θn)/2``, θ = 2π/(W-1), so the Hann-windowed bin k is
-``Y_k = X(ω_k)/2 - X(ω_k - θ)/4 - X(ω_k + θ)/4`` (three sliding sums per needed bin: the c low bins
-and the Nyquist bin). Sums are restarted from the window itself every ``_RESTART`` windows, so
-rounding drift stays that of a few dozen updates whatever the chunking. The signal is taken
-relative to the block's first row (a shift does not change the centred spectrum), which keeps the
-centring's cancellation at the scale of the block's displacement. Per window and joint:
-mean and total variation from prefix sums; ``E_c = Σ (h (x - mean))²`` and ``B = Σ h² (x - mean)``
-directly (sums of squares: a still joint gives exactly 0, as the FFT does); the corrected total
-``Σ_{k≥1} |Y^c_k|²`` from Parseval, ``(W E_c - |Y^c_0|² + |Y^c_{W/2}|²) / 2`` (no Nyquist term for
-odd W; by Cauchy-Schwarz it loses at most ~log10(W/2) digits), with ``Y^c_k = Y_k - mean·H_k``
-(``H`` = DFT of the window); the paper's ``Σ (h x)² = E_c + 2·mean·B + mean²·Σh²``.
+One module on purpose: numba's on-disk cache is keyed by the file of the function compiled, so a
+kernel must call only kernels of its own file (an edit elsewhere would leave a stale machine code).
+
+Spectral metrics, incrementally (``spectral_stream``): for every new length-W window, the two scores
+of ``spectral.spectral_window_scores`` (the literal FFT reference). Sliding DFT: for a window ``x_s .. x_{s+W-1}`` and a frequency ω, ``X_ω(s) = Σ_n (x_{s+n} - r) e^{-iωn}``
+slides as ``X_ω(s+1) = e^{iω} (X_ω(s) - (x_s - r)) + (x_{s+W} - r) e^{-iω(W-1)}``: O(1) per window and
+frequency, instead of O(W). numpy's (symmetric) Hann window is ``h_n = 1/2 - cos(θn)/2``,
+θ = 2π/(W-1), so the Hann-windowed bin k is ``Y_k = X(ω_k)/2 - X(ω_k - θ)/4 - X(ω_k + θ)/4`` (three
+sums per needed bin: the c low bins and the Nyquist bin; two at k = 0 and W/2, where the third
+is the conjugate of the second). The sums are taken relative to a reference r, moved to every
+window's mean (``X(x - r') = X(x - r) - (r' - r)·Σ_n e^{-iωn}``), so they stay at the scale of the
+window's own spread and centring cancels nothing. They are kept between chunks and restarted from
+the window itself every ``RESTART`` windows, so rounding drift stays that of a few dozen updates
+whatever the chunking, and a chunk of K steps costs O(K) however small K is.
+
+Per window and joint: the mean from the k = 0 sum; the total variation as a sliding sum;
+``E' = Σ (h (x - mean) - Y^c_0/W)²`` directly (a sum of squares: a still joint gives exactly 0, as the
+FFT does), so the corrected total ``Σ_{k≥1} |Y^c_k|² = (W E' + |Y^c_{W/2}|²) / 2`` by Parseval with no
+subtraction (no Nyquist term for odd W), with ``Y^c_k = Y_k - (mean - r) H_k`` (``H`` = DFT of the
+window; mean - r ~ 0); the paper's ``Σ (h x)² = E_c + 2·mean·B + mean²·Σh²`` (E_c = E' + (Y^c_0)²/W),
+``B = Σ h² (x - mean)`` from the sums at 0, θ and 2θ (h² = 3/8 - cos(θn)/2 + cos(2θn)/8).
 """
 
 from __future__ import annotations
@@ -27,7 +34,8 @@ import math
 import numpy as np
 from numba import njit
 
-__all__ = ["ACC_INDEX", "monitors_kernel", "spectral_tables"]
+
+__all__ = ["ACC_INDEX", "RESTART", "monitors_kernel", "spectral_stream", "spectral_tables"]
 
 _OPTS = dict(cache=True, nogil=True, error_model="numpy")
 #: Accumulator slots (monitors._ACC_NAMES order).
@@ -41,27 +49,6 @@ _ENERGY_REL = 1e-18
 _RESTART = 64
 
 
-def spectral_tables(w: int, c: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Constants of the sliding DFT for window W and c low bins.
-
-    Returns ``hann`` (W,) (np.hanning), ``freq`` complex (3, n_bins, W + 2): per needed bin (0..c-1,
-    then Nyquist for even W) and per frequency ω_k, ω_k - θ, ω_k + θ: [e^{-iωn} for n < W,
-    e^{iω}, e^{-iω(W-1)}], and ``dft_h`` complex (n_bins,): the window's own DFT at those bins.
-    """
-    hann = np.hanning(w)
-    bins = list(range(c)) + ([w // 2] if w % 2 == 0 else [])
-    theta = 2.0 * np.pi / (w - 1)
-    n = np.arange(w)
-    freq = np.empty((3, len(bins), w + 2), dtype=np.complex128)
-    for b, k in enumerate(bins):
-        for s, om in enumerate((2.0 * np.pi * k / w, 2.0 * np.pi * k / w - theta, 2.0 * np.pi * k / w + theta)):
-            freq[s, b, :w] = np.exp(-1j * om * n)
-            freq[s, b, w] = np.exp(1j * om)
-            freq[s, b, w + 1] = np.exp(-1j * om * (w - 1))
-    dft_h = np.array([np.sum(hann * np.exp(-2j * np.pi * k * n / w)) for k in bins], dtype=np.complex128)
-    return hann, freq, dft_h
-
-
 @njit(**_OPTS)
 def _sign(x: float) -> float:
     return 1.0 if x > 0 else (-1.0 if x < 0 else 0.0)
@@ -70,7 +57,8 @@ def _sign(x: float) -> float:
 @njit(**_OPTS)
 def monitors_kernel(ext: np.ndarray, m: int, n0: int, cfg_f: np.ndarray, cfg_i: np.ndarray, max_delta: np.ndarray,
                     jerk_lim: np.ndarray, acc: np.ndarray, st: np.ndarray, last_sign: np.ndarray, hann: np.ndarray,
-                    freq: np.ndarray, dft_h: np.ndarray) -> None:
+                    fre: np.ndarray, fim: np.ndarray, bins: np.ndarray, dft_h: np.ndarray, sums: np.ndarray,
+                    ref: np.ndarray, sstate: np.ndarray) -> None:
     """Add the steps ``ext[m:]`` (K new rows after m remembered ones) to the accumulators in place.
 
     cfg_f = (stall_threshold, reversal_deadband, scalar jerk limit); cfg_i = (stall_window,
@@ -141,146 +129,215 @@ def monitors_kernel(ext: np.ndarray, m: int, n0: int, cfg_f: np.ndarray, cfg_i: 
     st[0] = run
     cs = k if n0 >= sw - 1 else k - (sw - 1 - n0)   # new windows (the window ending at step g needs g >= W-1)
     if cs > 0:
-        _spectral(ext, rows - cs - sw + 1, cs, sw, acc, hann, freq, dft_h)
+        spectral_stream(ext, rows - cs - sw + 1, cs, acc, hann, fre, fim, bins, dft_h, sums, ref, sstate)
 
 
-@njit(**_OPTS)
-def _spectral(ext: np.ndarray, s0: int, cs: int, w: int, acc: np.ndarray, hann: np.ndarray, freq: np.ndarray,
-              dft_h: np.ndarray) -> None:
-    """Both spectral scores of the ``cs`` windows starting at ext rows s0 .. s0+cs-1, summed into acc.
+RESTART = 64
 
-    Inner loops run over joints or windows (contiguous, no branches), so the compiler vectorises them.
+
+def spectral_tables(w: int, c: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Constants of the sliding DFT for window W and c low bins.
+
+    Returns ``hann`` (W,) (np.hanning); ``fre``/``fim`` (F, W + 3): real and imaginary parts of
+    [e^{-iωn} for n < W, e^{iω}, e^{-iω(W-1)}, G = Σ_n e^{-iωn}] per kept frequency (the bins'
+    frequencies, then 2θ);
+    ``bins`` int64 (n_bins, 3) = indices of ω_k, ω_k - θ, ω_k + θ (-1: the conjugate of ω_k - θ),
+    Nyquist last; ``dft_h`` complex (n_bins,): the window's own DFT at those bins.
     """
+    hann = np.hanning(w)
+    ks = list(range(c)) + ([w // 2] if w % 2 == 0 else [])
+    theta = 2.0 * np.pi / (w - 1)
+    n = np.arange(w)
+    omegas: list[float] = []
+    bins = []
+    for k in ks:
+        om = 2.0 * np.pi * k / w
+        edge = k == 0 or 2 * k == w
+        bins.append([len(omegas), len(omegas) + 1, -1 if edge else len(omegas) + 2])
+        omegas += [om, om - theta] + ([] if edge else [om + theta])
+    omegas.append(2.0 * theta)
+    om = np.asarray(omegas)[:, None]
+    table = np.hstack((np.exp(-1j * om * n), np.exp(1j * om), np.exp(-1j * om * (w - 1)),
+                       np.exp(-1j * om * n).sum(axis=1, keepdims=True)))
+    dft_h = np.array([np.sum(hann * np.exp(-2j * np.pi * k * n / w)) for k in ks], dtype=np.complex128)
+    return (hann, np.ascontiguousarray(table.real), np.ascontiguousarray(table.imag),
+            np.array(bins, dtype=np.int64), dft_h)
+
+
+@njit(cache=True, nogil=True, error_model="numpy", fastmath={"contract"})
+def spectral_stream(ext: np.ndarray, s0: int, cs: int, acc: np.ndarray, hann: np.ndarray, fre: np.ndarray,
+                    fim: np.ndarray, bins: np.ndarray, dft_h: np.ndarray, sums: np.ndarray, ref: np.ndarray,
+                    state: np.ndarray) -> None:
+    """Scores of the ``cs`` windows starting at ext rows s0 .. s0+cs-1, summed into acc[6:9]
+    (``monitors_jit`` slots ser_sum, hf_sum, ser_n); ``ext`` holds the row s0 - 1 too when s0 >= 1.
+
+    State, updated in place: ``sums`` (2, F, dp) re/im sliding sums (dp = D padded to a multiple
+    of 8: the inner loops run over it, contiguous and branch-free, so the compiler vectorises them);
+    ``ref`` (2, dp) = the reference r and the window's total variation; ``state`` int64 = (slides
+    since the last restart, 1 if the sums describe the window starting at row s0 - 1 else 0).
+    """
+    w = hann.shape[0]
     d = ext.shape[1]
-    nb = cs + w - 1
-    n_bins = dft_h.shape[0]
-    n_f = 3 * n_bins
+    dp = sums.shape[2]
+    n_f = fre.shape[0]
+    n_bins = bins.shape[0]
     has_nyq = w % 2 == 0
     n_low = n_bins - 1 if has_nyq else n_bins        # the Nyquist bin, when there is one, is last
+    f2t = n_f - 1                                    # the sum at 2θ
     h_sq = 0.0
     for n in range(w):
         h_sq += hann[n] * hann[n]
-    ref = ext[s0].copy()
-    x = np.empty((nb, d))
-    xt = np.empty((d, nb))
-    for q in range(nb):
-        for j in range(d):
-            v = ext[s0 + q, j] - ref[j]
-            x[q, j] = v
-            xt[j, q] = v
-    # window means and total variations: differences of running sums over the block
-    mean = np.empty((d, cs))
-    tvw = np.empty((d, cs))
-    for j in range(d):
-        cx = 0.0
-        ctv = 0.0
-        for q in range(w):
-            cx += xt[j, q]
-            if q >= 1:
-                ctv += abs(ext[s0 + q, j] - ext[s0 + q - 1, j])
-        pre_x = 0.0
-        pre_tv = 0.0
-        mean[j, 0], tvw[j, 0] = cx / w, ctv
-        for t in range(1, cs):
-            pre_x += xt[j, t - 1]
-            cx += xt[j, t + w - 1]
-            pre_tv += abs(ext[s0 + t, j] - ext[s0 + t - 1, j])
-            ctv += abs(ext[s0 + t + w - 1, j] - ext[s0 + t + w - 2, j])
-            mean[j, t] = (cx - pre_x) / w
-            tvw[j, t] = ctv - pre_tv
-    # E_c = Σ (h (x - mean))² and B = Σ h² (x - mean) directly (a still joint gives exactly 0), per joint
-    # over all windows at once
-    ec = np.zeros((d, cs))
-    bw = np.zeros((d, cs))
-    for j in range(d):
-        for n in range(w):
-            hn = hann[n]
-            for t in range(cs):
-                hu = hn * (xt[j, t + n] - mean[j, t])
-                ec[j, t] += hu * hu
-                bw[j, t] += hn * hu
-    fre = np.empty((n_f, w + 2))
-    fim = np.empty((n_f, w + 2))
-    for f in range(n_f):
-        for n in range(w + 2):
-            fre[f, n] = freq[f % 3, f // 3, n].real
-            fim[f, n] = freq[f % 3, f // 3, n].imag
-    sr = np.zeros((n_f, d))
-    si = np.zeros((n_f, d))
-    lc = np.empty(d)
-    lp = np.empty(d)
-    tot_p = np.empty(d)
-    tot_c = np.empty(d)
-    mt = np.empty(d)
+    sr, si = sums[0], sums[1]
+    rb, tvs = ref[0], ref[1]
+    # per window and joint, from the sliding sums: low-bin energies, the edge-bin terms of both
+    # Parseval totals, the mean, B and the total variation
+    lp = np.empty((cs, dp))
+    lc = np.empty((cs, dp))
+    tp = np.empty((cs, dp))
+    tc = np.empty((cs, dp))
+    y0 = np.empty((cs, dp))
+    m_abs = np.empty((cs, dp))
+    m_ref = np.empty((cs, dp))            # the reference r of each window, and its mean - r
+    m_rel = np.empty((cs, dp))
+    bh = np.empty((cs, dp))
+    tv = np.empty((cs, dp))
+    yr = np.zeros(dp)                    # padded joints stay 0 throughout
+    yi = np.zeros(dp)
+    mr = np.zeros(dp)
+    count, valid = state[0], state[1]
     for t in range(cs):
-        if t % _RESTART == 0:     # sliding sums from the window itself
-            for f in range(n_f):
+        s = s0 + t
+        if valid == 0 or count >= RESTART:   # from the window itself, relative to its first sample
+            for j in range(d):
+                rb[j] = ext[s, j]
+            sr[:, :] = 0.0
+            si[:, :] = 0.0
+            tvs[:] = 0.0
+            for n in range(w):
                 for j in range(d):
-                    sr[f, j] = 0.0
-                    si[f, j] = 0.0
-                for n in range(w):
+                    if n >= 1:
+                        tvs[j] += abs(ext[s + n, j] - ext[s + n - 1, j])
+                    mr[j] = ext[s + n, j] - rb[j]
+                for f in range(n_f):
                     cr, ci = fre[f, n], fim[f, n]
-                    for j in range(d):
-                        sr[f, j] += x[t + n, j] * cr
-                        si[f, j] += x[t + n, j] * ci
-        else:                     # X(s+1) = e^{iω} (X(s) - x_s) + x_{s+W} e^{-iω(W-1)}
+                    for j in range(dp):
+                        sr[f, j] += mr[j] * cr
+                        si[f, j] += mr[j] * ci
+            count, valid = 0, 1
+        else:                                # X(s+1) = e^{iω} (X(s) - x_s) + x_{s+W} e^{-iω(W-1)}
+            for j in range(d):
+                tvs[j] += abs(ext[s + w - 1, j] - ext[s + w - 2, j]) - abs(ext[s, j] - ext[s - 1, j])
+                yr[j] = ext[s - 1, j] - rb[j]    # leaving
+                yi[j] = ext[s + w - 1, j] - rb[j]  # entering
             for f in range(n_f):
                 cr, ci, gr, gi = fre[f, w], fim[f, w], fre[f, w + 1], fim[f, w + 1]
-                for j in range(d):
-                    a = sr[f, j] - x[t - 1, j]
+                for j in range(dp):
+                    a = sr[f, j] - yr[j]
                     b = si[f, j]
-                    xin = x[t + w - 1, j]
-                    sr[f, j] = cr * a - ci * b + xin * gr
-                    si[f, j] = ci * a + cr * b + xin * gi
-        for j in range(d):
-            mt[j] = mean[j, t]
+                    sr[f, j] = cr * a - ci * b + yi[j] * gr
+                    si[f, j] = ci * a + cr * b + yi[j] * gi
+            count += 1
+        # re-reference to the window's mean: X(x - r') = X(x - r) - (r' - r) G, so the sums stay at the
+        # scale of the window's own spread (no cancellation when the centred spectrum is small)
+        for j in range(dp):
+            r_new = rb[j] + sr[0, j] / w
+            mr[j] = r_new - rb[j]                 # the change actually made (exact): the sums follow it
+            rb[j] = r_new
+        for f in range(n_f):
+            g_r, g_i = fre[f, w + 2], fim[f, w + 2]
+            for j in range(dp):
+                sr[f, j] -= mr[j] * g_r
+                si[f, j] -= mr[j] * g_i
+        for j in range(dp):
+            mr[j] = sr[0, j] / w                  # window mean - r: ~0 after re-referencing
+            m_abs[t, j] = mr[j] + rb[j]
+            m_ref[t, j] = rb[j]
+            m_rel[t, j] = mr[j]
+            tv[t, j] = tvs[j]
+            # Σ h² (x - mean) = 3/8 X(0) - Re X(θ)/2 + Re X(2θ)/8 (relative to r; X(θ) = conj X(-θ)) - (mean - r) Σh²
+            bh[t, j] = 0.375 * sr[0, j] - 0.5 * sr[1, j] + 0.125 * sr[f2t, j] - mr[j] * h_sq
         for b in range(n_bins):
+            f0, f1, f2 = bins[b, 0], bins[b, 1], bins[b, 2]
+            if f2 >= 0:                          # Y_k (of x - r) = X(ω_k)/2 - X(ω_k - θ)/4 - X(ω_k + θ)/4
+                for j in range(dp):
+                    yr[j] = 0.5 * sr[f0, j] - 0.25 * sr[f1, j] - 0.25 * sr[f2, j]
+                    yi[j] = 0.5 * si[f0, j] - 0.25 * si[f1, j] - 0.25 * si[f2, j]
+            else:                                # X(ω_k + θ) = conj X(ω_k - θ) at k = 0 and W/2
+                for j in range(dp):
+                    yr[j] = 0.5 * sr[f0, j] - 0.5 * sr[f1, j]
+                    yi[j] = 0.5 * si[f0, j]
             hr, hi = dft_h[b].real, dft_h[b].imag
-            f = 3 * b
-            for j in range(d):
-                yr = 0.5 * sr[f, j] - 0.25 * sr[f + 1, j] - 0.25 * sr[f + 2, j]   # Y_k of x - ref
-                yi = 0.5 * si[f, j] - 0.25 * si[f + 1, j] - 0.25 * si[f + 2, j]
-                pr = yr + ref[j] * hr                                              # absolute (paper)
-                pi_ = yi + ref[j] * hi
-                cr_ = yr - mt[j] * hr                                              # centred
-                ci_ = yi - mt[j] * hi
+            for j in range(dp):
+                pr = yr[j] + rb[j] * hr          # Y_k of x (paper)
+                pi_ = yi[j] + rb[j] * hi
+                cr_ = yr[j] - mr[j] * hr         # Y_k of x - mean (corrected)
+                ci_ = yi[j] - mr[j] * hi
                 ep = pr * pr + pi_ * pi_
                 enc = cr_ * cr_ + ci_ * ci_
                 if b == 0:
-                    m_abs = mt[j] + ref[j]
-                    e_p = ec[j, t] + 2.0 * m_abs * bw[j, t] + m_abs * m_abs * h_sq
-                    lp[j] = ep
-                    lc[j] = 0.0
-                    tot_p[j] = w * e_p + ep                  # Parseval: W Σ(hx)² + E_0 (+ E_{W/2})
-                    tot_c[j] = w * ec[j, t] - enc            # W E_c - |Y^c_0|² (+ |Y^c_{W/2}|²)
+                    lp[t, j] = ep
+                    lc[t, j] = 0.0
+                    tp[t, j] = ep                # + W Σ(hx)² below (+ E_{W/2})
+                    tc[t, j] = 0.0               # W Σ(h(x - mean) - Y^c_0/W)² below (+ |Y^c_{W/2}|²)
+                    y0[t, j] = cr_               # Y^c_0 (real)
                 elif b < n_low:
-                    lp[j] += ep
-                    lc[j] += enc
+                    lp[t, j] += ep
+                    lc[t, j] += enc
                 else:
-                    tot_p[j] += ep
-                    tot_c[j] += enc
+                    tp[t, j] += ep
+                    tc[t, j] += enc
+    state[0], state[1] = count, valid
+    # E' = Σ (h (x - mean) - Y^c_0 / W)², directly, per joint over all windows at once: a sum of squares
+    # (a still joint gives exactly 0, as the FFT does) whose W-fold is Σ_{all k} |Y^c_k|² - |Y^c_0|², so
+    # the corrected total needs no subtraction (an error ε in Y^c_0 costs only ε²/W).
+    # x - mean as (x - r) - (mean - r): x - r is exact for x near r (Sterbenz), and mean - r is small, so
+    # this is far more precise than x - mean in absolute units (whose rounding is ulp(|x|)).
+    ec = np.zeros((d, cs))
+    xj = np.empty(cs + w - 1)
+    rj = np.empty(cs)
+    mj = np.empty(cs)
+    cj = np.empty(cs)
+    for j in range(d):
+        for q in range(cs + w - 1):
+            xj[q] = ext[s0 + q, j]
+        for t in range(cs):
+            rj[t] = m_ref[t, j]
+            mj[t] = m_rel[t, j]
+            cj[t] = y0[t, j] / w
+        for n in range(w):
+            hn = hann[n]
+            for t in range(cs):
+                z = hn * ((xj[t + n] - rj[t]) - mj[t]) - cj[t]
+                ec[j, t] += z * z
+    for t in range(cs):
         low_p = 0.0
-        tp = 0.0
+        tot_p = 0.0
         frac = 0.0
         n_mov = 0
         for j in range(d):
-            low_p += lp[j]
-            tp += tot_p[j] / 2.0
-            total_c = tot_c[j] / 2.0
-            tv = tvw[j, t]
-            if tv > _STILL_REL * max(1.0, abs(mt[j] + ref[j])) and total_c > _ENERGY_REL * tv * tv:
-                frac += (total_c - lc[j]) / total_c
+            ma = m_abs[t, j]
+            e_c = ec[j, t] + y0[t, j] * y0[t, j] / w                   # Σ (h (x - mean))²
+            e_p = e_c + 2.0 * ma * bh[t, j] + ma * ma * h_sq           # Σ (h x)²
+            low_p += lp[t, j]
+            tot_p += (w * e_p + tp[t, j]) / 2.0                        # Parseval, one-sided
+            total_c = (w * ec[j, t] + tc[t, j]) / 2.0                  # Σ_{k>=1} |Y^c_k|²
+            tvj = tv[t, j]
+            if tvj > _STILL_REL * max(1.0, abs(ma)) and total_c > _ENERGY_REL * tvj * tvj:
+                frac += (total_c - lc[t, j]) / total_c
                 n_mov += 1
-        acc[6] += low_p / (tp + _SER_EPS)
+        acc[6] += low_p / (tot_p + _SER_EPS)
         acc[7] += frac / n_mov if n_mov > 0 else 0.0
         acc[8] += 1.0
 
 
 def warm() -> None:
     """Compile (or load from numba's cache) and run the kernel once on the production signature."""
-    hann, freq, dft_h = spectral_tables(8, 2)
+    tables = spectral_tables(8, 2)
     ext = np.cumsum(np.ones((12, 2)), axis=0)
     acc = np.zeros(14)
     acc[4] = np.inf
-    monitors_kernel(ext, 0, 0, np.array([1.0, 0.0, 100.0]), np.array([10, 5, 8, 0], dtype=np.int64), np.ones(2),
-                    np.ones(2), acc, np.zeros(1, dtype=np.int64), np.zeros(2), hann, freq, dft_h)
+    sums, ref, sstate = np.zeros((2, tables[1].shape[0], 8)), np.zeros((2, 8)), np.zeros(2, dtype=np.int64)
+    for lo, hi, m, n0 in ((0, 9, 0, 0), (1, 12, 8, 9)):  # a first chunk, then one that slides on from it
+        monitors_kernel(ext[lo:hi].copy(), m, n0, np.array([1.0, 0.0, 100.0]),
+                        np.array([10, 5, 8, 0], dtype=np.int64), np.ones(2), np.ones(2), acc,
+                        np.zeros(1, dtype=np.int64), np.zeros(2), *tables, sums, ref, sstate)

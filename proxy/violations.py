@@ -92,7 +92,8 @@ class ViolationTable(Sequence[Violation]):
     read-only ``Sequence[Violation]``: ``len``, iteration, ``t[i]`` (a :class:`Violation`, built on
     demand), ``t[a:b]`` (a table), and ``==`` against any sequence of records (a list included).
     Records become dicts only at the edges (:meth:`to_dicts`: the same dicts as ``Violation.to_dict``).
-    ``kind`` holds codes into ``KINDS``.
+    Columns are int64 (step, chunk, index, joint, kind: codes into ``KINDS``) or float64 (value, limit,
+    magnitude).
     """
 
     __slots__ = ("chunk", "index", "joint", "kind", "limit", "magnitude", "step", "value")
@@ -112,7 +113,7 @@ class ViolationTable(Sequence[Violation]):
         """Records of one chunk: ``step = step_start + index``; (n,) int / float columns."""
         index = np.asarray(index, dtype=np.int64)
         return cls(index + step_start, np.full(index.size, chunk, dtype=np.int64), index,
-                   np.asarray(joint, dtype=np.int64), np.asarray(kind, dtype=np.int8),
+                   np.asarray(joint, dtype=np.int64), np.asarray(kind, dtype=np.int64),
                    np.asarray(value, dtype=np.float64), np.asarray(limit, dtype=np.float64),
                    np.asarray(magnitude, dtype=np.float64))
 
@@ -124,7 +125,7 @@ class ViolationTable(Sequence[Violation]):
         cols = list(zip(*((v.step, v.chunk, v.index, v.joint, KIND_ORDER[v.kind], v.value, v.limit, v.magnitude)
                           for v in recs), strict=True))
         ints = [np.asarray(c, dtype=np.int64) for c in cols[:4]]
-        return cls(*ints, np.asarray(cols[4], dtype=np.int8), *(np.asarray(c, dtype=np.float64) for c in cols[5:]))
+        return cls(*ints, np.asarray(cols[4], dtype=np.int64), *(np.asarray(c, dtype=np.float64) for c in cols[5:]))
 
     def __len__(self) -> int:
         return int(self.index.shape[0])
@@ -190,8 +191,8 @@ class ViolationTable(Sequence[Violation]):
 _FIELDS = ("step", "chunk", "index", "joint", "kind", "value", "limit", "magnitude")
 _FLOAT_FIELDS = frozenset({"value", "limit", "magnitude"})
 _I0, _F0 = np.zeros(0, dtype=np.int64), np.zeros(0)
-_EMPTY = ViolationTable(_I0, _I0, _I0, _I0, np.zeros(0, dtype=np.int8), _F0, _F0, _F0)
-for _a in (_I0, _F0, _EMPTY.kind):
+_EMPTY = ViolationTable(_I0, _I0, _I0, _I0, _I0, _F0, _F0, _F0)
+for _a in (_I0, _F0):
     _a.setflags(write=False)
 
 

@@ -5,9 +5,13 @@ connections share one interpreter and, for pure-Python work, one core (the GIL).
 expert plans with ~10^5 pymunk steps per plan: with two robots connected, one core plans for both
 and the other idles. ``ProcessPolicyPool(n)`` starts ``n`` worker processes; ``pool.factory(build)``
 is a PolicySource factory (``sim_server/routes.py``) whose policies live in the worker with the
-fewest open connections. Each returned ``RemotePolicy`` is ChunkPolicy-compatible (``metadata``,
-``reset``, ``infer``) plus ``close`` (the server calls it when the connection ends). Calls into one
-worker are serialised (one pipe); calls into different workers run in parallel.
+fewest policies in use. Each returned ``RemotePolicy`` is ChunkPolicy-compatible (``metadata``,
+``reset``, ``infer``) plus ``close`` (the server calls it when the connection ends). It is placed
+lazily, at its first ``reset`` or ``infer``: the instance a route builds at start-up for its
+metadata (and keeps for its first connection) must not pin a worker it may never use, or two busy
+robots could share a worker while the other idles. The metadata comes from one instance built per
+``build`` and freed at once. Calls into one worker are serialised (one pipe); calls into different
+workers run in parallel.
 
 Exceptions keep their meaning across the pipe: ``PolicyDisconnect`` (with ``abort``),
 ``PolicyInputError`` and ``ValueError`` are raised again in the server; anything else becomes a
@@ -98,27 +102,39 @@ class _Worker:
 
 
 class RemotePolicy:
-    """A ChunkPolicy living in a worker process (see the module docstring)."""
+    """A ChunkPolicy living in a worker process, placed at its first call (see the module docstring)."""
 
-    def __init__(self, pool: ProcessPolicyPool, worker: _Worker, pid: int, metadata: dict) -> None:
-        self._pool, self._worker, self._pid = pool, worker, pid
+    def __init__(self, pool: ProcessPolicyPool, build: Callable[[], ChunkPolicy], metadata: dict) -> None:
+        self._pool, self._build = pool, build
         self.metadata = metadata
+        self._worker: _Worker | None = None
+        self._pid = 0
         self._closed = False
 
+    def _bound(self) -> _Worker:
+        if self._worker is None:
+            if self._closed:
+                raise RuntimeError("policy is closed")
+            self._worker, self._pid, _ = self._pool._place(self._build)
+        return self._worker
+
     def reset(self, seed: int | None = None) -> None:
-        self._worker.call("reset", self._pid, seed)
+        self._bound().call("reset", self._pid, seed)
 
     def infer(self, obs: dict) -> np.ndarray:
-        return self._worker.call("infer", self._pid, obs)
+        return self._bound().call("infer", self._pid, obs)
 
     def close(self) -> None:
-        """Free the policy in its worker (idempotent)."""
+        """Free the policy in its worker (idempotent; nothing to free if it was never used)."""
         if self._closed:
             return
         self._closed = True
-        self._pool._release(self._worker)
+        worker, self._worker = self._worker, None
+        if worker is None:
+            return
+        self._pool._release(worker)
         try:
-            self._worker.call("close", self._pid)
+            worker.call("close", self._pid)
         except RuntimeError:
             pass  # a dead worker holds nothing any more
 
@@ -134,13 +150,14 @@ class ProcessPolicyPool:
         self._workers = [_Worker(ctx, i) for i in range(processes)]
         self._ids = itertools.count(1)
         self._lock = threading.Lock()
+        self._metadata: dict[int, tuple[Callable[[], ChunkPolicy], dict]] = {}  # id(build) -> (build, metadata)
 
     def _release(self, worker: _Worker) -> None:
         with self._lock:
             worker.open = max(0, worker.open - 1)
 
-    def new_policy(self, build: Callable[[], ChunkPolicy]) -> RemotePolicy:
-        """Build a policy with ``build()`` in the least-busy worker."""
+    def _place(self, build: Callable[[], ChunkPolicy]) -> tuple[_Worker, int, dict]:
+        """Build ``build()`` in the worker with the fewest policies in use: (worker, policy id, metadata)."""
         with self._lock:
             worker = min(self._workers, key=lambda w: w.open)
             worker.open += 1
@@ -150,11 +167,28 @@ class ProcessPolicyPool:
         except BaseException:
             self._release(worker)
             raise
-        return RemotePolicy(self, worker, pid, metadata)
+        return worker, pid, metadata
+
+    def metadata_of(self, build: Callable[[], ChunkPolicy]) -> dict:
+        """The metadata of ``build()``'s policies: one instance is built (in a worker) and freed at once."""
+        cached = self._metadata.get(id(build))
+        if cached is not None:
+            return cached[1]
+        worker, pid, metadata = self._place(build)
+        self._release(worker)
+        worker.call("close", pid)
+        self._metadata[id(build)] = (build, metadata)  # keeps `build` alive, so its id stays unique
+        return metadata
+
+    def new_policy(self, build: Callable[[], ChunkPolicy]) -> RemotePolicy:
+        """A policy of ``build()``, built now in the least-busy worker (raises what building raises)."""
+        policy = RemotePolicy(self, build, self.metadata_of(build))
+        policy._bound()
+        return policy
 
     def factory(self, build: Callable[[], ChunkPolicy]) -> Callable[[], RemotePolicy]:
-        """A zero-argument PolicySource factory: every call builds a fresh policy in a worker."""
-        return lambda: self.new_policy(build)
+        """A zero-argument PolicySource factory: a fresh policy per call, placed at its first use."""
+        return lambda: RemotePolicy(self, build, self.metadata_of(build))
 
     def close(self, timeout_s: float = 5.0) -> None:
         """Stop every worker (idempotent)."""

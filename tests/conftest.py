@@ -51,6 +51,7 @@ SLOW_TESTS: frozenset[tuple[str, str]] = frozenset(
         # 2-3 s: pip builds a wheel
         ("test_packaging.py", "test_built_wheel_contains_every_package_and_the_paper_data"),
         ("test_dashboard.py", "test_robot_observation_frames_state_and_the_session_panel"),  # 3-8 s: sink + ranking
+        ("test_demo.py", "test_heat_map_has_a_row_per_source"),  # ~2 s: imports matplotlib
         ("test_dashboard.py", "test_unreachable_viewer_never_blocks"),  # 12 s: waits out connect timeouts
         ("test_dashboard.py", "test_slow_viewer_never_slows_publishing"),  # 1-3 s per isolation mode
         ("test_stats.py", "test_bootstrap_ci_seeded_and_consistent_with_a_loop"),  # 2.4 s: a Python-loop reference

@@ -13,6 +13,7 @@ minus its median round trip in a quiet window of the same run.
 from __future__ import annotations
 
 import asyncio
+import http
 import socket
 import threading
 import time
@@ -301,9 +302,12 @@ class ScriptedUpstream:
     async def _main(self) -> None:
         self._loop = asyncio.get_running_loop()
         self._stop = asyncio.Event()
-        async def process_request(connection: ServerConnection, request: Any) -> None:
+        async def process_request(connection: ServerConnection, request: Any) -> Any:
             while self.hang_handshakes(request.path):
                 await asyncio.sleep(0.05)
+            if request.path == "/healthz":  # as openpi's server answers it (the proxy's /readyz asks)
+                return connection.respond(http.HTTPStatus.OK, "OK\n")
+            return None
 
         async with serve(self._handler, "127.0.0.1", self.port, compression=None, max_size=None,
                          process_request=process_request) as server:

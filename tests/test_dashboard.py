@@ -482,3 +482,7 @@ def test_panel_states_the_alarm_guarantee_and_stored_recommendations() -> None:
     assert "quiet, no alarm" in text
     monitor_only = markdown(SessionPanel("s2"), None)
     assert "monitor-only" in monitor_only
+    from safecontract.dashboard import panel
+    from safecontract.proxy import select
+
+    assert panel.MIN_PER_CLASS == select.MIN_PER_CLASS

@@ -53,7 +53,8 @@ def test_given_sources_win(tmp_path: Path) -> None:
     _checkpoint(tmp_path / "pusht" / "b")
     src = resolve_sources("pusht", ["pusht-expert+stall", "ws://127.0.0.1:1"], root=tmp_path)
     assert src.kind == GIVEN and src.specs == ("pusht-expert+stall", "ws://127.0.0.1:1")
-    assert src.descriptions == {"pusht-expert+stall": "synthetic fault profile", "ws://127.0.0.1:1": "your policy server"}
+    assert src.descriptions == {"pusht-expert+stall": "synthetic fault profile",
+                                "ws://127.0.0.1:1": "your policy server"}
 
 
 @pytest.mark.parametrize("spec", [s for profiles in TASK_PROFILES.values() for s in profiles])
@@ -132,6 +133,13 @@ def test_the_summary_prints_readings_the_length_check_and_trust_numbers() -> Non
     trust = "\n".join(trust_lines(_results(noise, None)))
     assert "5/1,000 (0.50%)" in trust and "1/10 [0.02, 0.40]" in trust and "9/10 [0.60, 0.98]" in trust
     assert "from 50 held-out demonstration episodes" in trust
+    with_nominal = _results(noise, None)
+    with_nominal["nominal"] = {"spec": "pusht-expert", "summary": {"episodes": 10, "successes": 10, "violations": {}},
+                               "trust": {"executed_steps": 1200, "steps_modified": 0, "steps_modified_fraction": 0.0,
+                                         "false_alarms_on_successes": {"k": 0, "n": 10, "wilson_ci95": [0.0, 0.28]},
+                                         "detection_on_failures": {"k": 0, "n": 0}, "lead_time_steps": {}}}
+    text = format_demo_summary(with_nominal, format_ranking_table)
+    assert "pusht-expert (nominal)" in text and "0/1,200 (0.00%)" in text and "0/10 [0.00, 0.28]" in text
 
 
 def test_heat_map_has_a_row_per_source(tmp_path: Path) -> None:

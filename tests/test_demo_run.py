@@ -30,19 +30,22 @@ def test_demo_records_what_each_robot_saw(tmp_path: Path) -> None:
     from safecontract.lab.demo_sources import TASK_PROFILES
 
     out = tmp_path / "demo"
-    summary = _demo(out, "--episodes", "2")
+    summary = _demo(out, "--episodes", "2", "--nominal-episodes", "2")
     assert summary["sources"]["kind"] == "synthetic"
     assert list(summary["profiles"]) == list(TASK_PROFILES["pusht"])
     for entry in summary["profiles"].values():
         assert entry["summary"]["episodes"] == 2 and entry["summary"]["errors"] == 0
         assert "need at least 5" in entry["selection_error"]  # 2 episodes cannot be ranked, and it says so
         assert entry["trust"]["executed_steps"] > 0
+    nominal = summary["nominal"]  # the expert alone: the trust numbers' reference row
+    assert nominal["spec"] == "pusht-expert" and nominal["summary"]["episodes"] == 2
+    assert nominal["trust"]["steps_modified"] == 0  # clip never touches the nominal expert's actions
     assert (out / "fig_auroc_heatmap.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert set(summary["timings"]) >= {"services_start_s", "calibration_s", "episodes_and_ranking_s"}
 
     rec = read_recording(out / "rerun.rrd")
     sessions = {e.split("/")[2] for e in rec if e.startswith("/sessions/")}
-    assert len(sessions) == 4  # one proxy session per episode
+    assert len(sessions) == 6  # one proxy session per episode (2 nominal + 2 x 2)
     for sid in sessions:
         root = f"/sessions/{sid}"
         frames = rec[f"{root}/camera/observation.image"]
@@ -53,7 +56,7 @@ def test_demo_records_what_each_robot_saw(tmp_path: Path) -> None:
         assert len(actions) > len(frames)  # frames are sampled; the actions are every step
         panel = rec[f"{root}/panel"].texts[-1]
         assert "`pusht-demo`" in panel and "mode `clip`" in panel and "**Alarm state" in panel
-        assert "source `/pusht-expert+" in panel
+        assert "source `/pusht-expert" in panel
 
 
 def test_demo_uses_learned_checkpoints_when_present(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
@@ -66,7 +69,7 @@ def test_demo_uses_learned_checkpoints_when_present(tmp_path: Path, monkeypatch:
     monkeypatch.setenv("SAFECONTRACT_CHECKPOINTS", str(root))
     out = tmp_path / "learned"
     rc = cli_main(["demo", "--out", str(out), "--cache-dir", str(tmp_path / "cache"), "--demos", "4",
-                   "--episodes", "1", "--workers", "1", "--rerun", "off"])
+                   "--episodes", "1", "--nominal-episodes", "0", "--workers", "1", "--rerun", "off"])
     assert rc == 0
     printed = capsys.readouterr().out
     assert "sources: 2 learned policies (LeRobot checkpoints found on disk)" in printed

@@ -345,11 +345,12 @@ def test_worker_policies_serve_the_same_chunks_and_spread_over_processes(pool) -
     local.reset(7)
     want = [local.infer({}) for _ in range(3)]
     with PolicyServerThread(pool.factory(build)) as srv:
+        # The route's start-up instance (its metadata) pins no worker until a connection uses it.
+        assert [w.open for w in pool._workers] == [0, 0]
         a, b = _client(srv), _client(srv)
         got = [a.infer({"reset": True, "seed": 7} if i == 0 else {})["actions"] for i in range(3)]
         b.infer({"reset": True, "seed": 7})
-        # The start-up probe went to one worker and the first connection took it; the second
-        # connection's policy lives in the other worker (fewest open connections first).
+        # Each policy is placed at its first call, in the worker with the fewest policies in use.
         assert sorted(w.open for w in pool._workers) == [1, 1]
         a._ws.close()
         b._ws.close()

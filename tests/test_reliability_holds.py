@@ -69,7 +69,8 @@ def proxy() -> Iterator[ProxyProcess]:
         proc = ProxyProcess.spawn(
             ["--upstream", upstream.url, "--contract", str(Path(tmp) / "box.json"), "--db", str(Path(tmp) / "db"),
              "--upstream-timeout", str(DEADLINE_S), "--upstream-connect-timeout", str(CONNECT_S),
-             "--log-level", "error"],
+             # the first-chunk test times out on a connection's first answer: same deadline (issue 13)
+             "--first-upstream-timeout", str(DEADLINE_S), "--log-level", "error"],
             env={"SAFECONTRACT_TOKEN": TOKEN}, log_path=str(Path(tmp) / "proxy.log"))
         try:
             yield proc

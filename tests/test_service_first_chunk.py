@@ -39,7 +39,7 @@ def running(upstream: UpstreamServer, tmp_path: Path, contract: Contract) -> Ite
     cfile = tmp_path / "offset.json"
     contract.to_json(cfile)
     cfg = ProxyConfig(upstream=upstream.url, port=0, contract=str(cfile), db_path=tmp_path / "proxy.db",
-                      upstream_timeout=0.2, log_level="warning")
+                      upstream_timeout=0.2, first_upstream_timeout=0.2, log_level="warning")
     with ProxyServer(cfg) as srv:
         yield srv
 

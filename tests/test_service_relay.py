@@ -46,13 +46,16 @@ def running(
     if contract is not None:
         cfile = tmp_path / f"{contract.name}.json"
         contract.to_json(cfile)
+    deadline = overrides.pop("upstream_timeout", 2.0)
     cfg = ProxyConfig(
         upstream=upstream.url,
         port=0,
         contract=str(cfile) if cfile else None,
         token=TOKEN,
         db_path=tmp_path / "proxy.db",
-        upstream_timeout=overrides.pop("upstream_timeout", 2.0),
+        upstream_timeout=deadline,
+        # These tests time out on any request, the first too: the warm-up deadline follows (issue 13).
+        first_upstream_timeout=overrides.pop("first_upstream_timeout", deadline),
         log_level="warning",
         **overrides,
     )
@@ -105,7 +108,9 @@ def test_compliant_chunks_pass_unchanged_and_observations_are_forwarded_verbatim
             np.testing.assert_array_equal(out["safety"]["raw_actions"], expected)
             assert out["safety"]["n_violations"] == 0 and out["safety"]["held"] is False
             assert out["safety"]["chunk"] == i
-            assert set(out["proxy_timing"]) == {"upstream_ms", "guard_ms", "total_ms"}
+            # added_ms, and from the second request on the previous one's whole time (issue 13)
+            prev = set() if i == 0 else {"prev_total_ms", "prev_added_ms"}
+            assert set(out["proxy_timing"]) == {"upstream_ms", "guard_ms", "total_ms", "added_ms"} | prev
             assert out["proxy_timing"]["total_ms"] >= out["proxy_timing"]["upstream_ms"] > 0
             assert "infer_ms" in out["server_timing"] and out["policy_timing"] == {"infer_ms": 0.5}
         # Byte for byte what openpi-client sent.
@@ -460,7 +465,8 @@ def test_robot_token_required_when_configured(upstream, tmp_path) -> None:
 def test_unreachable_upstream_refuses_the_robot_with_503(tmp_path) -> None:
     up = UpstreamServer(horizon=H, dim=D).start()
     up.stop()  # a port that nothing listens on any more
-    with running(up, tmp_path, contract=box_contract(), upstream_connect_timeout=1.0) as srv:
+    # upstream_wait=0: refuse at once (the default waits for a late upstream, issue 13)
+    with running(up, tmp_path, contract=box_contract(), upstream_connect_timeout=1.0, upstream_wait=0) as srv:
         with pytest.raises(websockets.exceptions.InvalidStatus) as err:
             robot(srv)
         assert err.value.response.status_code == 503
@@ -557,7 +563,8 @@ def test_stored_calibrated_contract_runs_every_monitor_and_feeds_subscribers(ups
     assert first["raw"].shape == (H, D) and first["enforced"].shape == (H, D) and first["report"]["chunk"] == 0
     assert len(first["report"]["p_values"]) == 5 and all(0 < p <= 1 for p in first["report"]["p_values"])  # K = 5
     assert first["report"]["monitors"] and first["report"]["observed_through_chunk"] == 0
-    assert set(first["proxy_timing"]) == {"upstream_ms", "guard_ms", "total_ms", "observe_ms"}
+    # added_ms: issue 13
+    assert set(first["proxy_timing"]) == {"upstream_ms", "guard_ms", "total_ms", "added_ms", "observe_ms"}
     assert first["fault"] is None
     end = next(e for e in events if e.kind == "session_end").payload
     assert end["chunks"] == 4 and end["faulted"] is False

@@ -86,8 +86,11 @@ def _start_stack(cfg: ExperimentConfig, group: list[str], out: Path, db: Path, t
 
 
 def _policy_args(cfg: ExperimentConfig) -> tuple[str, ...]:
-    """Extra policy-server options: fault state must carry from the step the robot really executed last."""
-    return ("--executed-steps", str(cfg.exec_steps)) if cfg.exec_steps else ()
+    """Extra policy-server options: fault state must carry from the step the robot really executed last,
+    and with several workers the policies live in as many processes (the scripted experts plan in
+    Python: in the server's threads two robots would share one core)."""
+    args = ("--executed-steps", str(cfg.exec_steps)) if cfg.exec_steps else ()
+    return args + (("--processes", str(cfg.workers)) if cfg.workers > 1 else ())
 
 
 def _expected_names(stack: Any, group: list[str]) -> dict[str, str | None]:

@@ -54,6 +54,11 @@ def create_app(config: ProxyConfig, *, plugins: Sequence[Plugin] = ()) -> FastAP
     service = ProxyService(config)
     _warn_about_config(config, service.contracts)
     openpi = OpenpiWebsocketTransport(service.gateway, limits=config.wire_limits())
+    openvla = None
+    if service.openvla_gateway is not None:
+        from safecontract.proxy.service.transports.openvla_rest import OpenvlaRestTransport
+
+        openvla = OpenvlaRestTransport(service.openvla_gateway, max_body_bytes=config.max_frame_bytes)
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
@@ -67,6 +72,9 @@ def create_app(config: ProxyConfig, *, plugins: Sequence[Plugin] = ()) -> FastAP
         try:
             yield
         finally:
+            if openvla is not None:
+                await openvla.aclose()
+                await service.openvla_gateway.aclose()
             await service.gateway.aclose()
             for stop in reversed(stops):
                 try:
@@ -87,6 +95,10 @@ def create_app(config: ProxyConfig, *, plugins: Sequence[Plugin] = ()) -> FastAP
     app.state.service = service
     for router in ROUTERS:
         app.include_router(router)
+
+    if openvla is not None:  # the OpenVLA-style front door (transports/openvla_rest.py)
+        app.add_api_route("/act", openvla.act, methods=["POST"], tags=["robots"],
+                          summary="OpenVLA-style action request (json-numpy body), guarded")
 
     # The robot side last: it matches any path.
     @app.websocket("/{path:path}")

@@ -45,6 +45,15 @@ class ProxyService:
             auth=self.auth,
             connector=OpenpiUpstreamConnector(config),
         )
+        #: the OpenVLA-style front door's gateway (same bus, registry, contracts, auth), when configured
+        self.openvla_gateway: SessionGateway | None = None
+        if config.openvla_upstream is not None:
+            from safecontract.proxy.service.upstream_openvla import OpenvlaUpstreamConnector
+
+            self.openvla_gateway = SessionGateway(
+                config, bus=self.bus, metrics=self.metrics, registry=self.registry, contracts=self.contracts,
+                auth=self.auth, connector=OpenvlaUpstreamConnector(config),
+            )
         self.jobs = JobRunner()  # body parsing and CPU-heavy REST work, off the event loop (jobs.py)
         self._started = False
 

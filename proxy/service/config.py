@@ -47,20 +47,39 @@ class ProxyConfig:
     """Everything the service needs. Times in seconds."""
 
     upstream: str  # ws://HOST:PORT[/path] of the policy server
+    # http(s)://HOST:PORT of an OpenVLA-style server (deploy.py: POST /act, json-numpy): enables the
+    # proxy's POST /act front door (transports/openvla_rest.py). None: no front door.
+    openvla_upstream: str | None = None
     host: str = "127.0.0.1"
     port: int = 8765
     contract: str | None = None  # a contract name in the store, or a path to a contract JSON file
     mode: str = "clip"
     exec_steps: int | None = None  # K steps of each chunk the robot executes (None = all)
     upstream_timeout: float = 5.0  # watchdog deadline per request
+    # The first answer of each upstream connection: openpi servers compile/warm up on their first
+    # infer() (tens of seconds for a JAX model), which is normal, not a fault.
+    first_upstream_timeout: float = 120.0
     upstream_connect_timeout: float = 5.0
+    # A robot that arrives while its policy server is not up yet (openpi's compose files start both at
+    # once): the robot's upgrade is accepted and the proxy retries the upstream this long before it
+    # answers openpi's error (text frame, close 1011). 0 = refuse such a robot at once with HTTP 503.
+    upstream_wait: float = 300.0
+    # On an upstream error (openpi: a traceback text frame, close 1011) the robot gets a hold for the
+    # request in flight and then, on its next request, the upstream's error text and close 1011, as
+    # it would directly. True: keep answering latched holds until a REST reset instead.
+    hold_on_upstream_error: bool = False
     token: str | None = None  # REST (and, with require_robot_token, WebSocket) token
     require_robot_token: bool = False  # robots must send the token (implied beyond loopback)
     insecure_no_robot_token: bool = False  # beyond loopback, serve robots that send no token
     insecure_no_token: bool = False  # allow mutating REST calls when no token is configured
     db_path: Path | str = ":memory:"
-    hold_horizon: int = 50  # hold length when no chunk has been seen yet (openpi's usual H)
-    max_frame_bytes: int = 64 * 1024 * 1024  # robot frame cap (wire limit)
+    # Hold length when no chunk has been seen and the metadata names no ``action_horizon``: longer than
+    # any chunk an openpi ActionChunkBroker indexes (pi0: 50, ALOHA ACT: 100), so a hold is never
+    # shorter than what the robot may index (a longer hold is only sliced).
+    hold_horizon: int = 256
+    # Robot frame cap (wire limit). openpi's server has none; 256 MiB is above any multi-camera
+    # observation in use (4 x 640x480x3 uint8 = 3.7 MB). Over it: openpi's error shape (text, 1011).
+    max_frame_bytes: int = 256 * 1024 * 1024
     # An upstream answer is an action chunk plus timing (a (50, 14) float32 chunk is 2.8 kB): a far
     # smaller cap keeps a hostile or broken policy server from making the proxy receive and copy
     # tens of MB inside one robot's deadline (websockets refuses the frame from its header).
@@ -84,12 +103,18 @@ class ProxyConfig:
     def __post_init__(self) -> None:
         if not (self.upstream.startswith("ws://") or self.upstream.startswith("wss://")):
             raise ValueError(f"--upstream must be a ws:// or wss:// URL, got {self.upstream!r}")
+        if self.openvla_upstream is not None and not self.openvla_upstream.startswith(("http://", "https://")):
+            raise ValueError(f"--openvla-upstream must be an http:// or https:// URL, got {self.openvla_upstream!r}")
         if self.mode not in MODES:
             raise ValueError(f"--mode must be one of {MODES}, got {self.mode!r}")
         if self.exec_steps is not None and self.exec_steps < 1:
             raise ValueError(f"--exec-steps must be >= 1, got {self.exec_steps}")
         if not self.upstream_timeout > 0:
             raise ValueError(f"--upstream-timeout must be > 0 s, got {self.upstream_timeout}")
+        if not self.first_upstream_timeout > 0:
+            raise ValueError(f"--first-upstream-timeout must be > 0 s, got {self.first_upstream_timeout}")
+        if not self.upstream_wait >= 0:
+            raise ValueError(f"--upstream-wait must be >= 0 s, got {self.upstream_wait}")
         if not 0 <= self.port <= 65535:
             raise ValueError(f"--port must be in 0..65535, got {self.port}")
         if self.hold_horizon < 1:
@@ -128,7 +153,10 @@ class ProxyConfig:
         if upstream:
             return WireLimits(max_frame_bytes=self.max_upstream_frame_bytes, max_container_len=1024,
                               max_containers=4096, max_items=1 << 16)
-        return WireLimits(max_frame_bytes=self.max_frame_bytes)
+        # An array element is at least one byte: a frame within the byte cap is never refused for its
+        # element count (a 256 MiB uint8 image stack is 2**28 elements).
+        return WireLimits(max_frame_bytes=self.max_frame_bytes,
+                          max_elements=max(WireLimits.max_elements, self.max_frame_bytes))
 
     def with_(self, **changes: object) -> ProxyConfig:
         return replace(self, **changes)  # type: ignore[arg-type]

@@ -8,11 +8,16 @@ transport) that exists before a session does. Per arriving robot, ``open``:
 2. resolves the contract (latest stored version of ``--contract NAME``, or the file) and builds the
    ``SafetyGuard`` with ``contract_source.load_guard``, off the event loop; 503 if the contract is
    missing or cannot be loaded (never a 500);
-3. opens **one** upstream connection and reads its metadata (503 if unreachable: a robot must
-   never start moving on proxy-invented actions);
+3. opens **one** upstream connection and reads its metadata. Unreachable: with
+   ``config.upstream_wait`` > 0 and an ``accept`` callback (the transport accepts the robot's
+   upgrade, as openpi's newest client waits for a server that is still loading), it retries every
+   0.5 s for up to ``upstream_wait`` s; when that ends, or without a wait, ``SessionRefused`` 503
+   (``accepted`` tells the transport whether it must answer in-protocol). A robot never starts
+   moving on proxy-invented actions;
 4. registers the session, publishes ``session_start`` and returns the ``GuardedSession``, whose
    ``hello()`` is the upstream's metadata plus ``"safety": {session_id, contract,
-   contract_version, mode, proxy_version, exec_steps, upstream_timeout_s, monitor_only[, warning]}``.
+   contract_version, mode, proxy_version, exec_steps, upstream_timeout_s, first_upstream_timeout_s,
+   monitor_only[, warning]}``.
 
 Without a robot token a robot's ``Authorization`` header is passed on to the upstream (hosted
 policy endpoints use it); with one, the header is the proxy's token and is not passed on.
@@ -25,6 +30,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+from collections.abc import Awaitable, Callable
 from typing import Any
 
 from safecontract._version import __version__
@@ -37,9 +43,11 @@ from safecontract.proxy.service.events import EventBus
 from safecontract.proxy.service.metrics import ProxyMetrics
 from safecontract.proxy.service.robot_session import GuardedSession
 from safecontract.proxy.service.session import Session, SessionRegistry, new_session_id
-from safecontract.proxy.service.upstream import UpstreamConnector, UpstreamError
+from safecontract.proxy.service.upstream import UpstreamClient, UpstreamConnector, UpstreamError
 
 log = logging.getLogger("safecontract.proxy")
+
+_UPSTREAM_RETRY_S = 0.5  # between connection attempts while a robot waits for its upstream
 
 MONITOR_ONLY_WARNING = (
     "NO CONTRACT CONFIGURED: monitor-only mode. Actions are NOT bounded or rate-limited; only "
@@ -51,11 +59,12 @@ MONITOR_ONLY_WARNING = (
 class SessionRefused(Exception):
     """A robot may not start a session. The transport refuses it with ``status`` and ``message``."""
 
-    def __init__(self, status: int, message: str, reason: str) -> None:
+    def __init__(self, status: int, message: str, reason: str, *, accepted: bool = False) -> None:
         super().__init__(message)
         self.status = status  # HTTP status (401 auth, 503 contract or upstream unavailable)
         self.message = message
         self.reason = reason  # metrics label of safecontract_rejected_connections_total
+        self.accepted = accepted  # the transport's accept callback ran: refuse in-protocol, not with HTTP
 
 
 class SessionGateway:
@@ -81,14 +90,16 @@ class SessionGateway:
         self.connector = connector
         self._live: dict[str, GuardedSession] = {}
 
-    def _refuse(self, status: int, message: str, reason: str) -> SessionRefused:
+    def _refuse(self, status: int, message: str, reason: str, *, accepted: bool = False) -> SessionRefused:
         self.metrics.rejected_connections.labels(reason=reason).inc()
-        return SessionRefused(status, message, reason)
+        return SessionRefused(status, message, reason, accepted=accepted)
 
-    async def open(self, *, authorization: str | None, path: str, peer: str, surface: str = "ws") -> GuardedSession:
+    async def open(self, *, authorization: str | None, path: str, peer: str, surface: str = "ws",
+                   accept: Callable[[], Awaitable[None]] | None = None) -> GuardedSession:
         """A new session for a robot on ``path`` (``peer``: "host:port"). Raises SessionRefused.
 
-        surface: the auth-failure metrics label of the transport (``ws`` for openpi).
+        surface: the auth-failure metrics label of the transport (``ws`` for openpi). accept: called
+        once, before waiting for an upstream that is not up yet (None: never wait).
         """
         cfg = self.config
         header = authorization
@@ -111,11 +122,7 @@ class SessionGateway:
             raise self._refuse(503, "proxy contract unusable: the configured contract cannot be loaded "
                                     "(see the proxy log); fix it with PUT or calibrate", "contract") from None
         mode = cfg.mode if contract is not None else "monitor"
-        try:
-            upstream = await self.connector.connect(headers={"Authorization": header} if header else None, path=path)
-        except UpstreamError as exc:
-            log.error("refusing robot connection: %s", exc)
-            raise self._refuse(503, "upstream policy server unavailable (see the proxy log)", "upstream") from None
+        upstream = await self._connect_upstream({"Authorization": header} if header else None, path, peer, accept)
 
         state = Session(
             id=new_session_id(), peer=peer, path=path, upstream_url=upstream.url, mode=mode,
@@ -130,6 +137,7 @@ class SessionGateway:
             "proxy_version": __version__,
             "exec_steps": cfg.exec_steps,
             "upstream_timeout_s": cfg.upstream_timeout,
+            "first_upstream_timeout_s": cfg.first_upstream_timeout,
             "monitor_only": contract is None,
         }
         if contract is None:
@@ -159,6 +167,32 @@ class SessionGateway:
             },
         })
         return session
+
+    async def _connect_upstream(self, headers: dict[str, str] | None, path: str, peer: str,
+                                accept: Callable[[], Awaitable[None]] | None) -> UpstreamClient:
+        """One upstream connection, waiting up to ``config.upstream_wait`` s for it. Raises SessionRefused."""
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + self.config.upstream_wait
+        accepted = False
+        while True:
+            try:
+                upstream = await self.connector.connect(headers=headers, path=path)
+            except UpstreamError as exc:
+                remaining = deadline - loop.time()
+                if accept is None or remaining <= 0:
+                    log.error("refusing robot connection: %s", exc)
+                    raise self._refuse(503, "upstream policy server unavailable (see the proxy log)", "upstream",
+                                       accepted=accepted) from None
+                if not accepted:
+                    log.warning("robot %s arrived before its upstream (%s): waiting up to %g s for it", peer, exc,
+                                self.config.upstream_wait)
+                    await accept()
+                    accepted = True
+                await asyncio.sleep(min(_UPSTREAM_RETRY_S, remaining))
+                continue
+            if accepted:
+                log.info("robot %s: the upstream is up, serving it", peer)
+            return upstream
 
     def _load_contract(self) -> tuple[Contract | None, str | None, int | None, SafetyGuard]:
         contract, name, version = self.contracts.resolve()

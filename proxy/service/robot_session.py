@@ -24,6 +24,17 @@ Holds never jump: each observation's ``obs[guard.state_key]`` (the robot's own c
 when the contract names its key) is passed to the guard as ``current_state``. When no action has
 been executed yet and no current state is known, the guard raises ``NoSafeActionError`` and the
 robot gets ``NoSafeHold`` -> its protocol's error, never an invented pose.
+
+openpi behaviours (issue 13): the first answer of each upstream connection has its own, generous
+deadline (``first_upstream_timeout``: model warm-up); an upstream *error* (openpi's traceback text
+frame) is answered with a hold for the request in flight and then, on the robot's next request,
+``UpstreamErrorRelayed`` carrying the upstream's text (the transport sends it as openpi does), unless
+``hold_on_upstream_error``; holds carry the ``server_timing`` / ``policy_timing`` of the last real
+answer; ``proxy_timing.prev_total_ms`` / ``prev_added_ms`` report the previous request's whole time in
+the proxy, encode and send included (the openpi server's ``prev_total_ms`` convention).
+
+Over 400 lines: the request path, the watchdog and the holds share the session's state and are
+read together; splitting them would scatter one invariant (one-in/one-out) over files.
 """
 
 from __future__ import annotations
@@ -61,6 +72,14 @@ _EVENT_VIOLATION_LIMIT = 16
 
 class NoSafeHold(Exception):
     """A hold is needed and no safe action is known: the robot must get its protocol's error."""
+
+
+class UpstreamErrorRelayed(NoSafeHold):
+    """The upstream reported an error: the robot gets that text as its protocol's error (openpi: the
+    traceback text frame, close 1011), as it would without the proxy."""
+
+# The upstream's timing maps (openpi server / policy) a hold repeats from the last real answer.
+_TIMING_KEYS = ("server_timing", "policy_timing")
 
 
 @dataclass
@@ -110,6 +129,10 @@ class GuardedSession:
         # The guard core gained ``current_state`` with issue 12; older guards do not take it.
         self._hold_takes_state = _accepts(guard.hold, "current_state")
         self._enforce_takes_state = _accepts(guard.enforce_chunk, "current_state")
+        self._first_answer = True  # the next upstream answer is the connection's first (warm-up deadline)
+        self._upstream_error: str | None = None  # an upstream error text to relay on the next request
+        self._last_timing: dict[str, Any] = {}  # _TIMING_KEYS of the last real answer
+        self._prev_timing: dict[str, float] = {}  # prev_total_ms / prev_added_ms of the last request
 
     @property
     def id(self) -> str:
@@ -136,6 +159,8 @@ class GuardedSession:
         if observation.get("reset") is True and s.episode_chunks > 0:
             s.new_episode()  # an in-band episode start; the fault latch is NOT cleared
         self.observed_state = self._read_state(observation)
+        if self._upstream_error is not None:
+            raise UpstreamErrorRelayed(self._upstream_error)
         if s.fault is not None:
             return self._hold(t0, s.fault, source="latched")
 
@@ -145,7 +170,8 @@ class GuardedSession:
             if upstream is None:
                 raise UpstreamClosed("upstream connection closed (code None)")
             # The deadline covers the answer's decode too (parse yields between bounded steps).
-            async with asyncio.timeout(self.config.upstream_timeout):
+            deadline = self._deadline()
+            async with asyncio.timeout(deadline):
                 raw_answer = await upstream.exchange(payload)
                 t_recv = self.clock()
                 response = await upstream.parse(raw_answer)
@@ -153,7 +179,7 @@ class GuardedSession:
             if problem is not None:
                 raise UpstreamFault("invalid_response", f"upstream response is invalid: {problem}")
         except TimeoutError:
-            return self._fault(t0, "timeout", f"upstream did not answer within {self.config.upstream_timeout:g} s")
+            return self._fault(t0, "timeout", f"upstream did not answer within {deadline:g} s")
         except UpstreamClosed as exc:
             return self._fault(t0, "disconnected", str(exc))
         except UpstreamFault as exc:
@@ -161,7 +187,10 @@ class GuardedSession:
                 log.error("session %s: upstream error frame: %.500s", s.id, exc.detail)
             if exc.kind == "invalid_response":
                 self.metrics.malformed_frames.labels(side="upstream").inc()
+            if exc.kind == "upstream_error" and not self.config.hold_on_upstream_error:
+                self._upstream_error = exc.detail or exc.message
             return self._fault(t0, exc.kind, exc.message)
+        self._first_answer = False
 
         raw: np.ndarray = response["actions"]
         t_guard = self.clock()
@@ -178,8 +207,9 @@ class GuardedSession:
             enforced = enforced.astype(raw.dtype)
         s.last_horizon = int(enforced.shape[0])
         s.last_dtype = raw.dtype
+        self._last_timing = {k: response[k] for k in _TIMING_KEYS if k in response}
         report_dict = report.to_dict()
-        timing = {"upstream_ms": (t_recv - t_send) * 1e3, "guard_ms": (t_guarded - t_guard) * 1e3, "total_ms": 0.0}
+        timing = self._timing(t_recv - t_send, t_guarded - t_guard)
         out = dict(response)
         out["actions"] = enforced
         safety = {**report_dict, "session_id": s.id}
@@ -187,7 +217,7 @@ class GuardedSession:
             safety["raw_actions"] = raw  # same leading dimension: ActionChunkBroker slices it per step
         out["safety"] = safety
         out["proxy_timing"] = timing
-        timing["total_ms"] = (self.clock() - t0) * 1e3
+        self._finish_timing(timing, t0)
         held_source = "guard" if report.held else None
         self._account(report_dict, report.violations, held_source=held_source)
         event = self._chunk_event(report_dict, raw=raw, enforced=enforced, timing=timing, fault=None,
@@ -202,14 +232,21 @@ class GuardedSession:
         # --- end of the dashboard camera hook -------------------------------------------------
         return Answer(out, event, pending=report)
 
-    def after_send(self, answer: Answer) -> None:
+    def after_send(self, answer: Answer, *, received_at: float | None = None) -> None:
         """Monitors, p-values and the detector for the chunk just sent, then its events.
+
+        received_at: the ``clock()`` when the request arrived (as given to ``answer``): the time from
+        it to now (the send done) is the next response's ``proxy_timing.prev_total_ms``.
 
         The events (audit, metrics, dashboard) carry the complete report; the robot's response
         carried enforcement and the monitors observed through the previous chunk, and learns about
         an alarm in the response after the chunk that raised it.
         """
         event = answer.event
+        if received_at is not None:
+            total_ms = (self.clock() - received_at) * 1e3
+            self._prev_timing = {"prev_total_ms": total_ms,
+                                 "prev_added_ms": total_ms - answer.response["proxy_timing"]["upstream_ms"]}
         if answer.pending is not None:
             self._observe(answer.pending, event)
         self._publish_chunk(event)
@@ -228,13 +265,21 @@ class GuardedSession:
         if s.upstream is not None:
             s.upstream.drop()
         s.upstream = None
-        log.error("session %s: upstream fault (%s): %s; holding until POST /v1/sessions/%s/reset",
-                  s.id, kind, message, s.id)
+        if self._upstream_error is not None:
+            log.error("session %s: upstream error: a hold now, the upstream's error on the next request", s.id)
+        else:
+            log.error("session %s: upstream fault (%s): %s; holding until POST /v1/sessions/%s/reset",
+                      s.id, kind, message, s.id)
         self.bus.publish("fault", s.id, {"chunk": chunk, "kind": kind, "message": message, "upstream": s.upstream_url})
         self.bus.publish("alarm", s.id, {"chunk": chunk, "source": "fault", "detector": None,
                                          "message": f"{kind}: {message}"})
         s.alarms += 1
-        return self._hold(t0, fault, source="fault")
+        try:
+            return self._hold(t0, fault, source="fault")
+        except NoSafeHold:
+            if self._upstream_error is not None:  # no safe hold: the robot gets the upstream's error now
+                raise UpstreamErrorRelayed(self._upstream_error) from None
+            raise
 
     def _hold(self, t0: float, fault: dict[str, Any], *, source: str) -> Answer:
         s = self.state
@@ -248,13 +293,31 @@ class GuardedSession:
         t_guarded = self.clock()
         chunk = chunk.astype(s.hold_dtype(), copy=False)
         report_dict = report.to_dict()
-        timing = {"upstream_ms": 0.0, "guard_ms": (t_guarded - t_guard) * 1e3, "total_ms": 0.0}
-        out = {"actions": chunk, "safety": {**report_dict, "session_id": s.id}, "proxy_timing": timing}
-        timing["total_ms"] = (self.clock() - t0) * 1e3
+        timing = self._timing(0.0, t_guarded - t_guard)
+        # The last real answer's timing keys: a robot that logs them (openpi examples do) keeps working.
+        out = {**self._last_timing, "actions": chunk, "safety": {**report_dict, "session_id": s.id},
+               "proxy_timing": timing}
+        self._finish_timing(timing, t0)
         self._account(report_dict, [], held_source=source)
         event = self._chunk_event(report_dict, raw=None, enforced=chunk, timing=timing, fault=fault,
                                   violations=[], hold_source=source)
         return Answer(out, event)
+
+    def _deadline(self) -> float:
+        """Seconds the next upstream answer may take: the first of a connection gets the warm-up deadline."""
+        if self._first_answer:
+            return max(self.config.first_upstream_timeout, self.config.upstream_timeout)
+        return self.config.upstream_timeout
+
+    def _timing(self, upstream_s: float, guard_s: float) -> dict[str, float]:
+        """``proxy_timing`` (ms) without its totals: ``_finish_timing`` adds them last."""
+        return {"upstream_ms": upstream_s * 1e3, "guard_ms": guard_s * 1e3, "total_ms": 0.0, "added_ms": 0.0,
+                **self._prev_timing}
+
+    def _finish_timing(self, timing: dict[str, float], t0: float) -> None:
+        # total: request received -> response built; added: that, less the upstream exchange.
+        timing["total_ms"] = (self.clock() - t0) * 1e3
+        timing["added_ms"] = timing["total_ms"] - timing["upstream_ms"]
 
     def _no_hold_message(self, kind: str) -> str:
         if self.state.guard.contract is None:
@@ -367,8 +430,10 @@ class GuardedSession:
                         if s.upstream is not None:
                             s.upstream.drop()
                         s.upstream, s.upstream_metadata = conn, conn.metadata
+                        self._first_answer = True
                     cleared = s.fault
                     s.fault = None
+                    self._upstream_error = None  # the operator chose to go on: no error to relay
                     s.new_episode()
                     payload = {"cleared_fault": cleared, "reconnected": conn is not None, "episode": s.episode}
                     self.bus.publish("reset", s.id, payload)

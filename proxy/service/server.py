@@ -53,9 +53,10 @@ def _uvicorn_config(app: Any, config: ProxyConfig, *, log_config: Any, access_lo
         host=config.host,
         port=config.port,
         ws="websockets-sansio",
-        # Slightly above our own frame limit, so an oversized frame gets the clear openpi-style
-        # error from wire.unpackb (text + 1011) rather than a bare 1009 close from uvicorn.
-        ws_max_size=config.max_frame_bytes + (1 << 20),
+        # Twice our own frame limit, so a frame over --max-frame-bytes gets openpi's error shape from
+        # the decoder (text + 1011); only one over twice the limit is closed 1009 by the protocol layer
+        # (it will not buffer it).
+        ws_max_size=2 * config.max_frame_bytes,
         lifespan="on",
         log_level=config.log_level,
         log_config=log_config,

@@ -226,6 +226,33 @@ def check_response(response: Any) -> str | None:
     return None
 
 
+async def probe_upstream(url: str, *, timeout: float) -> str | None:
+    """None when the openpi server at ``url`` (ws:// or wss://) answers ``GET /healthz`` with 200,
+    else a short reason (no address: it is shown to callers of ``/readyz``)."""
+    parts = urllib.parse.urlsplit(url)
+    secure = parts.scheme == "wss"
+    port = parts.port or (443 if secure else 80)
+    host = parts.hostname or "localhost"
+    writer = None
+    try:
+        async with asyncio.timeout(timeout):
+            reader, writer = await asyncio.open_connection(host, port, ssl=True if secure else None)
+            writer.write(f"GET /healthz HTTP/1.1\r\nHost: {parts.netloc}\r\nConnection: close\r\n\r\n".encode())
+            await writer.drain()
+            status_line = await reader.readline()
+    except TimeoutError:
+        return "upstream did not answer /healthz in time"
+    except OSError:
+        return "upstream unreachable"
+    finally:
+        if writer is not None:
+            writer.close()
+    fields = status_line.split()
+    if len(fields) >= 2 and fields[1] == b"200":
+        return None
+    return "upstream /healthz did not answer 200"
+
+
 def metadata_horizon(metadata: dict[str, Any]) -> int | None:
     """The upstream metadata's ``action_horizon`` when it is a positive int (openpi's usual key)."""
     h = metadata.get("action_horizon")

@@ -1,9 +1,11 @@
 """Robot-facing transports: each frames bytes for one protocol and calls the session seam.
 
 ``openpi_ws``: openpi's WebSocket protocol (msgpack-numpy, metadata frame first, text frame + close
-1011 on errors). The session seam a transport calls is ``robot_session.GuardedSession``.
+1011 on errors). ``openvla_rest``: OpenVLA's ``deploy.py`` protocol, ``POST /act`` with a json-numpy
+body (its upstream: ``upstream_openvla.py``). The session seam a transport calls is
+``robot_session.GuardedSession``.
 
-How to add a transport (e.g. an OpenVLA-style ``POST /act``):
+How to add a transport (``openvla_rest`` followed these steps):
 
 1. Write ``transports/<protocol>.py``. It decodes and validates the robot's bytes and encodes the
    answers; nothing else.
