@@ -6,9 +6,12 @@ The issue-15 workload: random-walk demonstrations (50 episodes of cumsum(N(0, 0.
 ``SafetyGuard.from_demos(demos)`` with defaults, and chunks (50, 14) that follow a demonstration
 (chunk i of an episode = steps 50i..50i+49 of it), with N(0, 0.02) noise added (``violating``: the
 noise breaks the hard velocity / acceleration limits many times per chunk) or without (``clean``).
-One guard episode per demonstration (reset between them, outside the timing). The baseline is a
-plain per-step loop doing a fraction of the guard's work per action (clip, velocity clamp,
-re-clip, a conformal p-value, a CUSUM, a stall run and a jerk).
+One guard episode per demonstration (reset between them, outside the timing); the subjects take
+turns episode by episode, so they see the same machine load. The baseline is a plain per-step loop
+doing a fraction of the guard's work per action (clip, velocity clamp, re-clip, a conformal
+p-value, a CUSUM, a stall run and a jerk). ``[numpy]`` is the reference path, ``[numba]`` the
+compiled kernels (``safecontract.proxy.jit``); the process rows time the CLI's start and the
+kernels' first load in fresh processes (cold: an empty numba cache, i.e. a compile; warm: a load).
 """
 
 from __future__ import annotations
@@ -75,22 +78,6 @@ class PerStepLoop:
         return out
 
 
-def _time_episodes(episodes: list[list[np.ndarray]], reset: Callable[[], None], call: Callable[[np.ndarray], object],
-                   n_calls: int) -> np.ndarray:
-    """Per-call seconds over the episodes' chunks in order (cycled), reset between episodes (not timed)."""
-    times = []
-    while len(times) < n_calls:
-        for chunks in episodes:
-            reset()
-            for c in chunks:
-                t0 = time.perf_counter()
-                call(c)
-                times.append(time.perf_counter() - t0)
-            if len(times) >= n_calls:
-                break
-    return np.asarray(times[:n_calls])
-
-
 def _make_guard(demos: list[np.ndarray], backend: str):
     from safecontract.proxy import SafetyGuard
 
@@ -100,6 +87,27 @@ def _make_guard(demos: list[np.ndarray], backend: str):
         return SafetyGuard.from_demos(demos) if backend == "numpy" else None
 
 
+def _interleaved(episodes: list[list[np.ndarray]], subjects: dict[str, tuple[Callable[[], None], Callable]],
+                 n_calls: int) -> dict[str, np.ndarray]:
+    """Per-call seconds of every subject over the same episodes: each episode is run by one subject
+    after the other (reset first, not timed), so all see the same machine load over the run while
+    none runs in the caches another just filled."""
+    times: dict[str, list[float]] = {k: [] for k in subjects}
+    done = 0
+    while done < n_calls:
+        for chunks in episodes:
+            for key, (reset, call) in subjects.items():
+                reset()
+                for c in chunks:
+                    t0 = time.perf_counter()
+                    call(c)
+                    times[key].append(time.perf_counter() - t0)
+            done += len(chunks)
+            if done >= n_calls:
+                break
+    return {k: np.asarray(v[:n_calls]) for k, v in times.items()}
+
+
 def bench_issue15(n_calls: int, backends: tuple[str, ...]) -> tuple[list[list[str]], dict]:
     """Rows of the per-step loop vs SafetyGuard (step, enforce_chunk, observe) on both workloads."""
     demos = walk_demos()
@@ -107,39 +115,46 @@ def bench_issue15(n_calls: int, backends: tuple[str, ...]) -> tuple[list[list[st
     medians: dict = {}
     for name, noise in (("violating", 0.02), ("clean", 0.0)):
         episodes = demo_chunks(demos, 50, noise, seed=1)
-        guards = {b: _make_guard(demos, b) for b in backends}
-        base = PerStepLoop(guards[backends[0]])
-        _time_episodes(episodes[:2], base.reset, base.step, 16)  # warm-up
-        t_loop = _time_episodes(episodes, base.reset, base.step, max(80, n_calls // 10))
-        loop_med = float(np.median(t_loop))
-        rows.append([name, "per-step loop (baseline)", fmt_us(loop_med), fmt_us(float(np.percentile(t_loop, 99))),
-                     "1.0x", str(t_loop.size)])
-        medians[(name, "loop")] = loop_med
-        for b, guard in guards.items():
-            if guard is None:
-                continue
-            reports = []
-
-            def enforce_only(c: np.ndarray, g=guard) -> None:
+        steppers = {b: _make_guard(demos, b) for b in backends}
+        steppers = {b: g for b, g in steppers.items() if g is not None}
+        base = PerStepLoop(next(iter(steppers.values())))
+        subjects: dict[str, tuple[Callable[[], None], Callable]] = {"loop": (base.reset, base.step)}
+        for b, g in steppers.items():
+            subjects[f"step [{b}]"] = (g.reset, g.step)
+        _interleaved(episodes[:1], subjects, 8)  # warm-up
+        t = _interleaved(episodes, subjects, n_calls)
+        # enforce_chunk alone (what the proxy does before it answers) and the observe half, on own guards
+        enforcers = {b: _make_guard(demos, b) for b in steppers}
+        reports: dict[str, list] = {b: [] for b in steppers}
+        subjects_e: dict[str, tuple[Callable[[], None], Callable]] = {}
+        for b, g in enforcers.items():
+            def enforce_only(c: np.ndarray, g=g) -> None:
                 g.enforce_chunk(c)
-                g._pending = None  # what the proxy does before it answers; observe runs after the send
+                g._pending = None  # observe runs after the send; here it is dropped
+            subjects_e[f"enforce_chunk [{b}]"] = (g.reset, enforce_only)
+            splitter = steppers[b]
 
-            def split(c: np.ndarray, g=guard) -> None:
+            def split(c: np.ndarray, g=splitter, out=reports[b]) -> None:
                 _, r = g.enforce_chunk(c)
                 g.observe(r)
-                reports.append(r)
-
-            for label, call in ((f"SafetyGuard.step [{b}]", lambda c, g=guard: g.step(c)),
-                                (f"enforce_chunk [{b}]", enforce_only)):
-                _time_episodes(episodes[:2], guard.reset, call, 16)
-                t = _time_episodes(episodes, guard.reset, call, n_calls)
-                med = float(np.median(t))
+                out.append(r)
+            subjects_e[f"observe [{b}]"] = (splitter.reset, split)
+        _interleaved(episodes[:1], subjects_e, 8)
+        for rs in reports.values():
+            rs.clear()
+        t.update(_interleaved(episodes, subjects_e, n_calls))
+        loop_med = float(np.median(t["loop"]))
+        medians[(name, "loop")] = loop_med
+        rows.append([name, "per-step loop (baseline)", fmt_us(loop_med), fmt_us(float(np.percentile(t["loop"], 99))),
+                     "1.0x", str(t["loop"].size)])
+        for b in steppers:
+            for label in (f"step [{b}]", f"enforce_chunk [{b}]"):
+                med = float(np.median(t[label]))
                 medians[(name, label)] = med
-                rows.append([name, label, fmt_us(med), fmt_us(float(np.percentile(t, 99))),
-                             f"{loop_med / med:.1f}x", str(t.size)])
-            _time_episodes(episodes, guard.reset, split, min(n_calls, 400))
-            obs = np.array([r.observe_us for r in reports]) * 1e-6
-            viol = np.mean([len(r.violations) for r in reports])
+                rows.append([name, f"SafetyGuard.{label}", fmt_us(med), fmt_us(float(np.percentile(t[label], 99))),
+                             f"{loop_med / med:.1f}x", str(t[label].size)])
+            obs = np.array([r.observe_us for r in reports[b]]) * 1e-6
+            viol = np.mean([len(r.violations) for r in reports[b]])
             medians[(name, f"observe [{b}]")] = float(np.median(obs))
             rows.append([name, f"observe [{b}] (violations/chunk {viol:.0f})", fmt_us(float(np.median(obs))),
                          fmt_us(float(np.percentile(obs, 99))), "", str(obs.size)])
@@ -162,7 +177,8 @@ def first_call_rows() -> list[list[str]]:
         for label in ("cold cache (compile)", "warm cache (load)"):
             r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, check=False)
             if r.returncode != 0:
-                rows.append(["process", f"jit.warm_up, {label}", "n/a", "", r.stderr.strip().splitlines()[-1][:60], "1"])
+                why = r.stderr.strip().splitlines()[-1][:60]
+                rows.append(["process", f"jit.warm_up, {label}", "n/a", "", why, "1"])
                 break
             import json
 
@@ -177,7 +193,7 @@ def main(argv: list[str]) -> int:
     ap.add_argument("--quick", action="store_true", help="fewer repetitions")
     ap.add_argument("--only-step", action="store_true", help="only the issue-15 step table")
     args = ap.parse_args(argv)
-    n = 400 if args.quick else 2000
+    n = 200 if args.quick else 1000
 
     try:
         from safecontract.proxy import jit
@@ -195,7 +211,8 @@ def main(argv: list[str]) -> int:
     if args.only_step:
         return 0
 
-    from safecontract.proxy import calibrate, select_monitors
+    from safecontract.proxy.calibrate import calibrate  # the function (the package attribute may be the module)
+    from safecontract.proxy.select import select_monitors
 
     other = []
     demos = walk_demos(seed=3)  # 20,000 frames of 14-D demos

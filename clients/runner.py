@@ -88,8 +88,10 @@ def normalize_ws_url(url: str) -> str:
 # ---------------------------------------------------------------------------------------------
 # A run
 # ---------------------------------------------------------------------------------------------
-# Per-process task for worker processes (built on the first episode from the server metadata).
-_WORKER_TASK: SimTask | None = None
+# Per-process tasks of worker processes, built on a run's first episode from the server metadata and
+# kept per (task, kwargs, server URL): a pool shared by several runs never hands one policy's task
+# (its observation type follows that policy's obs_keys) to another's episodes.
+_WORKER_TASKS: dict[str, SimTask] = {}
 
 
 def task_factory(name: str, kwargs: dict[str, Any]) -> Callable[[dict], SimTask]:
@@ -103,9 +105,9 @@ def task_factory(name: str, kwargs: dict[str, Any]) -> Callable[[dict], SimTask]
 
 
 def _worker_episode(cfg: RunConfig, index: int) -> dict[str, Any]:
-    global _WORKER_TASK
+    key = json.dumps([cfg.task, cfg.task_kwargs, cfg.server], sort_keys=True, default=str)
     out = Path(cfg.out)
-    rec, _WORKER_TASK = run_episode(_WORKER_TASK, normalize_ws_url(cfg.server), index, cfg.seed + index,
+    rec, _WORKER_TASKS[key] = run_episode(_WORKER_TASKS.get(key), normalize_ws_url(cfg.server), index, cfg.seed + index,
                                     exec_steps=cfg.exec_steps, out_dir=out, proxy_api=cfg.proxy_api,
                                     api_key=cfg.api_key, proxy_token=cfg.proxy_token,
                                     task_factory=task_factory(cfg.task, cfg.task_kwargs), camera=cfg.camera)
@@ -130,9 +132,12 @@ def write_run_json(cfg: RunConfig, out: Path, extra: dict[str, Any]) -> None:
     os.replace(tmp, path)
 
 
-def run(cfg: RunConfig, *, progress: bool = True) -> list[dict[str, Any]]:
+def run(cfg: RunConfig, *, progress: bool = True, executor: ProcessPoolExecutor | None = None) -> list[dict[str, Any]]:
     """Run (or resume) ``cfg``; returns the records of all ``cfg.episodes`` indices, in order.
 
+    ``executor``: a process pool (``spawn`` context) to run the episodes in, shared by several runs so
+    that each does not start (and import gym, the env, the client in) its own worker processes; by
+    default a pool of ``cfg.workers`` processes is made for this run.
     Raises ValueError if ``cfg.out`` holds a run of another task or base seed.
     """
     cfg.validate()
@@ -179,7 +184,7 @@ def run(cfg: RunConfig, *, progress: bool = True) -> list[dict[str, Any]]:
             log.warning("episode %d (seed %d) failed: %s", rec["index"], rec["seed"], rec["error"])
 
     try:
-        if cfg.workers == 1 or len(todo) <= 1:
+        if executor is None and (cfg.workers == 1 or len(todo) <= 1):
             task: SimTask | None = None
             factory = task_factory(cfg.task, cfg.task_kwargs)
             try:
@@ -198,7 +203,9 @@ def run(cfg: RunConfig, *, progress: bool = True) -> list[dict[str, Any]]:
             import multiprocessing as mp
 
             # spawn: the parent may hold websocket threads; fork would copy them half-alive.
-            with ProcessPoolExecutor(max_workers=cfg.workers, mp_context=mp.get_context("spawn")) as pool:
+            own = executor is None
+            pool = executor or ProcessPoolExecutor(max_workers=cfg.workers, mp_context=mp.get_context("spawn"))
+            try:
                 futures = {pool.submit(_worker_episode, cfg, i): i for i in todo}
                 for fut in as_completed(futures):
                     i = futures[fut]
@@ -208,6 +215,9 @@ def run(cfg: RunConfig, *, progress: bool = True) -> list[dict[str, Any]]:
                         rec = {"index": i, "seed": cfg.seed + i, "success": False, "steps": 0,
                                "error": f"worker failed: {type(exc).__name__}: {exc}"}
                     record(rec)
+            finally:
+                if own:
+                    pool.shutdown()
             if not first_meta_written:
                 try:
                     profile_task = make_task(cfg.task, **cfg.task_kwargs)

@@ -204,6 +204,7 @@ class RerunSink:
         if self._closed:
             return
         self._closed = True
+        t0, backlog = time.monotonic(), self.queued
         if self._sub is not None:
             self._sub.close()  # unsubscribe: the relay's later events no longer reach this queue
         self._stop_deadline = time.monotonic() + min(3.0, timeout_s / 4)
@@ -218,6 +219,10 @@ class RerunSink:
             self._child.stop(deadline)
         for proc in self._procs:
             proc.stop()
+        took = time.monotonic() - t0
+        if took > 5.0:  # a slow close holds up whoever stops the proxy: say why
+            log.warning("Rerun sink took %.1f s to close (%d events queued here at close; the outputs are flushed "
+                        "and finalised after the queue drains)", took, backlog)
 
     def __enter__(self) -> RerunSink:
         return self.start() if self._sub is None else self

@@ -1,4 +1,4 @@
-"""`safecontract demo`: the main job, end to end, on embedded defaults, in about a minute and a half.
+"""`safecontract demo`: the main job, end to end, on embedded defaults, in about a minute (2 cores).
 
 1. records the task's expert demonstrations in-process (cached after the first run);
 2. starts a policy server (serving every failure source by URL path, its policies in one worker
@@ -21,9 +21,11 @@ disk, otherwise **synthetic** fault profiles of the scripted expert; the demo sa
 from __future__ import annotations
 
 import json
+import multiprocessing as mp
 import os
 import time
 from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -203,7 +205,10 @@ def run_demo(opts: DemoOptions) -> int:
                                "sources": {"kind": sources.kind, "headline": sources.headline(),
                                            "descriptions": sources.descriptions},
                                "profiles": {}}
-    with stack:
+    # One pool of robot processes for every source (spawned: this process holds websocket threads):
+    # each run would otherwise start, and import gym, the env and the client in, its own.
+    robot_pool = ProcessPoolExecutor(max_workers=opts.workers, mp_context=mp.get_context("spawn"))
+    with stack, robot_pool as robots:
         lap("services_start_s", t0)
         say(f"policy server: {stack.upstream}   proxy: {stack.api(opts.mode)} (mode {opts.mode})   "
             f"logs: {stack.log_dir}")
@@ -238,7 +243,7 @@ def run_demo(opts: DemoOptions) -> int:
             cfg = RunConfig(task=opts.task, server=stack.robot_url(spec, proxy=opts.mode), episodes=n,
                             seed=opts.seed, out=str(run_dir), proxy_api=stack.api(opts.mode), workers=opts.workers,
                             proxy_token=stack.token, camera=opts.camera)
-            return run_dir, summarize(run(cfg, progress=not opts.quiet))
+            return run_dir, summarize(run(cfg, progress=not opts.quiet, executor=robots))
 
         if nominal:
             t0 = time.perf_counter()

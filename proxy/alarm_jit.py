@@ -16,7 +16,8 @@ w_stall); ``pi`` = (has position scorer, has hard term, has episode alarm, has s
 llr up, down, alarm units, paper up, down, alarm units, then for position / velocity /
 acceleration / stall scorers: offset and length of their sorted scores in ``cal``, n_cal, offset
 of their table in ``tab``; then per scorer the offset and count of its ``buckets`` (see ``_rank``),
-whose step and 1/step follow the weights in ``pf``); ``tab`` holds per scorer the (len + 1,) -log p table (position: the p
+whose step and 1/step follow the weights in ``pf``); ``tab`` holds per scorer the (len + 1,)
+-log p table (position: the p
 table, then the -log p table); state ``sf`` = (S, max S) and ``si`` = (stall run, alarms, steps;
 llr S, alarms, steps; paper S, alarms, steps) updated in place; outputs ``out_p`` (K,) position
 p-values, ``out_steps`` (3, K) alarm steps of the episode / llr / paper statistic (their counts are
@@ -93,7 +94,7 @@ def observe_kernel(ext: np.ndarray, m: int, vecs: np.ndarray, pf: np.ndarray, pi
     tau, drift, hard_ev, thr, alpha = pf[0], pf[1], pf[2], pf[3], pf[4]
     w_pos, w_vel, w_acc, w_stall = pf[5], pf[6], pf[7], pf[8]
     has_pos, has_hard, has_episode, has_soft = pi[0] != 0, pi[1] != 0, pi[2] != 0, pi[3] != 0
-    p_off, p_len, p_n, p_tab = pi[10], pi[11], pi[12], pi[13]
+    p_off, p_len, p_tab = pi[10], pi[11], pi[13]
     v_off, v_len, v_tab = pi[14], pi[15], pi[17]
     a_off, a_len, a_tab = pi[18], pi[19], pi[21]
     s_off, s_len, s_tab = pi[22], pi[23], pi[25]

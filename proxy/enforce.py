@@ -58,7 +58,7 @@ import numpy as np
 
 from safecontract.proxy import jit
 from safecontract.proxy.contract import Contract
-from safecontract.proxy.enforce_kernels import Limits, clip_chunk, scale_chunk
+from safecontract.proxy.enforce_kernels import Limits, clip_chunk, pack_limits, scale_chunk
 from safecontract.proxy.modes import MODES, check_mode
 from safecontract.proxy.violations import KINDS, Violation, ViolationTable, detect_violations, quick_ok
 
@@ -114,6 +114,8 @@ class Enforcer:
     carried state after a chunk is the enforced (or, in monitor mode, raw) action at index K-1 and
     the two before it (for acceleration/jerk across chunk boundaries). ``invent_first_hold``: see
     the module docstring (False = raise :class:`NoSafeActionError` rather than invent a hold pose).
+    ``backend``: "auto" | "numpy" | "numba" (``safecontract.proxy.jit``): records and the clip / scale
+    recurrences of float64 / float32 chunks through the compiled kernel (bit-identical results).
     """
 
     def __init__(self, contract: Contract, mode: str = "clip", executed_steps: int | None = None, *,
@@ -256,7 +258,7 @@ class Enforcer:
             raw = np.array(raw, dtype=np.float64, order="C")  # one signature: C-contiguous, writable
         packed = self._packed.get(lim.out_dtype)
         if packed is None:
-            packed = self._packed[lim.out_dtype] = _pack_limits(lim, self.contract.max_jerk, self.mode)
+            packed = self._packed[lim.out_dtype] = pack_limits(lim, self.contract.max_jerk, self.mode)
         cap = 4 * raw.size
         buf = self._kbuf
         if buf.get("rec_i", _NO_BUF).shape[1] < cap:
@@ -264,7 +266,7 @@ class Enforcer:
         bad = buf.get("bad")
         if bad is None or bad.shape != raw.shape:
             bad = buf["bad"] = np.empty(raw.shape, dtype=np.bool_)
-            buf["stats"] = np.empty(2)
+            buf["stats"] = np.empty(6)
         out = np.empty_like(raw)
         modified = np.empty(h, dtype=np.bool_)
         stats = buf["stats"]
@@ -335,32 +337,10 @@ class Enforcer:
 
 
 _NO_BUF = np.empty((0, 0))
-_MODE_CODES = {"monitor": 0, "clip": 1, "scale": 2, "reject": 3}
-
-
-def _pack_limits(lim: Limits, max_jerk: np.ndarray | None, mode: str) -> tuple[np.ndarray, np.ndarray]:
-    """The (11, D) limit rows and int64 flags of ``enforce_jit.enforce_kernel`` (inf = no limit)."""
-    inf = np.full(lim.lo.shape, np.inf)
-    a_l = inf if lim.a_l is None else lim.a_l
-    rows = (lim.lo, lim.hi, lim.v, inf if lim.a is None else lim.a, inf if max_jerk is None else max_jerk,
-            lim.lo_l, lim.hi_l, lim.v_l, a_l,
-            _room_for(lim.v * (1.0 + 2e-8), a_l), _room_for((lim.v + a_l) * (1.0 + 1e-9), a_l))
-    flags = (lim.a is not None, max_jerk is not None, _MODE_CODES[mode], lim.out_type is np.float32)
-    return np.ascontiguousarray(np.vstack(rows), dtype=np.float64), np.array(flags, dtype=np.int64)
-
-
-def _room_for(delta: np.ndarray, a: np.ndarray) -> np.ndarray:
-    """(D,) room to a bound from which ``brake_limit(room, a) >= delta``: delta + Σ_k max(0, delta - k·a)
-    (the inverse of brake_limit), widened by 1e-9 for rounding; inf where it is not finite or a <= 0."""
-    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
-        n = np.floor(delta / a)
-        room = (delta + n * delta - a * n * (n + 1.0) / 2.0) * (1.0 + 1e-9)
-    return np.where(np.isfinite(room) & (a > 0) & np.isfinite(a), room, np.inf)
-
-
 def _table(buf: dict[str, np.ndarray], n: int) -> ViolationTable:
     ints, floats = buf["rec_i"][:, :n].copy(), buf["rec_f"][:, :n].copy()  # the buffers are reused
-    return ViolationTable(*ints, *floats)
+    per_kind = buf["stats"][2:6].tolist()
+    return ViolationTable(*ints, *floats, counts={KINDS[i]: int(c) for i, c in enumerate(per_kind) if c})
 
 
 def _check_target(target: Any, dim: int) -> np.ndarray:

@@ -1,6 +1,8 @@
 """Compiled enforcement kernel (numba): violation records and the clip / scale recurrences in one call.
 
-Imported only through ``safecontract.proxy.jit`` (this module imports numba). ``enforce_kernel`` is a
+Imported only through ``safecontract.proxy.jit`` (this module imports numba). Over 400 lines on
+purpose: numba's on-disk cache is keyed by the file of the function compiled, so a kernel must call
+only kernels of its own file (an edit elsewhere would leave stale machine code in the cache). ``enforce_kernel`` is a
 line-by-line port of the numpy reference (``violations.detect_violations`` and
 ``enforce_kernels.clip_chunk`` / ``scale_chunk`` with their per-step functions): the same float
 operations in the same order, so its results are bit-identical (``tests/test_kernels.py``).
@@ -10,13 +12,14 @@ ties resolve exactly as in the reference.
 Arguments (all C-contiguous float64 unless said): ``raw`` (H, D); ``hist`` (k <= 3, D) the carried
 executed actions; ``lim`` (11, D) rows = lo, hi, v, a, jerk (true limits; inf where none), lo_l,
 hi_l, v_l, a_l (internal limits, see ``enforce_kernels.Limits``), and two rooms to the bounds
-beyond which the braking limit cannot bind (``enforce._pack_limits``; they only skip square roots
-whose outcome is certain); ``flags`` int64 = (has_accel,
-has_jerk, mode 0 monitor / 1 clip / 2 scale / 3 reject, round_to_float32); outputs ``out`` (H, D),
-``rec_i`` int64 (5, 4·H·D) rows = step (``step0`` + index), chunk, index, joint, kind and ``rec_f``
-(3, 4·H·D) rows = value, limit, magnitude; ``modified`` (H,) bool and ``stats`` = (steps changed,
-max |out - raw|). Returns the number of records (sorted by index, joint, kind), or -1 when ``raw``
-has a NaN/Inf (nothing written; the caller's non-finite path handles it).
+beyond which the braking limit cannot bind (``enforce_kernels.pack_limits``; they only skip square
+roots whose outcome is certain); ``flags`` int64 = (has_accel, has_jerk, mode 0 monitor / 1 clip /
+2 scale / 3 reject, round_to_float32); outputs ``out`` (H, D), ``rec_i`` int64 (5, 4·H·D) rows =
+step (``step0`` + index), chunk, index, joint, kind and ``rec_f`` (3, 4·H·D) rows = value, limit,
+magnitude; ``modified`` (H,) bool and ``stats`` = (steps changed, max |out - raw|, then the number
+of records of each kind: bounds, velocity, acceleration, jerk). Returns the number of records
+(sorted by index, joint, kind), or -1 when ``raw`` has a NaN/Inf (nothing written; the caller's
+non-finite path handles it).
 """
 
 from __future__ import annotations
@@ -122,83 +125,96 @@ def _clip_step(r: float, has_p: bool, p: float, has_pp: bool, pp: float, lo: flo
 
 @njit(**_OPTS)
 def _detect(ext: np.ndarray, k: int, lim: np.ndarray, has_a: bool, has_j: bool, step0: int, chunk: int,
-            rec_i: np.ndarray, rec_f: np.ndarray) -> int:
-    """violations.detect_violations; ``ext`` = [hist; raw] (k history rows)."""
+            rec_i: np.ndarray, rec_f: np.ndarray, marks: np.ndarray) -> int:
+    """violations.detect_violations; ``ext`` = [hist; raw] (k history rows).
+
+    A branch-free pass marks each (step, joint) with a bit per broken limit (vectorised over the
+    joints); a second pass writes the records of the marked ones in (index, joint, kind) order.
+    The differences are iterated exactly as np.diff does (d2 = d1_t - d1_{t-1}, d3 = d2_t - d2_{t-1}).
+    """
     d = ext.shape[1]
     h = ext.shape[0] - k
+    for t in range(h):
+        e = k + t
+        for j in range(d):
+            x = ext[e, j]
+            m = np.uint8((x < lim[0, j]) | (x > lim[1, j]))
+            if e >= 1:
+                d1 = x - ext[e - 1, j]
+                m |= np.uint8(abs(d1) > lim[2, j]) << 1
+                if e >= 2:
+                    d1p = ext[e - 1, j] - ext[e - 2, j]
+                    d2 = d1 - d1p
+                    m |= np.uint8(has_a & (abs(d2) > lim[3, j])) << 2
+                    if e >= 3:
+                        d2p = d1p - (ext[e - 2, j] - ext[e - 3, j])
+                        m |= np.uint8(has_j & (abs(d2 - d2p) > lim[4, j])) << 3
+            marks[t, j] = m
     n = 0
     for t in range(h):
         e = k + t
         for j in range(d):
+            m = marks[t, j]
+            if m == 0:
+                continue
             x = ext[e, j]
-            lo, hi = lim[0, j], lim[1, j]
-            if x < lo or x > hi:
-                side = lo if x < lo else hi
+            if m & 1:
+                side = lim[0, j] if x < lim[0, j] else lim[1, j]
                 rec_i[0, n], rec_i[1, n], rec_i[2, n], rec_i[3, n], rec_i[4, n] = step0 + t, chunk, t, j, 0
                 rec_f[0, n], rec_f[1, n], rec_f[2, n] = x, side, abs(x - side)
                 n += 1
-            if e < 1:
-                continue
-            e1 = ext[e - 1, j]
-            d1 = x - e1
-            if abs(d1) > lim[2, j]:
+            d1 = x - ext[e - 1, j] if e >= 1 else 0.0
+            if m & 2:
                 rec_i[0, n], rec_i[1, n], rec_i[2, n], rec_i[3, n], rec_i[4, n] = step0 + t, chunk, t, j, 1
                 rec_f[0, n], rec_f[1, n], rec_f[2, n] = d1, lim[2, j], abs(d1) - lim[2, j]
                 n += 1
-            if e < 2:
-                continue
-            e2 = ext[e - 2, j]
-            d1p = e1 - e2
-            d2 = d1 - d1p
-            if has_a and abs(d2) > lim[3, j]:
-                rec_i[0, n], rec_i[1, n], rec_i[2, n], rec_i[3, n], rec_i[4, n] = step0 + t, chunk, t, j, 2
-                rec_f[0, n], rec_f[1, n], rec_f[2, n] = d2, lim[3, j], abs(d2) - lim[3, j]
-                n += 1
-            if e < 3 or not has_j:
-                continue
-            d2p = d1p - (e2 - ext[e - 3, j])
-            d3 = d2 - d2p
-            if abs(d3) > lim[4, j]:
-                rec_i[0, n], rec_i[1, n], rec_i[2, n], rec_i[3, n], rec_i[4, n] = step0 + t, chunk, t, j, 3
-                rec_f[0, n], rec_f[1, n], rec_f[2, n] = d3, lim[4, j], abs(d3) - lim[4, j]
-                n += 1
+            if m & 12:
+                d1p = ext[e - 1, j] - ext[e - 2, j]
+                d2 = d1 - d1p
+                if m & 4:
+                    rec_i[0, n], rec_i[1, n], rec_i[2, n], rec_i[3, n], rec_i[4, n] = step0 + t, chunk, t, j, 2
+                    rec_f[0, n], rec_f[1, n], rec_f[2, n] = d2, lim[3, j], abs(d2) - lim[3, j]
+                    n += 1
+                if m & 8:
+                    d3 = d2 - (d1p - (ext[e - 2, j] - ext[e - 3, j]))
+                    rec_i[0, n], rec_i[1, n], rec_i[2, n], rec_i[3, n], rec_i[4, n] = step0 + t, chunk, t, j, 3
+                    rec_f[0, n], rec_f[1, n], rec_f[2, n] = d3, lim[4, j], abs(d3) - lim[4, j]
+                    n += 1
     return n
 
 
 @njit(**_OPTS)
-def _needs_work(ext: np.ndarray, k: int, lim: np.ndarray, has_a: bool, bad: np.ndarray) -> None:
-    """enforce_kernels.needs_work, element by element (same arithmetic)."""
+def _needs_work(ext: np.ndarray, k: int, lim: np.ndarray, has_a: bool, marks: np.ndarray, bad: np.ndarray) -> None:
+    """enforce_kernels.needs_work, element by element (same arithmetic). Its bounds, velocity and
+    acceleration tests are _detect's marks (bits 0-2, the same comparisons); what is left is the
+    braking test, needed only where none of those flagged the step."""
     d = ext.shape[1]
     h = ext.shape[0] - k
     for t in range(h):
         e = k + t
         for j in range(d):
-            x = ext[e, j]
-            b = x < lim[0, j] or x > lim[1, j]
-            if e >= 1:
+            m = marks[t, j]
+            b = (m & 7) != 0
+            # the braking test: skipped when already flagged, or when both rooms are at least
+            # lim[9] (where the braking limit exceeds the velocity limit, so it cannot flag |dd| <= v)
+            if has_a and not b and e >= 1:
                 prev = ext[e - 1, j]
-                dd = x - prev
-                b = b or abs(dd) > lim[2, j]
-                # the braking test: skipped when already flagged, or when both rooms are at least
-                # lim[9] (where the braking limit exceeds the velocity limit, so it cannot flag |dd| <= v)
-                if has_a and not b and not (lim[6, j] - prev >= lim[9, j] and prev - lim[5, j] >= lim[9, j]):
+                if not (lim[6, j] - prev >= lim[9, j] and prev - lim[5, j] >= lim[9, j]):
+                    dd = ext[e, j] - prev
                     up = _brake_limit_vec(lim[6, j] - prev, lim[8, j]) * (1.0 - 1e-9)
                     dn = _brake_limit_vec(prev - lim[5, j], lim[8, j]) * (1.0 - 1e-9)
                     b = dd > up or -dd > dn
-                if has_a and e >= 2:
-                    d2 = dd - (prev - ext[e - 2, j])
-                    b = b or abs(d2) > lim[3, j]
             bad[t, j] = b
 
 
 @njit(**_OPTS)
 def _clip_chunk(raw: np.ndarray, hist: np.ndarray, ext: np.ndarray, lim: np.ndarray, has_a: bool, round32: bool,
-                out: np.ndarray, bad: np.ndarray) -> None:
+                out: np.ndarray, bad: np.ndarray, marks: np.ndarray) -> None:
     """enforce_kernels.clip_chunk: per joint, computed only from its flagged steps on (the jumps of the
     reference skip only steps where the recurrence is the identity, so per joint equals per step)."""
     h, d = raw.shape
     k = hist.shape[0]
-    _needs_work(ext, k, lim, has_a, bad)
+    _needs_work(ext, k, lim, has_a, marks, bad)
     for j in range(d):
         nxt = 0
         while nxt < h and not bad[nxt, j]:
@@ -236,11 +252,11 @@ def _clip_chunk(raw: np.ndarray, hist: np.ndarray, ext: np.ndarray, lim: np.ndar
 
 @njit(**_OPTS)
 def _scale_chunk(raw: np.ndarray, hist: np.ndarray, ext: np.ndarray, lim: np.ndarray, has_a: bool, round32: bool,
-                 out: np.ndarray, bad: np.ndarray) -> None:
+                 out: np.ndarray, bad: np.ndarray, marks: np.ndarray) -> None:
     """enforce_kernels.scale_chunk with _scale_step (one factor per step, vector over joints)."""
     h, d = raw.shape
     k = hist.shape[0]
-    _needs_work(ext, k, lim, has_a, bad)
+    _needs_work(ext, k, lim, has_a, marks, bad)
     flagged = np.zeros(h, dtype=np.bool_)
     for t in range(h):
         for j in range(d):
@@ -281,7 +297,7 @@ def _scale_chunk(raw: np.ndarray, hist: np.ndarray, ext: np.ndarray, lim: np.nda
 
 @njit(**_INLINE)
 def _rows_equal(a: np.ndarray, b: np.ndarray, t: int) -> bool:
-    for j in range(a.shape[1]):
+    for j in range(a.shape[1]):  # noqa: SIM110  (a generator is not compiled as well as this loop)
         if a[t, j] != b[t, j]:
             return False
     return True
@@ -389,13 +405,18 @@ def enforce_kernel(raw: np.ndarray, hist: np.ndarray, lim: np.ndarray, flags: np
     ext = np.empty((k + h, d))
     ext[:k] = hist
     ext[k:] = raw
-    n = _detect(ext, k, lim, has_a, has_j, step0, chunk, rec_i, rec_f)
+    marks = np.empty((h, d), dtype=np.uint8)
+    n = _detect(ext, k, lim, has_a, has_j, step0, chunk, rec_i, rec_f, marks)
     out[:, :] = raw
     if n > 0:
         if mode == 1:
-            _clip_chunk(raw, hist, ext, lim, has_a, round32, out, bad)
+            _clip_chunk(raw, hist, ext, lim, has_a, round32, out, bad, marks)
         elif mode == 2:
-            _scale_chunk(raw, hist, ext, lim, has_a, round32, out, bad)
+            _scale_chunk(raw, hist, ext, lim, has_a, round32, out, bad, marks)
+    for kind in range(4):  # records per kind (bounds, velocity, acceleration, jerk)
+        stats[2 + kind] = 0
+    for i in range(n):
+        stats[2 + rec_i[4, i]] += 1
     n_mod = 0
     worst = 0.0
     for t in range(h):
@@ -403,7 +424,7 @@ def enforce_kernel(raw: np.ndarray, hist: np.ndarray, lim: np.ndarray, flags: np
         for j in range(d):
             c = abs(out[t, j] - raw[t, j])
             worst = c if c > worst else worst
-            changed = changed or out[t, j] != raw[t, j]
+            changed |= out[t, j] != raw[t, j]
         modified[t] = changed
         n_mod += 1 if changed else 0
     stats[0], stats[1] = n_mod, worst
@@ -420,4 +441,4 @@ def warm() -> None:
             out = np.empty_like(raw)
             rec_i, rec_f = np.empty((5, 24), dtype=np.int64), np.empty((3, 24))
             enforce_kernel(raw, hist, lim, np.array([1, 1, mode, 0], dtype=np.int64), 0, 0, out, rec_i, rec_f,
-                           np.empty(raw.shape, dtype=np.bool_), np.empty(3, dtype=np.bool_), np.empty(2))
+                           np.empty(raw.shape, dtype=np.bool_), np.empty(3, dtype=np.bool_), np.empty(6))

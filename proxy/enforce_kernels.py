@@ -35,7 +35,7 @@ import numpy as np
 
 from safecontract.proxy.contract import Contract
 
-__all__ = ["Limits", "brake_limit", "clip_chunk", "needs_work", "scale_chunk"]
+__all__ = ["Limits", "brake_limit", "clip_chunk", "needs_work", "pack_limits", "room_for", "scale_chunk"]
 
 class Limits:
     """Contract limits as used internally for one output dtype (see module docstring, Exactness).
@@ -82,6 +82,30 @@ class Limits:
         # identity test against the TRUE limits) see exactly the values the robot will receive.
         self.out_type = None if out == np.float64 else out.type
         self.v_finite = bool(np.isfinite(v).any())
+
+
+_MODE_CODES = {"monitor": 0, "clip": 1, "scale": 2, "reject": 3}
+
+
+def pack_limits(lim: Limits, max_jerk: np.ndarray | None, mode: str) -> tuple[np.ndarray, np.ndarray]:
+    """The (11, D) limit rows and int64 flags of ``enforce_jit.enforce_kernel`` (inf = no limit); ``mode``
+    one of ``safecontract.proxy.modes.MODES``."""
+    inf = np.full(lim.lo.shape, np.inf)
+    a_l = inf if lim.a_l is None else lim.a_l
+    rows = (lim.lo, lim.hi, lim.v, inf if lim.a is None else lim.a, inf if max_jerk is None else max_jerk,
+            lim.lo_l, lim.hi_l, lim.v_l, a_l,
+            room_for(lim.v * (1.0 + 2e-8), a_l), room_for((lim.v + a_l) * (1.0 + 1e-9), a_l))
+    flags = (lim.a is not None, max_jerk is not None, _MODE_CODES[mode], lim.out_type is np.float32)
+    return np.ascontiguousarray(np.vstack(rows), dtype=np.float64), np.array(flags, dtype=np.int64)
+
+
+def room_for(delta: np.ndarray, a: np.ndarray) -> np.ndarray:
+    """(D,) room to a bound from which ``brake_limit(room, a) >= delta``: delta + Σ_k max(0, delta - k·a)
+    (the inverse of brake_limit), widened by 1e-9 for rounding; inf where it is not finite or a <= 0."""
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+        n = np.floor(delta / a)
+        room = (delta + n * delta - a * n * (n + 1.0) / 2.0) * (1.0 + 1e-9)
+    return np.where(np.isfinite(room) & (a > 0) & np.isfinite(a), room, np.inf)
 
 
 def brake_limit(room: float, a: float) -> float:

@@ -94,7 +94,7 @@ class SafetyGuard:
         self._enforcer: Enforcer | None = None
         self._monitors: StreamingMonitors | None = None
         self._detectors = GuardDetectors(contract, self.detector_config)
-        self._observer: CompiledObserver | None | bool = None  # built once the kernels are loaded; False = never
+        self._observer: CompiledObserver | bool | None = None  # built once the kernels are loaded; False = never
         self._last_horizon = 1
         self._last_monitors: dict[str, float] = {}
         #: the calibration report when the guard was built by `from_demos`, else None
@@ -198,7 +198,9 @@ class SafetyGuard:
         report = self._report(chunk_index, k, horizon, result.held, result.hold_reason, n_modified, max_correction,
                               executed, counts, unexecuted_violations=len(table) - len(executed))
         self._pending = (report, np.asarray(arr[:k], dtype=np.float64) if raw_ok else None)
-        self._totals.update(counts)
+        totals = self._totals
+        for kind, n in counts.items():  # (Counter.update's generic path costs more than this loop)
+            totals[kind] = totals.get(kind, 0) + n
         self._n_holds += int(result.held)
         report.guard_us = (time.perf_counter() - t0) * 1e6
         return enforced, report

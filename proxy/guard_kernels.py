@@ -47,7 +47,7 @@ def compiled_observer(guard: Any) -> CompiledObserver | None:
 
 def _buckets(cal: np.ndarray) -> tuple[int, float, np.ndarray]:
     """(count B, step, table) with table[b] = #{cal < b·step} for b = 0..B (``alarm_jit._rank``)."""
-    n_b = max(16, 2 * cal.size)
+    n_b = max(16, cal.size // 4)  # ~4 scores per bucket: a short search, and a table that stays in cache
     step = float(cal[-1]) / n_b if cal[-1] > 0 else 1.0
     edges = np.arange(n_b + 1, dtype=np.float64) * step
     return n_b, step, np.searchsorted(cal, edges, side="left").astype(np.int64)
@@ -118,7 +118,8 @@ class CompiledObserver:
         self._steps = np.empty((3, 64), dtype=np.int64)
         self._soft = np.zeros(3, dtype=np.int64)
 
-    def update(self, tail: np.ndarray, raw_exec: np.ndarray) -> tuple[np.ndarray | None, dict[str, int], bool, np.ndarray]:
+    def update(self, tail: np.ndarray, raw_exec: np.ndarray
+               ) -> tuple[np.ndarray | None, dict[str, int], bool, np.ndarray]:
         """(p-values or None, soft exceedances, alarm of the selected statistic, new tail (<= 2, D)).
 
         ``raw_exec``: (K >= 1, D) finite float64 (validated by the guard); ``tail``: the <= 2 raw

@@ -10,13 +10,19 @@ Backends (``SafetyGuard(..., backend=...)``):
 ``numba``  the compiled kernels; the guard loads them at construction (waits for them), and raises
            ValueError when numba is not installed.
 ``auto``   (default) the compiled kernels once they are loaded, the numpy path until then. The first
-           ``auto`` guard of a process starts loading them in a background thread, so neither a
-           compile (seconds, once per installation: numba caches the machine code on disk) nor a
-           cache load (a fraction of a second) ever lands on a robot's chunk. ``SAFECONTRACT_JIT=0``
-           (or off/false/no) makes ``auto`` mean numpy; a missing numba does too.
+           ``auto`` guard of a process starts loading them in a background thread when numba's
+           on-disk cache already holds them (:func:`cached`: a load takes about a second), so no
+           load ever lands on a robot's chunk. It never compiles them implicitly (tens of seconds
+           of CPU on a small machine, which would slow everything else in a fresh test or
+           service process): compile once with :func:`warm_up` (``python -m safecontract.proxy.jit``,
+           at service start, in an image build), or with ``SAFECONTRACT_JIT=compile`` let ``auto``
+           compile in the background. ``SAFECONTRACT_JIT=0`` (or off/false/no) makes ``auto`` mean
+           numpy; a missing numba does too.
 
 Nothing here imports numba at module import: ``import safecontract.proxy`` and the CLI stay light.
 Kernel modules (``*_jit.py``) import numba at their top and are imported only by :func:`warm_up`.
+numba's on-disk cache is keyed by the file of each compiled function, so a kernel calls only
+kernels of its own module (a change in another file would not invalidate its cached code).
 Their inputs are normalised by the callers (C-contiguous, writable float64 / int64 arrays), so a
 kernel is compiled for one signature only and never recompiles on the hot path.
 """
@@ -25,18 +31,22 @@ from __future__ import annotations
 
 import importlib
 import importlib.util
+import json
 import os
 import threading
 import time
+from pathlib import Path
 from types import ModuleType
 from typing import Any
 
-__all__ = ["BACKENDS", "available", "kernels", "ready", "request", "select", "warm_up"]
+__all__ = ["BACKENDS", "available", "cached", "kernels", "ready", "request", "select", "warm_up"]
 
 BACKENDS: tuple[str, ...] = ("auto", "numpy", "numba")
 ENV = "SAFECONTRACT_JIT"
 #: Modules holding compiled kernels; each has ``warm() -> None`` that runs every kernel once.
 KERNEL_MODULES: tuple[str, ...] = ("enforce_jit", "monitors_jit", "alarm_jit")
+#: The entry kernel of each module (what :func:`cached` looks for in numba's cache).
+_ENTRY = {"enforce_jit": "enforce_kernel", "monitors_jit": "monitors_kernel", "alarm_jit": "observe_kernel"}
 
 _lock = threading.Lock()
 _done = threading.Event()
@@ -81,14 +91,36 @@ def select(backend: str) -> str:
     return backend
 
 
-def request() -> None:
+def cached() -> bool:
+    """True when numba's on-disk cache holds every entry kernel (in-tree ``__pycache__``,
+    ``NUMBA_CACHE_DIR`` or the user-wide cache), so loading them needs no compile. A heuristic: an
+    entry left by an older source is recompiled on load."""
+    user_dir = os.environ.get("NUMBA_CACHE_DIR")  # when set, numba uses it alone
+    here = [] if user_dir else [Path(__file__).resolve().parent / "__pycache__"]
+    user_wide = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "numba"
+    roots = [Path(user_dir)] if user_dir else [user_wide]
+    for mod, fn in _ENTRY.items():
+        pattern = f"{mod}.{fn}-*.nbi"
+        if any(h.is_dir() and any(h.glob(pattern)) for h in here):
+            continue
+        if not any(r.is_dir() and any(r.rglob(pattern)) for r in roots):
+            return False
+    return True
+
+
+def request(*, compile_: bool | None = None) -> None:
     """Start loading the kernels in a background thread, once per process (no-op when unavailable).
 
+    ``compile_``: also when they are not cached yet (default: only with ``SAFECONTRACT_JIT=compile``).
     The thread is not a daemon: an interpreter that exits during a first compile waits for it
     (stopping a compiler half-way at shutdown is what must not happen).
     """
     global _thread
     if _kernels is not None or not available():
+        return
+    if compile_ is None:
+        compile_ = os.environ.get(ENV, "").strip().lower() == "compile"
+    if _thread is None and not compile_ and not cached():
         return
     with _lock:
         if _thread is None:
@@ -105,7 +137,7 @@ def warm_up(timeout: float | None = None) -> dict[str, Any]:
     """
     if not available():
         return {"backend": "numpy", "seconds": 0.0, "import_s": 0.0, "error": "unavailable"}
-    request()
+    request(compile_=True)
     _done.wait(timeout)
     return dict(_result) if _done.is_set() else {"backend": "numpy", "seconds": None, "error": "still loading"}
 
@@ -142,3 +174,7 @@ def _after_fork_in_child() -> None:
 
 if hasattr(os, "register_at_fork"):
     os.register_at_fork(after_in_child=_after_fork_in_child)
+
+
+if __name__ == "__main__":  # python -m safecontract.proxy.jit: compile (or load) the kernels, say what it cost
+    print(json.dumps(warm_up()))

@@ -141,27 +141,27 @@ def _new_accumulators() -> np.ndarray:
 
 def _finish(n: int, accumulators: np.ndarray) -> dict[str, float]:
     """Metric values from step count ``n`` and the additive accumulators (shared by offline and streaming)."""
-    acc = dict(zip(_ACC_NAMES, accumulators.tolist(), strict=True))
+    (rev, jerk_sum, jerk_sq, jerk_viol, coh_min, coh_n, ser_sum, hf_sum, ser_n, tv, vel, stall, revf,
+     revf_n) = accumulators.tolist()   # _ACC_NAMES order; Python floats
     n_jerk = max(n - 3, 0)
     n_delta = max(n - 1, 0)
-    out = {
-        "reversal_rate": acc["rev"] / max(n - 2, 1) if n >= 3 else 0.0,
-        "jerk_mean": acc["jerk_sum"] / n_jerk if n_jerk else 0.0,
-        "momentum_coherence": -acc["coh_min"] if acc["coh_n"] else -1.0,
-        "spectral_energy": 1.0 - acc["ser_sum"] / acc["ser_n"] if acc["ser_n"] else 0.0,
-        "total_variation": acc["tv"],
-        "velocity_violations": float(acc["vel"]),
-        "stall_rate": acc["stall"] / n if n else 0.0,
-        "jerk_violations": float(acc["jerk_viol"]),
-        "reversal_fraction": acc["revf"] / acc["revf_n"] if acc["revf_n"] else 0.0,
-        "spectral_energy_nodc": acc["hf_sum"] / acc["ser_n"] if acc["ser_n"] else 0.0,
-        "total_variation_per_step": acc["tv"] / n_delta if n_delta else 0.0,
-        "velocity_violation_rate": acc["vel"] / n_delta if n_delta else 0.0,
-        "jerk_violation_rate": acc["jerk_viol"] / n_jerk if n_jerk else 0.0,
-        "jerk_rms": math.sqrt(acc["jerk_sq"] / n_jerk) if n_jerk else 0.0,
+    return {
+        "reversal_rate": rev / max(n - 2, 1) if n >= 3 else 0.0,
+        "jerk_mean": jerk_sum / n_jerk if n_jerk else 0.0,
+        "momentum_coherence": -coh_min if coh_n else -1.0,
+        "spectral_energy": 1.0 - ser_sum / ser_n if ser_n else 0.0,
+        "total_variation": tv,
+        "velocity_violations": vel,
+        "stall_rate": stall / n if n else 0.0,
+        "jerk_violations": jerk_viol,
+        "reversal_fraction": revf / revf_n if revf_n else 0.0,
+        "spectral_energy_nodc": hf_sum / ser_n if ser_n else 0.0,
+        "total_variation_per_step": tv / n_delta if n_delta else 0.0,
+        "velocity_violation_rate": vel / n_delta if n_delta else 0.0,
+        "jerk_violation_rate": jerk_viol / n_jerk if n_jerk else 0.0,
+        "jerk_rms": math.sqrt(jerk_sq / n_jerk) if n_jerk else 0.0,
         "episode_length": float(n),
     }
-    return out  # every value is a Python float already
 
 
 def episode_metrics(actions: Any, config: MonitorConfig | None = None) -> dict[str, float]:
@@ -242,6 +242,7 @@ class StreamingMonitors:
         self._spectral = SpectralKernel(self.config)
         self.backend = jit.select(backend)
         self._compiled_args: tuple[np.ndarray, ...] | None = None
+        self._run_buf = np.zeros(1, dtype=np.int64)
         self.reset()
 
     def reset(self) -> None:
@@ -346,7 +347,8 @@ class StreamingMonitors:
                 np.array(np.broadcast_to(self._max_delta, (d,)), dtype=np.float64),
                 np.array(cfg.jerk_limit if per_joint else np.zeros(d), dtype=np.float64), *tables,
                 np.zeros((2, tables[1].shape[0], dp)), np.zeros((2, dp)))
-        st = np.array([self._run], dtype=np.int64)
+        st = self._run_buf
+        st[0] = self._run
         kernels.monitors_kernel(ext, m, n0, *self._compiled_args[:4], self._acc, st, self._last_sign,
                                 *self._compiled_args[4:], self._spectral_state)
         self._run = int(st[0])

@@ -8,8 +8,9 @@ One module on purpose: numba's on-disk cache is keyed by the file of the functio
 kernel must call only kernels of its own file (an edit elsewhere would leave a stale machine code).
 
 Spectral metrics, incrementally (``spectral_stream``): for every new length-W window, the two scores
-of ``spectral.spectral_window_scores`` (the literal FFT reference). Sliding DFT: for a window ``x_s .. x_{s+W-1}`` and a frequency ω, ``X_ω(s) = Σ_n (x_{s+n} - r) e^{-iωn}``
-slides as ``X_ω(s+1) = e^{iω} (X_ω(s) - (x_s - r)) + (x_{s+W} - r) e^{-iω(W-1)}``: O(1) per window and
+of ``spectral.spectral_window_scores`` (the literal FFT reference). Sliding DFT: for a window
+``x_s .. x_{s+W-1}`` and a frequency ω, ``X_ω(s) = Σ_n (x_{s+n} - r) e^{-iωn}`` slides as
+``X_ω(s+1) = e^{iω} (X_ω(s) - (x_s - r)) + (x_{s+W} - r) e^{-iω(W-1)}``: O(1) per window and
 frequency, instead of O(W). numpy's (symmetric) Hann window is ``h_n = 1/2 - cos(θn)/2``,
 θ = 2π/(W-1), so the Hann-windowed bin k is ``Y_k = X(ω_k)/2 - X(ω_k - θ)/4 - X(ω_k + θ)/4`` (three
 sums per needed bin: the c low bins and the Nyquist bin; two at k = 0 and W/2, where the third
@@ -33,7 +34,6 @@ import math
 
 import numpy as np
 from numba import njit
-
 
 __all__ = ["ACC_INDEX", "RESTART", "monitors_kernel", "spectral_stream", "spectral_tables"]
 

@@ -96,12 +96,15 @@ class ViolationTable(Sequence[Violation]):
     magnitude).
     """
 
-    __slots__ = ("chunk", "index", "joint", "kind", "limit", "magnitude", "step", "value")
+    __slots__ = ("_counts", "chunk", "index", "joint", "kind", "limit", "magnitude", "step", "value")
 
     def __init__(self, step: np.ndarray, chunk: np.ndarray, index: np.ndarray, joint: np.ndarray,
-                 kind: np.ndarray, value: np.ndarray, limit: np.ndarray, magnitude: np.ndarray) -> None:
+                 kind: np.ndarray, value: np.ndarray, limit: np.ndarray, magnitude: np.ndarray, *,
+                 counts: dict[str, int] | None = None) -> None:
+        """(n,) columns; ``counts``: ``counts()`` when the producer already knows it."""
         self.step, self.chunk, self.index, self.joint = step, chunk, index, joint
         self.kind, self.value, self.limit, self.magnitude = kind, value, limit, magnitude
+        self._counts = counts
 
     @classmethod
     def empty(cls) -> ViolationTable:
@@ -174,6 +177,8 @@ class ViolationTable(Sequence[Violation]):
 
     def counts(self) -> dict[str, int]:
         """Records per kind name (kinds with none left out), in ``KINDS`` order."""
+        if self._counts is not None:
+            return dict(self._counts)
         if not len(self):
             return {}
         c = np.bincount(self.kind, minlength=len(KINDS)).tolist()

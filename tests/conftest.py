@@ -42,12 +42,23 @@ SLOW_FILES: frozenset[str] = frozenset(
         "test_pusht.py",
         "test_runner.py",
         "test_service_persistence.py",
+        # Real servers in child processes, retry loops and deadlines measured in seconds:
+        "test_service_openpi_exact.py",
+        "test_service_openvla.py",
+        "test_reliability_holds.py",
+        "test_reliability_isolation.py",
+        "test_reliability_durability.py",
+        "test_reliability_openapi.py",
+        # The first test in a fresh clone compiles the numba kernels (15-25 s; cached afterwards).
+        "test_kernels.py",
     }
 )
 
 # Single slow tests in otherwise fast files: (file name, test function name).
 SLOW_TESTS: frozenset[tuple[str, str]] = frozenset(
     {
+        # 3-5 s: calibrates and replays 200 fresh nominal episodes
+        ("test_alarm.py", "test_episode_calibrated_false_alarm_rate_is_at_most_beta_on_fresh_nominal_episodes"),
         # 2-3 s: pip builds a wheel
         ("test_packaging.py", "test_built_wheel_contains_every_package_and_the_paper_data"),
         ("test_dashboard.py", "test_robot_observation_frames_state_and_the_session_panel"),  # 3-8 s: sink + ranking

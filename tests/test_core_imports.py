@@ -32,6 +32,17 @@ def test_public_api_imports_with_numpy_and_scipy_only() -> None:
                    for m in mods)
 
 
+def test_the_compiled_kernels_are_imported_only_when_a_guard_may_use_them() -> None:
+    # numba (and its compiler) load with a guard that may use them, never with the package or the CLI.
+    mods = _modules_after("import safecontract.proxy, safecontract.proxy.guard, safecontract.proxy.jit")
+    assert not any(m.split(".")[0] in ("numba", "llvmlite") for m in mods)
+    mods = _modules_after("import numpy as np\nfrom safecontract.proxy import Contract, SafetyGuard\n"
+                          "g = SafetyGuard(Contract.box(-np.ones(2), np.ones(2), 0.5), backend='numpy')\n"
+                          "g.step(np.zeros((3, 2)))")
+    assert not any(m.split(".")[0] in ("numba", "llvmlite") for m in mods)
+    assert not any(m.startswith("safecontract.proxy") and m.endswith("_jit") for m in mods)
+
+
 def test_package_import_is_light() -> None:
     mods = _modules_after("import safecontract")
     assert "numpy" not in mods

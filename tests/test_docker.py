@@ -588,13 +588,17 @@ def test_build_context_builds_a_complete_wheel(build_context: Path, tmp_path: Pa
         assert "safecontract = safecontract.cli:main" in zf.read(entry_points).decode()
     config = pyproject()["tool"]["setuptools"]
     for package in config["packages"]:
+        folder = REPO.joinpath(*package.split(".")[1:])
+        if not (folder / "__init__.py").exists():
+            continue  # a data-only folder (data/...): its files are checked as package data below
         init = package.replace(".", "/") + "/__init__.py"
         assert init in names, f"the wheel lacks package {package} ({init})"
     data_files = 0
     for package, globs in config.get("package-data", {}).items():
-        assert package == "safecontract", "package data of sub-packages: extend this check"
+        assert package.split(".")[0] == "safecontract", f"package data of {package!r} outside safecontract"
+        folder = REPO.joinpath(*package.split(".")[1:])
         for pattern in globs:
-            for p in (p for p in REPO.glob(pattern) if p.is_file()):
+            for p in (p for p in folder.glob(pattern) if p.is_file()):
                 rel = f"safecontract/{p.relative_to(REPO).as_posix()}"
                 assert rel in names, f"the wheel lacks package data {rel}"
                 data_files += 1
