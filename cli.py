@@ -20,6 +20,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "policy_server",
     "sim",
     "record_demos",
+    "train",
     "calibrate",
     "select",
     "experiment",

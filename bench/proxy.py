@@ -18,13 +18,15 @@ Part 1 (sequential): ``--requests`` requests per path after ``--warmup``, in alt
 Part 2 (concurrent): ``--sessions`` robots, each paced at ``--hz`` for ``--duration`` s, first
 direct, then through the proxy.
 Part 3 (load, issue 14): ``--load-robots`` robots in a closed loop (each sends its next request as
-soon as the previous answer arrived), ``--load-requests`` each, direct then through the proxy:
+soon as the previous answer arrived), ``--load-requests`` each, direct, through the bare relay hop
+(bench/proxy_hop.py) and through the proxy:
 throughput (requests/s), latency percentiles and failed robots (0 expected). This is where the
 64-robot load lives; the reliability suite (tests/test_reliability_*.py) keeps to bounded checks.
 Part 4 (sizes, issue 13; bench/proxy_hop.py): direct, a bare websockets relay hop and the proxy,
 side by side, at observations of ~3 kB, 600 kB and 2.7 MB (``--per-size`` requests each; 0 = skip).
 Printed: median and p99 per path and the added latency (proxy minus direct), plus the proxy's own
-in-process time per chunk from ``proxy_timing`` (total_ms - upstream_ms).
+in-process time per chunk from ``proxy_timing`` (total_ms - upstream_ms), and issue 13's "Done
+when" ratios of this run (proxy/relay added per size; proxy throughput % of direct; p99 x direct).
 """
 
 from __future__ import annotations
@@ -247,7 +249,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     relay = None
     try:
         echo_port = q.get(timeout=30)
-        if args.per_size > 0:
+        if args.per_size > 0 or args.load_robots > 0:  # the floor of a Python proxy, for both parts
             from safecontract.bench.proxy_hop import relay_server
 
             relay = ctx.Process(target=relay_server, args=(f"ws://127.0.0.1:{echo_port}", q), daemon=True)
@@ -282,6 +284,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         load = None
         if args.load_robots > 0:
             load = {"direct": closed_loop(direct_url, reqs, args.load_robots, args.load_requests),
+                    "relay": closed_loop(f"ws://127.0.0.1:{relay_port}", reqs, args.load_robots, args.load_requests),
                     "proxy": closed_loop(proxy_url, reqs, args.load_robots, args.load_requests)}
         return {
             "chunk": [H, D],
@@ -337,7 +340,7 @@ def _print(res: dict[str, Any]) -> None:
     if load:
         d, p = load["direct"], load["proxy"]
         print(f"load ({p['robots']} robots, closed loop, {p['requests_per_robot']} requests each):")
-        for name, x in (("direct", d), ("through proxy", p)):
+        for name, x in (("direct", d), ("bare relay hop", load["relay"]), ("through proxy", p)):
             if x["n"]:
                 print(row(name, x) + f"  {x['throughput_rps']:8.0f} req/s  failed robots {x['failed_robots']}")
             else:
@@ -349,6 +352,9 @@ def _print(res: dict[str, Any]) -> None:
         from safecontract.bench.proxy_hop import print_rows
 
         print_rows(res["by_size"])
+    from safecontract.bench.proxy_hop import print_done_when
+
+    print_done_when(res)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -3,6 +3,7 @@
 - ``relay_server``: a child process that is a *bare* ``websockets`` asyncio relay hop: per robot
   connection it opens one upstream connection and forwards every frame verbatim both ways (metadata
   included), with no decode, guard or events. What the proxy adds beyond this is the proxy's own cost.
+- ``print_done_when``: issue 13's targets from one run of bench/proxy.py (per-size ratios, load).
 - ``by_size``: sequential round trips of openpi-client robots, direct / bare relay / proxy, in
   alternating blocks, with observations of ~1 kB (state + the chunk the echo server returns), and
   with a uint8 camera image added to reach ~600 kB and ~2.7 MB.
@@ -97,3 +98,25 @@ def print_rows(rows: list[dict[str, Any]]) -> None:
               f"relay {r['relay']['median_ms']:7.3f} (+{r['relay_added_median_ms']:.3f})  "
               f"proxy {r['proxy']['median_ms']:7.3f} (+{r['proxy_added_median_ms']:.3f})  "
               f"proxy/relay added {r['proxy_over_relay']:.1f}x   [ms]")
+
+
+def print_done_when(res: dict[str, Any]) -> None:
+    """Issue 13's targets, from this run: proxy/relay added <= 1.5x per size; >= 80 % of direct
+    throughput and p99 <= 2x direct under the closed-loop load."""
+    parts = []
+    if res.get("by_size"):
+        ratios = ", ".join(f"{r['size'].strip()} {r['proxy_over_relay']:.1f}x" for r in res["by_size"])
+        ok = all(r["proxy_over_relay"] <= 1.5 for r in res["by_size"])
+        parts.append(f"  proxy/relay added (target <= 1.5x each): {ratios}  [{'met' if ok else 'NOT met'}]")
+    load = res.get("load")
+    if load and load["direct"]["n"] and load["proxy"]["n"]:
+        d, r, p = load["direct"], load["relay"], load["proxy"]
+        share, p99x = p["throughput_rps"] / d["throughput_rps"], p["p99_ms"] / d["p99_ms"]
+        relay = f"; relay {100 * r['throughput_rps'] / d['throughput_rps']:.0f} %" if r["n"] else ""
+        parts.append(f"  {p['robots']} robots: proxy {100 * share:.0f} % of direct throughput (target >= 80 %"
+                     f"{relay}) [{'met' if share >= 0.8 else 'NOT met'}], p99 {p99x:.2f}x direct (target <= 2x) "
+                     f"[{'met' if p99x <= 2 else 'NOT met'}]")
+    if parts:
+        print("Done when (issue 13), this run:")
+        print("\n".join(parts))
+

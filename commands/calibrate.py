@@ -1,4 +1,8 @@
-"""`safecontract calibrate DEMOS --out CONTRACT.json`: offline calibration of a two-tier contract and its alarm."""
+"""`safecontract calibrate DEMOS --out CONTRACT.json`: offline calibration of a two-tier contract and its alarm.
+
+DEMOS is a demo file (.npz / .json) or a LeRobotDataset folder (``meta/info.json``; its ``action``
+feature, episodes split by ``episode_index``; formats.load_episodes).
+"""
 
 from __future__ import annotations
 
@@ -22,8 +26,9 @@ def register(sub: argparse._SubParsersAction) -> None:
             "held-out demos touch each, the alarm's guarantee, and writes the contract (schema v2)."
         ),
     )
-    p.add_argument("demos", help="demonstrations: .npz (one (T, D) array per episode) or .json "
-                   '({"episodes": [{"actions": [[...], ...]}, ...]})')
+    p.add_argument("demos", help="demonstrations: .npz (one (T, D) array per episode), .json "
+                   '({"episodes": [{"actions": [[...], ...]}, ...]}), or a LeRobotDataset folder (meta/info.json; '
+                   "actions from its 'action' feature, episodes by episode_index)")
     p.add_argument("--out", required=True, help="where to write the contract JSON")
     p.add_argument("--name", default=None, help="contract name (default: the output file's stem)")
     p.add_argument("--alpha", type=float, default=0.05, help="soft tier miscoverage level (default 0.05)")
@@ -32,7 +37,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    "demonstration episodes for the guarantee)")
     p.add_argument("--state-key", default=None,
                    help="observation key holding the robot's current position in action units (e.g. "
-                   "observation.state): a fault before any executed action holds there instead of failing")
+                   "observation.state): a fault before any executed action holds there instead of failing. "
+                   "Default: observation.state for a LeRobotDataset that has it with the action's shape, else none; "
+                   "--state-key '' for none")
     p.add_argument("--cal-fraction", type=float, default=0.8,
                    help="fraction of episodes used for calibration; the rest is holdout (default 0.8)")
     p.add_argument("--velocity-percentile", type=float, default=99.0,
@@ -48,11 +55,14 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from safecontract.formats import load_episodes
+    from safecontract.formats import is_lerobot_dataset, lerobot_state_key, load_episodes
     from safecontract.proxy.guard import calibrate_contract as calibrate  # + monitor thresholds
 
     try:
         episodes = load_episodes(args.demos)
+        state_key = args.state_key
+        if state_key is None and is_lerobot_dataset(args.demos):
+            state_key = lerobot_state_key(args.demos)
         envelope = None
         joint_names = None
         if args.envelope:
@@ -64,7 +74,7 @@ def run(args: argparse.Namespace) -> int:
             episodes,
             alpha=args.alpha,
             beta=args.beta,
-            state_key=args.state_key or None,
+            state_key=state_key or None,
             cal_fraction=args.cal_fraction,
             velocity_percentile=args.velocity_percentile,
             seed=args.seed,

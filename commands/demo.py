@@ -97,6 +97,7 @@ def run(args: argparse.Namespace) -> int:
     import sys
 
     from safecontract.lab.demo import DemoOptions, run_demo
+    from safecontract.lab.stack import absolute_local_spec
 
     if args.episodes < 1 or args.workers < 1 or args.demo_episodes < 2:
         print("error: --episodes and --workers must be >= 1 and --demos >= 2", file=sys.stderr)
@@ -109,7 +110,8 @@ def run(args: argparse.Namespace) -> int:
         return 2
     opts = DemoOptions(out=args.out, task=args.task, episodes=args.episodes, nominal_episodes=args.nominal_episodes,
                        seed=args.seed,
-                       profiles=args.profiles or None, demo_episodes=args.demo_episodes, workers=args.workers,
+                       profiles=[absolute_local_spec(p) for p in args.profiles] if args.profiles else None,
+                       demo_episodes=args.demo_episodes, workers=args.workers,
                        mode=args.mode, alpha=args.alpha, beta=args.beta, policy_server=args.policy_server,
                        rerun=_rerun_outputs(args.rerun), camera=args.camera, cache_dir=args.cache_dir,
                        quiet=args.quiet)

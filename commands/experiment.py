@@ -84,11 +84,12 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     from safecontract.lab.experiment import ExperimentConfig, ExperimentError, run_experiment
     from safecontract.lab.report import render_table
-    from safecontract.lab.stack import StackError
+    from safecontract.lab.stack import StackError, absolute_local_spec
 
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     task_kwargs = {} if args.max_steps is None else {"max_steps": args.max_steps}
-    cfg = ExperimentConfig(task=args.task, policies=list(args.policy), episodes=args.episodes, out=args.out,
+    cfg = ExperimentConfig(task=args.task, policies=[absolute_local_spec(p) for p in args.policy],
+                           episodes=args.episodes, out=args.out,
                            seed=args.seed, conditions=[c.strip() for c in args.conditions.split(",") if c.strip()],
                            demos=args.demos, exec_steps=args.exec_steps, workers=args.workers, ray=args.ray,
                            task_kwargs=task_kwargs, resamples=args.resamples, layout=args.layout,

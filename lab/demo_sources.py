@@ -72,7 +72,7 @@ def checkpoint_root() -> Path:
     """Where learned checkpoints are looked for: $SAFECONTRACT_CHECKPOINTS, else <repo>/checkpoints."""
     env = os.environ.get("SAFECONTRACT_CHECKPOINTS")
     if env:
-        return Path(env).expanduser()
+        return Path(env).expanduser().resolve()  # the stack runs in its own folder
     return Path(__file__).resolve().parents[1] / "checkpoints"
 
 

@@ -5,7 +5,10 @@ Demo files (what ``safecontract calibrate DEMOS`` accepts):
 * ``.npz``: one array per episode, named ``episode_0000``, ``episode_0001``, ...; each (T_i, D)
   float64 actions in env units (PushT: absolute agent targets, px);
 * ``.json``: ``{"episodes": [{"actions": [[...], ...], ...}, ...]}`` (extra keys per episode, e.g.
-  seed/success/steps, are allowed and ignored by calibration).
+  seed/success/steps, are allowed and ignored by calibration);
+* a LeRobotDataset folder (``record_demos(..., out_format="lerobot")``, lab/lerobot_dataset.py): the
+  actions plus the observation before each step (``observation.state``, ``observation.environment_state``
+  where the task has one, camera frames with ``cameras=True``), what LeRobot policies train on.
 
 ``rollout_local`` runs a ChunkPolicy in-process, executing K steps of each (H, D) chunk the way
 openpi's ActionChunkBroker does, with the same observation contract as the network runner (the
@@ -13,7 +16,8 @@ first observation carries ``"reset": True, "seed": seed``). No server is involve
 fast path for recording expert demos and for benchmarks.
 
 ``calibration_payload`` is the body of ``POST /v1/contracts/{name}/calibrate`` that the demo and the
-experiment send: the demos, alpha/beta, the task's hard envelope and ``state_key`` (robot profile).
+experiment send: the demos (arrays, or any demo file / LeRobotDataset folder), alpha/beta, the task's
+hard envelope and ``state_key`` (robot profile).
 ``DEFAULT_DEMOS`` is how many demonstrations both record by default (why: its comment).
 """
 
@@ -29,7 +33,7 @@ from typing import Any
 
 import numpy as np
 
-from safecontract.clients.tasks import SimTask
+from safecontract.clients.tasks import SimTask, camera_frame
 
 #: Demonstrations recorded by default (`safecontract demo` and `safecontract experiment`). The alarm
 #: threshold is a conformal quantile over held-out demo EPISODES: P(a new nominal episode alarms) <= beta
@@ -60,6 +64,8 @@ class LocalEpisode:
     max_coverage: float | None = None
     wall_s: float = 0.0
     infer_ms: list[float] = field(default_factory=list)  # wall time of each policy.infer call
+    # (T, ...) observation seen before each executed action, by wire key (only the keys asked for).
+    observations: dict[str, np.ndarray] = field(default_factory=dict)
 
     def record(self) -> dict[str, Any]:
         """JSON-safe summary (no actions)."""
@@ -67,11 +73,14 @@ class LocalEpisode:
                 "max_coverage": self.max_coverage, "wall_s": round(self.wall_s, 4)}
 
 
-def rollout_local(task: SimTask, policy: Any, seed: int, *, exec_steps: int | None = None) -> LocalEpisode:
+def rollout_local(task: SimTask, policy: Any, seed: int, *, exec_steps: int | None = None,
+                  observation_keys: Sequence[str] = (), cameras: bool = False) -> LocalEpisode:
     """Run one seeded episode of ``policy`` (a ChunkPolicy) on ``task`` in-process.
 
     ``exec_steps`` K (default: the policy's metadata action_horizon) leading steps of each chunk
-    are executed before the policy is asked again.
+    are executed before the policy is asked again. ``observation_keys``: wire keys to record, each
+    step, from the observation seen before the action (those the task's observations carry);
+    ``cameras``: also render the task's camera (``camera_frame``) before every step (slow for ALOHA).
     """
     k = int(exec_steps if exec_steps is not None else policy.metadata["action_horizon"])
     if k < 1:
@@ -83,6 +92,8 @@ def rollout_local(task: SimTask, policy: Any, seed: int, *, exec_steps: int | No
     obs["seed"] = int(seed)
     actions: list[np.ndarray] = []
     infer_ms: list[float] = []
+    keys = [name for name in observation_keys if name in obs]
+    recorded: dict[str, list[np.ndarray]] = {name: [] for name in keys}
     info: dict[str, Any] = {}
     done = False
     while not done and len(actions) < task.max_steps:
@@ -92,6 +103,13 @@ def rollout_local(task: SimTask, policy: Any, seed: int, *, exec_steps: int | No
         if chunk.ndim != 2 or chunk.shape[1] != task.action_dim or chunk.shape[0] < 1:
             raise ValueError(f"policy returned a chunk of shape {chunk.shape}, expected (H, {task.action_dim})")
         for a in chunk[:k]:
+            for key in keys:
+                recorded[key].append(np.array(obs[key], copy=True))
+            if cameras:
+                frame = camera_frame(task)
+                if frame is None:
+                    raise ValueError(f"task {getattr(task, 'name', task)!r} has no camera to record")
+                recorded.setdefault(frame[0], []).append(frame[1])
             obs, done, info = task.step(a)
             actions.append(a)
             if done or len(actions) >= task.max_steps:
@@ -102,7 +120,8 @@ def rollout_local(task: SimTask, policy: Any, seed: int, *, exec_steps: int | No
                         actions=np.asarray(actions, dtype=np.float64).reshape(-1, task.action_dim),
                         coverage=None if cov is None else float(cov),
                         max_coverage=None if mcov is None else float(mcov),
-                        wall_s=time.perf_counter() - t0, infer_ms=infer_ms)
+                        wall_s=time.perf_counter() - t0, infer_ms=infer_ms,
+                        observations={key: np.stack(steps) for key, steps in recorded.items() if steps})
 
 
 def save_demos(path: str | Path, episodes: Sequence[np.ndarray], meta: Sequence[dict[str, Any]] | None = None) -> Path:
@@ -163,15 +182,21 @@ class DemoSummary:
                 f"{self.frames} frames -> {where} ({self.wall_s:.1f} s)")
 
 
-def _record_worker(args: tuple[str, str, int, int | None, dict[str, Any], dict[str, Any]]
-                   ) -> tuple[dict[str, Any], np.ndarray]:
-    task_name, policy_spec, seed, exec_steps, policy_kw, task_kw = args
+#: Observation keys a LeRobotDataset of demos records (those the task's observations carry).
+DATASET_OBSERVATION_KEYS = ("observation.state", "observation.environment_state")
+#: One recorded episode: (summary record, (T, D) actions, observations by key).
+Recorded = tuple[dict[str, Any], np.ndarray, dict[str, np.ndarray]]
+
+
+def _record_worker(args: tuple[str, str, int, int | None, dict[str, Any], dict[str, Any], tuple[str, ...], bool]
+                   ) -> Recorded:
+    task_name, policy_spec, seed, exec_steps, policy_kw, task_kw, obs_keys, cameras = args
     task, policy = _local_pair(task_name, policy_spec, policy_kw, task_kw)
     try:
-        ep = rollout_local(task, policy, seed, exec_steps=exec_steps)
+        ep = rollout_local(task, policy, seed, exec_steps=exec_steps, observation_keys=obs_keys, cameras=cameras)
     finally:
         task.close()
-    return ep.record(), ep.actions
+    return ep.record(), ep.actions, ep.observations
 
 
 #: The scripted expert of each task: what demos are recorded with and the experiment's nominal row.
@@ -204,24 +229,63 @@ def _local_pair(task_name: str, policy_spec: str | None, policy_kw: dict[str, An
     return task, policy
 
 
+#: ``record_demos`` output formats: ``auto`` picks .npz / .json by the file suffix.
+OUT_FORMATS = ("auto", "npz", "json", "lerobot")
+
+
 def record_demos(task_name: str, episodes: int, seed: int, out: str | Path | None, *, keep_failed: bool = False,
                  exec_steps: int | None = None, workers: int = 1, policy: str | None = None,
                  policy_kw: dict[str, Any] | None = None, task_kw: dict[str, Any] | None = None,
-                 progress: bool = True) -> DemoSummary:
+                 progress: bool = True, out_format: str = "auto", cameras: bool = False,
+                 repo_id: str | None = None) -> DemoSummary:
     """Record ``episodes`` expert episodes (seeds ``seed .. seed+episodes-1``) in-process.
 
-    Keeps only successful episodes unless ``keep_failed``; writes ``out`` (.npz or .json) when given
-    and at least one episode is kept. ``task_kw`` goes to the task constructor (e.g. ``max_steps``).
+    Keeps only successful episodes unless ``keep_failed``; writes ``out`` when given and at least one
+    episode is kept: .npz or .json by suffix, or with ``out_format="lerobot"`` a LeRobotDataset folder
+    of actions and observations (``cameras``: with rendered frames; ``repo_id``: its label).
+    ``task_kw`` goes to the task constructor (e.g. ``max_steps``).
     """
     if episodes < 1:
         raise ValueError(f"episodes must be >= 1, got {episodes}")
     if workers < 1:
         raise ValueError(f"workers must be >= 1, got {workers}")
+    if out_format not in OUT_FORMATS:
+        raise ValueError(f"out_format must be one of {OUT_FORMATS}, got {out_format!r}")
+    suffix = Path(out).suffix.lower() if out is not None else None
+    # Checked before recording: a bad --out must not cost the whole recording.
+    if out_format in ("npz", "json") and suffix is not None and suffix != f".{out_format}":
+        raise ValueError(f"--format {out_format} needs an output ending in .{out_format}, got {str(out)!r}")
+    if out_format == "auto" and suffix is not None and suffix not in (".npz", ".json"):
+        raise ValueError(f"demo file must end in .npz or .json, got {str(out)!r} (a LeRobotDataset folder: "
+                         "--format lerobot)")
+    if out_format == "lerobot" and suffix in (".npz", ".json"):
+        raise ValueError(f"a LeRobotDataset is a folder, not a {suffix} file: {str(out)!r}")
+    if cameras and out_format != "lerobot":
+        raise ValueError("camera frames are recorded only into a LeRobotDataset (out_format='lerobot')")
+    lerobot = out_format == "lerobot"
+    obs_keys = DATASET_OBSERVATION_KEYS if lerobot else ()
     t0 = time.perf_counter()
     jobs = [(task_name, policy or EXPERTS.get(task_name, ""), seed + i, exec_steps, dict(policy_kw or {}),
-             dict(task_kw or {})) for i in range(episodes)]
+             dict(task_kw or {}), obs_keys, cameras) for i in range(episodes)]
+    writer = None
+    if out is not None and lerobot:
+        from safecontract.lab.lerobot_dataset import LeRobotDatasetWriter
+
+        # Opened before recording (a bad folder fails now); episodes are written as they come, so
+        # camera frames are never all held in memory.
+        writer = LeRobotDatasetWriter(out, task=task_name, repo_id=repo_id, cameras=cameras)
     results: list[tuple[dict[str, Any], np.ndarray]] = []
     bar = None
+
+    def take(res: Recorded) -> None:
+        record, actions, observations = res
+        results.append((record, actions))
+        if writer is not None and (keep_failed or record["success"]) and len(actions) > 0:
+            writer.add_episode({"action": actions, **observations})
+        if bar is not None:
+            bar.update(1)
+            bar.set_postfix(success=sum(r["success"] for r, _ in results))
+
     if progress:
         from tqdm import tqdm
 
@@ -230,12 +294,10 @@ def record_demos(task_name: str, episodes: int, seed: int, out: str | Path | Non
         if workers == 1:
             task, pol = _local_pair(task_name, jobs[0][1], jobs[0][4], jobs[0][5])
             try:
-                for _, _, s, k, _, _ in jobs:
-                    ep = rollout_local(task, pol, s, exec_steps=k)
-                    results.append((ep.record(), ep.actions))
-                    if bar is not None:
-                        bar.update(1)
-                        bar.set_postfix(success=sum(r[0]["success"] for r in results))
+                for job in jobs:
+                    ep = rollout_local(task, pol, job[2], exec_steps=job[3], observation_keys=obs_keys,
+                                       cameras=cameras)
+                    take((ep.record(), ep.actions, ep.observations))
             finally:
                 task.close()
         else:
@@ -244,26 +306,30 @@ def record_demos(task_name: str, episodes: int, seed: int, out: str | Path | Non
 
             with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as pool:
                 for res in pool.map(_record_worker, jobs):  # map keeps the seed order
-                    results.append(res)
-                    if bar is not None:
-                        bar.update(1)
-                        bar.set_postfix(success=sum(r[0]["success"] for r in results))
+                    take(res)
+        kept = [(r, a) for r, a in results if (keep_failed or r["success"]) and len(a) > 0]
+        path: Path | None = None
+        if writer is not None and kept:
+            path = writer.close([r for r, _ in kept])
+        elif out is not None and kept and not lerobot:
+            path = save_demos(out, [a for _, a in kept], [r for r, _ in kept])
     finally:
         if bar is not None:
             bar.close()
-    kept = [(r, a) for r, a in results if (keep_failed or r["success"]) and len(a) > 0]
-    path: Path | None = None
-    if out is not None and kept:
-        path = save_demos(out, [a for _, a in kept], [r for r, _ in kept])
+        if writer is not None:
+            writer.abort()  # nothing kept, or an error: no half dataset is left behind
     return DemoSummary(path=path, attempted=len(results), kept=len(kept),
                        successes=sum(1 for r, _ in results if r["success"]),
                        frames=int(sum(len(a) for _, a in kept)), wall_s=time.perf_counter() - t0,
                        records=[r for r, _ in results])
 
 
-def calibration_payload(task_name: str, episodes: Sequence[np.ndarray], *, alpha: float, beta: float,
-                        seed: int = 0) -> dict[str, Any]:
+def calibration_payload(task_name: str, episodes: Sequence[np.ndarray] | str | os.PathLike[str], *, alpha: float,
+                        beta: float, seed: int = 0) -> dict[str, Any]:
     """The REST calibrate body for ``task_name``'s demos (msgpack-numpy: episodes stay arrays).
+
+    ``episodes``: (T_i, D) action arrays, or a path that ``load_demos`` reads (.npz, .json, or a
+    LeRobotDataset folder, whose ``action`` feature is used).
 
     envelope / joint_names / state_key come from the task's robot profile (clients/robot_profile.py):
     PushT's workspace or ALOHA's MJCF joint ranges, and the observation key holding the robot's
@@ -272,6 +338,8 @@ def calibration_payload(task_name: str, episodes: Sequence[np.ndarray], *, alpha
     from safecontract.clients.robot_profile import robot_profile_for
 
     prof = robot_profile_for(task_name)
+    if isinstance(episodes, (str, os.PathLike)):
+        episodes = load_demos(episodes)
     body: dict[str, Any] = {"episodes": [np.asarray(e, dtype=np.float64) for e in episodes], "alpha": float(alpha),
                             "beta": float(beta), "seed": int(seed),
                             "envelope": {"lower": [float(x) for x in prof["lower"]],

@@ -53,6 +53,16 @@ class _Proc:
     lines: list[str] = field(default_factory=list)
 
 
+def absolute_local_spec(spec: str) -> str:
+    """A policy spec that names an existing local folder or file, made absolute; any other spec as is.
+
+    The stack's processes run in their own run folder, so ``./checkpoints/x`` given on the command line
+    must be resolved against the caller's working directory before it reaches them.
+    """
+    path = Path(spec).expanduser()
+    return str(path.resolve()) if path.exists() else spec
+
+
 class StackError(RuntimeError):
     """A service of the stack failed to start (its log tail is in the message)."""
 
@@ -85,7 +95,11 @@ class LocalStack:
         self.db_path = Path(db_path) if db_path else self.run_dir / "proxy.db"
         self.token = token or secrets.token_urlsafe(24)
         self.start_timeout_s = start_timeout_s
-        self.env = {**os.environ, **(env or {}), "SAFECONTRACT_TOKEN": self.token, "PYTHONUNBUFFERED": "1"}
+        # One intra-op thread per torch process unless the caller says otherwise: episodes already run in
+        # parallel, and on a small shared machine a LeRobot Diffusion policy with torch's default threads
+        # took seconds per chunk (past the proxy's 5 s watchdog) instead of ~0.1 s.
+        self.env = {"OMP_NUM_THREADS": "1", **os.environ, **(env or {}), "SAFECONTRACT_TOKEN": self.token,
+                    "PYTHONUNBUFFERED": "1"}
         self._procs: dict[str, _Proc] = {}
 
     # ------------------------------------------------------------------ lifecycle

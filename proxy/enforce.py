@@ -58,7 +58,7 @@ import numpy as np
 
 from safecontract.proxy import jit
 from safecontract.proxy.contract import Contract
-from safecontract.proxy.enforce_kernels import Limits, clip_chunk, pack_limits, scale_chunk
+from safecontract.proxy.enforce_kernels import KernelBuffers, Limits, clip_chunk, kind_counts, pack_limits, scale_chunk
 from safecontract.proxy.modes import MODES, check_mode
 from safecontract.proxy.violations import KINDS, Violation, ViolationTable, detect_violations, quick_ok
 
@@ -91,6 +91,8 @@ class EnforceResult:
     hold_reason: str | None = None
     #: max |actions - raw| over the chunk when the compiled kernel measured it (None: not measured)
     max_correction: float | None = None
+    #: ``count_nonzero(modified)`` when the compiled kernel counted it (None: not counted)
+    n_modified: int | None = None
 
 
 @dataclass
@@ -137,9 +139,14 @@ class Enforcer:
         self._scratch = [np.empty((64, self._dim))]  # carried history + chunk, for the quick test
         self.backend = jit.select(backend)  # see safecontract.proxy.jit; "numba" waits for the kernels here
         self._packed: dict[np.dtype, tuple[np.ndarray, np.ndarray]] = {}
-        self._kbuf: dict[str, np.ndarray] = {}
+        self._kbuf: KernelBuffers | None = None
 
     # ------------------------------------------------------------------ state
+    @property
+    def has_history(self) -> bool:
+        """True once an action was executed (or given by ``reset``): holds then repeat the last one."""
+        return len(self._hist) > 0
+
     @property
     def last_action(self) -> np.ndarray | None:
         """(D,) float64 copy of the last executed, enforced action (the hold target), or None."""
@@ -210,7 +217,14 @@ class Enforcer:
         if this chunk must be held and nothing was executed yet (clipped to the hard bounds).
         Raises :class:`NoSafeActionError` (state unchanged) when such a hold has no target.
         """
-        chunk_index, step_start = int(chunk_index), int(step_start)
+        if type(chunk_index) is not int or type(step_start) is not int:  # (int() of an int still costs a call)
+            chunk_index, step_start = int(chunk_index), int(step_start)
+        if (type(chunk) is np.ndarray and chunk.dtype == _F64 and chunk.ndim == 2 and chunk.shape[1] == self._dim
+                and chunk.shape[0] >= 1 and self.backend != "numpy"):
+            kernels = jit.kernels()  # the common case, in short: a float64 (H, D) array, kernels loaded
+            if kernels is not None:
+                lim = self._limits.get(_F64) or self._limits_for(_F64)
+                return self._enforce_compiled(kernels, chunk, chunk, lim, _F64, chunk_index, step_start, hold_target)
         # ---- dtype / shape / finiteness: these are never passed on, in any mode
         try:
             arr = np.asarray(chunk)
@@ -252,47 +266,46 @@ class Enforcer:
     def _enforce_compiled(self, kernels: Any, arr: np.ndarray, raw: np.ndarray, lim: Limits, out_dtype: np.dtype,
                           chunk_index: int, step_start: int, hold_target: np.ndarray | None) -> EnforceResult:
         """The same as the numpy path above, with records and the clip / scale recurrence compiled
-        (``enforce_jit.enforce_kernel``, bit-identical to detect_violations + clip_chunk / scale_chunk)."""
+        (``enforce_jit.enforce_kernel``, bit-identical to detect_violations + clip_chunk / scale_chunk).
+        Every chunk, so few Python objects: reused buffers; the records, one (8, n) block for the table."""
         h = raw.shape[0]
-        if not (raw.flags.c_contiguous and raw.flags.writeable):
+        flags = raw.flags
+        if not (flags.c_contiguous and flags.writeable):
             raw = np.array(raw, dtype=np.float64, order="C")  # one signature: C-contiguous, writable
         packed = self._packed.get(lim.out_dtype)
         if packed is None:
             packed = self._packed[lim.out_dtype] = pack_limits(lim, self.contract.max_jerk, self.mode)
-        cap = 4 * raw.size
         buf = self._kbuf
-        if buf.get("rec_i", _NO_BUF).shape[1] < cap:
-            buf["rec_i"], buf["rec_f"] = np.empty((5, cap), dtype=np.int64), np.empty((3, cap))
-        bad = buf.get("bad")
-        if bad is None or bad.shape != raw.shape:
-            bad = buf["bad"] = np.empty(raw.shape, dtype=np.bool_)
-            buf["stats"] = np.empty(6)
+        if buf is None or buf.shape != raw.shape:
+            buf = self._kbuf = KernelBuffers(raw.shape)
         out = np.empty_like(raw)
         modified = np.empty(h, dtype=np.bool_)
-        stats = buf["stats"]
-        n = kernels.enforce_kernel(raw, self._hist, packed[0], packed[1], step_start, chunk_index, out, buf["rec_i"],
-                                   buf["rec_f"], bad, modified, stats)
+        lim_rows, io = packed
+        n = kernels.enforce_kernel(raw, self._hist, lim_rows, step_start, chunk_index, out, buf.rec, modified, io)
         if n < 0:
             return self._non_finite(raw, lim, chunk_index, step_start, hold_target)
         self._last_horizon = h
-        if n == 0 or self.mode == "monitor":
-            viol = ViolationTable.empty() if n == 0 else _table(buf, n)
-            return self._finish(np.array(arr, dtype=out_dtype, copy=True, order="C"), raw, viol, False, None,
-                                unchanged=True, max_correction=0.0)
-        viol = _table(buf, n)
-        if self.mode == "reject":
+        stats = io.tolist()  # io[4:]: the kernel's stats (steps changed, max correction, records per kind)
+        viol = _EMPTY_TABLE if n == 0 else ViolationTable.from_block(buf.rec[:, :n].copy(), kind_counts(*stats[6:]))
+        n_mod, worst = stats[4], stats[5]
+        mode = self.mode
+        if n == 0 or mode == "monitor":  # unchanged: out is a bit-identical copy of raw (float64)
+            actions = out if arr.dtype == _F64 else np.array(arr, dtype=out_dtype, copy=True, order="C")
+            n_mod, worst = 0, 0.0
+        elif mode == "reject":
             return self._handler(self, _ChunkContext(arr, raw, self._hist, lim, viol, out_dtype, hold_target))
-        return self._finish(out.astype(lim.out_dtype, copy=False), raw, viol, False, None, modified=modified,
-                            max_correction=float(stats[1]))
+        else:
+            actions = out if lim.out_type is None else out.astype(lim.out_dtype)
+        # _finish's state update, inlined: float64 ``out`` holds ``actions`` exactly (float32 ones are rounded)
+        k = h if self.executed_steps is None else min(self.executed_steps, h)
+        self._hist = out[k - 3:k].copy() if k >= 3 else np.concatenate([self._hist, out[:k]])[-3:]
+        return EnforceResult(actions, viol, modified, False, None, worst, int(n_mod))
 
     # ------------------------------------------------------------------ internals
     def _finish(self, out: np.ndarray, raw: np.ndarray | None, violations: ViolationTable, held: bool,
-                reason: str | None, unchanged: bool = False, *, modified: np.ndarray | None = None,
-                max_correction: float | None = None) -> EnforceResult:
+                reason: str | None, unchanged: bool = False) -> EnforceResult:
         H = len(out)
-        if modified is not None:
-            pass  # measured by the compiled kernel
-        elif unchanged:
+        if unchanged:
             modified = np.zeros(H, dtype=bool)
         elif raw is not None and raw.shape == out.shape:
             modified = (out != raw).any(axis=1)
@@ -303,7 +316,7 @@ class Enforcer:
             self._hist = out[k - 3:k].astype(np.float64)  # astype copies: the state never aliases output
         else:
             self._hist = np.concatenate([self._hist, out[:k].astype(np.float64)])[-3:]
-        return EnforceResult(out, violations, modified, held, reason, max_correction)
+        return EnforceResult(out, violations, modified, held, reason)
 
     def _hold(self, horizon: int, lim: Limits, raw: np.ndarray | None, violations: ViolationTable,
               reason: str, hold_target: np.ndarray | None) -> EnforceResult:
@@ -336,11 +349,7 @@ class Enforcer:
         return result
 
 
-_NO_BUF = np.empty((0, 0))
-def _table(buf: dict[str, np.ndarray], n: int) -> ViolationTable:
-    ints, floats = buf["rec_i"][:, :n].copy(), buf["rec_f"][:, :n].copy()  # the buffers are reused
-    per_kind = buf["stats"][2:6].tolist()
-    return ViolationTable(*ints, *floats, counts={KINDS[i]: int(c) for i, c in enumerate(per_kind) if c})
+_EMPTY_TABLE, _F64 = ViolationTable.empty(), np.dtype(np.float64)
 
 
 def _check_target(target: Any, dim: int) -> np.ndarray:

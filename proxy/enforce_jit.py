@@ -13,11 +13,12 @@ Arguments (all C-contiguous float64 unless said): ``raw`` (H, D); ``hist`` (k <=
 executed actions; ``lim`` (11, D) rows = lo, hi, v, a, jerk (true limits; inf where none), lo_l,
 hi_l, v_l, a_l (internal limits, see ``enforce_kernels.Limits``), and two rooms to the bounds
 beyond which the braking limit cannot bind (``enforce_kernels.pack_limits``; they only skip square
-roots whose outcome is certain); ``flags`` int64 = (has_accel, has_jerk, mode 0 monitor / 1 clip /
-2 scale / 3 reject, round_to_float32); outputs ``out`` (H, D), ``rec_i`` int64 (5, 4·H·D) rows =
-step (``step0`` + index), chunk, index, joint, kind and ``rec_f`` (3, 4·H·D) rows = value, limit,
-magnitude; ``modified`` (H,) bool and ``stats`` = (steps changed, max |out - raw|, then the number
-of records of each kind: bounds, velocity, acceleration, jerk). Returns the number of records
+roots whose outcome is certain); ``io`` float64 (10,): in 0-3 the flags (has_accel, has_jerk, mode
+0 monitor / 1 clip / 2 scale / 3 reject, round_to_float32), 4-9 ``stats`` (below); outputs ``out``
+(H, D), ``rec`` int64 (8, 4·H·D): rows 0-4 = step (``step0`` + index), chunk, index, joint, kind,
+rows 5-7 the float64 bits of value, limit, magnitude; ``modified`` (H,) bool and ``stats`` = (steps
+changed, max |out - raw|, then the number of records of each kind: bounds, velocity, acceleration,
+jerk). Returns the number of records
 (sorted by index, joint, kind), or -1 when ``raw`` has a NaN/Inf (nothing written; the caller's
 non-finite path handles it).
 """
@@ -128,16 +129,20 @@ def _detect(ext: np.ndarray, k: int, lim: np.ndarray, has_a: bool, has_j: bool, 
             rec_i: np.ndarray, rec_f: np.ndarray, marks: np.ndarray) -> int:
     """violations.detect_violations; ``ext`` = [hist; raw] (k history rows).
 
-    A branch-free pass marks each (step, joint) with a bit per broken limit (vectorised over the
-    joints); a second pass writes the records of the marked ones in (index, joint, kind) order.
+    A branch-free pass marks each (step, joint) with a bit per broken limit (bits 0-3: bounds,
+    velocity, acceleration, jerk; vectorised over the joints) and bit 4 where _bad_at must run the
+    braking test; a second pass writes the records of the marked ones in (index, joint, kind) order.
     The differences are iterated exactly as np.diff does (d2 = d1_t - d1_{t-1}, d3 = d2_t - d2_{t-1}).
+    The first pass also checks finiteness (x - x == 0 is False for NaN and ±Inf): -1, no records.
     """
     d = ext.shape[1]
     h = ext.shape[0] - k
+    fin = True
     for t in range(h):
         e = k + t
         for j in range(d):
             x = ext[e, j]
+            fin &= x - x == 0.0
             m = np.uint8((x < lim[0, j]) | (x > lim[1, j]))
             if e >= 1:
                 d1 = x - ext[e - 1, j]
@@ -149,13 +154,19 @@ def _detect(ext: np.ndarray, k: int, lim: np.ndarray, has_a: bool, has_j: bool, 
                     if e >= 3:
                         d2p = d1p - (ext[e - 2, j] - ext[e - 3, j])
                         m |= np.uint8(has_j & (abs(d2 - d2p) > lim[4, j])) << 3
+                # bit 4: the braking test of _bad_at may flag this step (a bound within lim[9] of the
+                # predecessor); computed here, branch-free, so that its scans skip the others at once
+                prev = ext[e - 1, j]
+                m |= np.uint8(has_a & ((lim[6, j] - prev < lim[9, j]) | (prev - lim[5, j] < lim[9, j]))) << 4
             marks[t, j] = m
+    if not fin:
+        return -1
     n = 0
     for t in range(h):
         e = k + t
         for j in range(d):
             m = marks[t, j]
-            if m == 0:
+            if (m & 15) == 0:  # (bit 4 is not a violation)
                 continue
             x = ext[e, j]
             if m & 1:
@@ -207,17 +218,39 @@ def _needs_work(ext: np.ndarray, k: int, lim: np.ndarray, has_a: bool, marks: np
             bad[t, j] = b
 
 
+
+@njit(**_OPTS)
+def _bad_at(ext: np.ndarray, k: int, lim: np.ndarray, has_a: bool, marks: np.ndarray, t: int, j: int) -> bool:
+    """One element of _needs_work (the same test), for the clip recurrence's scans: it reads only the
+    elements it skips over, so elements inside a run of corrected steps are never tested. The room
+    test that guards the braking test (``not (hi_l - prev >= lim[9] and prev - lo_l >= lim[9])``,
+    prev finite) is _detect's bit 4, so most elements cost one load of their mark."""
+    m = marks[t, j]
+    if (m & 7) != 0:
+        return True
+    if m & 16:  # has_a, a predecessor, and a bound within lim[9] of it (_detect's bit 4)
+        e = k + t
+        prev = ext[e - 1, j]
+        dd = ext[e, j] - prev
+        up = _brake_limit_vec(lim[6, j] - prev, lim[8, j]) * (1.0 - 1e-9)
+        dn = _brake_limit_vec(prev - lim[5, j], lim[8, j]) * (1.0 - 1e-9)
+        return dd > up or -dd > dn
+    return False
+
+
 @njit(**_OPTS)
 def _clip_chunk(raw: np.ndarray, hist: np.ndarray, ext: np.ndarray, lim: np.ndarray, has_a: bool, round32: bool,
-                out: np.ndarray, bad: np.ndarray, marks: np.ndarray) -> None:
+                out: np.ndarray, marks: np.ndarray, modified: np.ndarray) -> float:
     """enforce_kernels.clip_chunk: per joint, computed only from its flagged steps on (the jumps of the
-    reference skip only steps where the recurrence is the identity, so per joint equals per step)."""
+    reference skip only steps where the recurrence is the identity, so per joint equals per step).
+    Marks ``modified[t]`` (all False on entry) for the steps it changes; returns max |out - raw|
+    (only written elements can differ, and a max is exact in any order)."""
     h, d = raw.shape
     k = hist.shape[0]
-    _needs_work(ext, k, lim, has_a, marks, bad)
+    worst = 0.0
     for j in range(d):
         nxt = 0
-        while nxt < h and not bad[nxt, j]:
+        while nxt < h and not _bad_at(ext, k, lim, has_a, marks, nxt, j):
             nxt += 1
         if nxt >= h:
             continue
@@ -242,18 +275,24 @@ def _clip_chunk(raw: np.ndarray, hist: np.ndarray, ext: np.ndarray, lim: np.ndar
             if round32 and y != r:
                 y = np.float64(np.float32(y))
             out[t, j] = y
+            if y != r:
+                modified[t] = True
+                c = abs(y - r)
+                worst = c if c > worst else worst
             if y == r and (not has_a or t == 0 or out[t - 1, j] == raw[t - 1, j]):
                 t += 1
-                while t < h and not bad[t, j]:
+                while t < h and not _bad_at(ext, k, lim, has_a, marks, t, j):
                     t += 1
             else:
                 t += 1
+    return worst
 
 
 @njit(**_OPTS)
 def _scale_chunk(raw: np.ndarray, hist: np.ndarray, ext: np.ndarray, lim: np.ndarray, has_a: bool, round32: bool,
-                 out: np.ndarray, bad: np.ndarray, marks: np.ndarray) -> None:
-    """enforce_kernels.scale_chunk with _scale_step (one factor per step, vector over joints)."""
+                 out: np.ndarray, bad: np.ndarray, marks: np.ndarray, modified: np.ndarray) -> float:
+    """enforce_kernels.scale_chunk with _scale_step (one factor per step, vector over joints); marks
+    ``modified`` and returns max |out - raw| as _clip_chunk does."""
     h, d = raw.shape
     k = hist.shape[0]
     _needs_work(ext, k, lim, has_a, marks, bad)
@@ -270,6 +309,7 @@ def _scale_chunk(raw: np.ndarray, hist: np.ndarray, ext: np.ndarray, lim: np.nda
     sh = np.empty(d)
     dv = np.empty(d)
     x = np.empty(d)
+    worst = 0.0
     while t < h:
         if t >= 1:
             has_p, pr = True, out[t - 1]
@@ -286,13 +326,19 @@ def _scale_chunk(raw: np.ndarray, hist: np.ndarray, ext: np.ndarray, lim: np.nda
         for j in range(d):
             y = np.float64(np.float32(x[j])) if round32 else x[j]
             out[t, j] = y
-            same = same and y == raw[t, j]
+            if y != raw[t, j]:
+                same = False
+                c = abs(y - raw[t, j])
+                worst = c if c > worst else worst
+        if not same:
+            modified[t] = True
         if same and (not has_a or t == 0 or _rows_equal(out, raw, t - 1)):
             t += 1
             while t < h and not flagged[t]:
                 t += 1
         else:
             t += 1
+    return worst
 
 
 @njit(**_INLINE)
@@ -391,42 +437,38 @@ def _npmin(a: float, b: float) -> float:  # np.minimum (no NaN here)
 
 
 @njit(**_OPTS)
-def enforce_kernel(raw: np.ndarray, hist: np.ndarray, lim: np.ndarray, flags: np.ndarray, step0: int, chunk: int,
-                   out: np.ndarray, rec_i: np.ndarray, rec_f: np.ndarray, bad: np.ndarray, modified: np.ndarray,
-                   stats: np.ndarray) -> int:
-    """Records + enforcement of one finite chunk (module docstring); ``bad`` (H, D) bool scratch."""
+def enforce_kernel(raw: np.ndarray, hist: np.ndarray, lim: np.ndarray, step0: int, chunk: int, out: np.ndarray,
+                   rec: np.ndarray, modified: np.ndarray, io: np.ndarray) -> int:
+    """Records + enforcement of one finite chunk (module docstring). Few arguments on purpose: each
+    array costs the dispatcher ~0.1 us, so records share one block and scratch is allocated here."""
+    rec_i, rec_f = rec[:5], rec[5:].view(np.float64)
     h, d = raw.shape
-    for t in range(h):
-        for j in range(d):
-            if not math.isfinite(raw[t, j]):
-                return -1
-    has_a, has_j, mode, round32 = flags[0] != 0, flags[1] != 0, flags[2], flags[3] != 0
+    has_a, has_j, mode, round32 = io[0] != 0.0, io[1] != 0.0, int(io[2]), io[3] != 0.0
+    stats = io[4:]
     k = hist.shape[0]
     ext = np.empty((k + h, d))
     ext[:k] = hist
     ext[k:] = raw
     marks = np.empty((h, d), dtype=np.uint8)
     n = _detect(ext, k, lim, has_a, has_j, step0, chunk, rec_i, rec_f, marks)
+    if n < 0:
+        return -1
     out[:, :] = raw
+    modified[:] = False
+    worst = 0.0
     if n > 0:
         if mode == 1:
-            _clip_chunk(raw, hist, ext, lim, has_a, round32, out, bad, marks)
+            worst = _clip_chunk(raw, hist, ext, lim, has_a, round32, out, marks, modified)
         elif mode == 2:
-            _scale_chunk(raw, hist, ext, lim, has_a, round32, out, bad, marks)
+            bad = np.empty((h, d), dtype=np.bool_)
+            worst = _scale_chunk(raw, hist, ext, lim, has_a, round32, out, bad, marks, modified)
     for kind in range(4):  # records per kind (bounds, velocity, acceleration, jerk)
         stats[2 + kind] = 0
     for i in range(n):
         stats[2 + rec_i[4, i]] += 1
     n_mod = 0
-    worst = 0.0
     for t in range(h):
-        changed = False
-        for j in range(d):
-            c = abs(out[t, j] - raw[t, j])
-            worst = c if c > worst else worst
-            changed |= out[t, j] != raw[t, j]
-        modified[t] = changed
-        n_mod += 1 if changed else 0
+        n_mod += 1 if modified[t] else 0
     stats[0], stats[1] = n_mod, worst
     return n
 
@@ -439,6 +481,7 @@ def warm() -> None:
     for mode in (1, 2):
         for hist in (np.zeros((0, 2)), np.zeros((3, 2))):
             out = np.empty_like(raw)
-            rec_i, rec_f = np.empty((5, 24), dtype=np.int64), np.empty((3, 24))
-            enforce_kernel(raw, hist, lim, np.array([1, 1, mode, 0], dtype=np.int64), 0, 0, out, rec_i, rec_f,
-                           np.empty(raw.shape, dtype=np.bool_), np.empty(3, dtype=np.bool_), np.empty(6))
+            io = np.zeros(10)
+            io[:4] = 1, 1, mode, 0
+            enforce_kernel(raw, hist, lim, 0, 0, out, np.empty((8, 24), dtype=np.int64), np.empty(3, dtype=np.bool_),
+                           io)

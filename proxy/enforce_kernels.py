@@ -35,7 +35,8 @@ import numpy as np
 
 from safecontract.proxy.contract import Contract
 
-__all__ = ["Limits", "brake_limit", "clip_chunk", "needs_work", "pack_limits", "room_for", "scale_chunk"]
+__all__ = ["KernelBuffers", "Limits", "brake_limit", "clip_chunk", "kind_counts", "needs_work", "pack_limits",
+           "room_for", "scale_chunk"]
 
 class Limits:
     """Contract limits as used internally for one output dtype (see module docstring, Exactness).
@@ -88,15 +89,40 @@ _MODE_CODES = {"monitor": 0, "clip": 1, "scale": 2, "reject": 3}
 
 
 def pack_limits(lim: Limits, max_jerk: np.ndarray | None, mode: str) -> tuple[np.ndarray, np.ndarray]:
-    """The (11, D) limit rows and int64 flags of ``enforce_jit.enforce_kernel`` (inf = no limit); ``mode``
-    one of ``safecontract.proxy.modes.MODES``."""
+    """The (11, D) limit rows (inf = no limit) and the (10,) ``io`` array (four flags, then room for six
+    stats) of ``enforce_jit.enforce_kernel``; ``mode`` one of ``safecontract.proxy.modes.MODES``."""
     inf = np.full(lim.lo.shape, np.inf)
     a_l = inf if lim.a_l is None else lim.a_l
     rows = (lim.lo, lim.hi, lim.v, inf if lim.a is None else lim.a, inf if max_jerk is None else max_jerk,
             lim.lo_l, lim.hi_l, lim.v_l, a_l,
             room_for(lim.v * (1.0 + 2e-8), a_l), room_for((lim.v + a_l) * (1.0 + 1e-9), a_l))
     flags = (lim.a is not None, max_jerk is not None, _MODE_CODES[mode], lim.out_type is np.float32)
-    return np.ascontiguousarray(np.vstack(rows), dtype=np.float64), np.array(flags, dtype=np.int64)
+    io = np.zeros(10)
+    io[:4] = flags
+    return np.ascontiguousarray(np.vstack(rows), dtype=np.float64), io
+
+
+class KernelBuffers:
+    """Scratch of ``enforce_kernel`` for one chunk shape, reused: records go to one (8, 4·H·D) int64 block
+    (step, chunk, index, joint, kind, then value, limit, magnitude as float64 bits)."""
+
+    __slots__ = ("rec", "shape")
+
+    def __init__(self, shape: tuple[int, int]) -> None:
+        self.shape = shape
+        self.rec = np.empty((8, 4 * shape[0] * shape[1]), dtype=np.int64)
+
+
+def kind_counts(bounds: float, velocity: float, acceleration: float, jerk: float) -> dict[str, int]:
+    """The kernel's record counts as ``ViolationTable.counts()`` gives them (ifs: half a comprehension's cost)."""
+    counts = {"bounds": int(bounds)} if bounds else {}
+    if velocity:
+        counts["velocity"] = int(velocity)
+    if acceleration:
+        counts["acceleration"] = int(acceleration)
+    if jerk:
+        counts["jerk"] = int(jerk)
+    return counts
 
 
 def room_for(delta: np.ndarray, a: np.ndarray) -> np.ndarray:

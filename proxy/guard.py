@@ -43,6 +43,8 @@ from safecontract.proxy.modes import check_mode
 from safecontract.proxy.monitors import MonitorConfig, StreamingMonitors
 from safecontract.proxy.violations import ViolationTable
 
+_F64 = np.dtype(np.float64)
+
 
 class SafetyGuard:
     """Contract + enforcement + streaming monitors + alarm for one robot session (one thread).
@@ -159,16 +161,19 @@ class SafetyGuard:
         t0 = time.perf_counter()
         if self._pending is not None:
             self._observe_pending()  # the caller skipped observe(): never lose a chunk's monitoring
-        arr = as_array(chunk)
-        if self._dim is None and arr is not None and arr.ndim == 2 and arr.shape[1] >= 1:
-            self._dim = arr.shape[1]
-        enforcer = self._ensure_enforcer()
-        if enforcer is None:
-            raise NoSafeActionError(
-                "first chunk is not a 2-D numeric (H, D) array and the guard has no contract to hold at")
+        arr = chunk if type(chunk) is np.ndarray else as_array(chunk)
+        enforcer = self._enforcer
+        if enforcer is None:  # the first chunk of a guard (a monitor-only one learns D from it)
+            if self._dim is None and arr is not None and arr.ndim == 2 and arr.shape[1] >= 1:
+                self._dim = arr.shape[1]
+            enforcer = self._ensure_enforcer()
+            if enforcer is None:
+                raise NoSafeActionError(
+                    "first chunk is not a 2-D numeric (H, D) array and the guard has no contract to hold at")
         chunk_index = self._chunk_index + 1
-        result = enforcer.enforce(chunk, chunk_index=chunk_index, step_start=self._step,
-                                  hold_target=self._state_target(current_state))  # may raise: nothing changed
+        # The robot's position matters only to a hold before any executed action (Enforcer._hold_value).
+        target = None if current_state is None or enforcer.has_history else self._state_target(current_state)
+        result = enforcer.enforce(chunk, chunk_index, self._step, hold_target=target)  # may raise: nothing changed
         self._chunk_index = chunk_index
         enforced = result.actions
         horizon = enforced.shape[0]
@@ -184,9 +189,12 @@ class SafetyGuard:
         # Violations of steps the robot will not execute (index >= K) are not violations of the
         # robot's motion; they are counted apart. Whole-chunk records (shape, dtype) have index 0.
         table = result.violations  # sorted by step index: the executed ones come first
-        executed = table.head(int(np.searchsorted(table.index, k))) if len(table) and k < horizon else table
+        n_table = len(table)
+        executed = table.head(int(np.searchsorted(table.index, k))) if n_table and k < horizon else table
         counts = executed.counts()
-        n_modified = int(np.count_nonzero(result.modified))
+        n_modified = result.n_modified
+        if n_modified is None:
+            n_modified = int(np.count_nonzero(result.modified))
         if not raw_ok:
             max_correction = float("nan")
         elif result.max_correction is not None:
@@ -196,12 +204,14 @@ class SafetyGuard:
         else:
             max_correction = 0.0  # every step passed bit-identical
         report = self._report(chunk_index, k, horizon, result.held, result.hold_reason, n_modified, max_correction,
-                              executed, counts, unexecuted_violations=len(table) - len(executed))
-        self._pending = (report, np.asarray(arr[:k], dtype=np.float64) if raw_ok else None)
-        totals = self._totals
-        for kind, n in counts.items():  # (Counter.update's generic path costs more than this loop)
-            totals[kind] = totals.get(kind, 0) + n
-        self._n_holds += int(result.held)
+                              executed, counts, n_table - len(executed))
+        whole = raw_ok and k == horizon and type(arr) is np.ndarray and arr.dtype == _F64  # asarray: a view anyway
+        self._pending = (report, arr if whole else np.asarray(arr[:k], dtype=_F64) if raw_ok else None)
+        if counts:
+            totals = self._totals
+            for kind, n in counts.items():  # (Counter.update's generic path costs more than this loop)
+                totals[kind] = totals.get(kind, 0) + n
+        self._n_holds += result.held
         report.guard_us = (time.perf_counter() - t0) * 1e6
         return enforced, report
 
@@ -329,16 +339,15 @@ class SafetyGuard:
 
     # ------------------------------------------------------------------ internals
     def _report(self, chunk: int, k: int, horizon: int, held: bool, reason: str | None, modified: int,
-                max_correction: float, violations: ViolationTable, counts: dict[str, int], *,
-                unexecuted_violations: int = 0,
+                max_correction: float, violations: ViolationTable, counts: dict[str, int],
+                unexecuted_violations: int = 0, *,
                 fault: dict[str, Any] | None = None) -> ChunkReport:
+        # Positional, in ChunkReport's field order (half the cost of keywords; test_guard checks the order).
         report = ChunkReport(
-            chunk=chunk, step_start=self._step - k, n_steps=horizon, executed_steps=k, mode=self.mode,
-            contract=self.contract.name if self.contract is not None else "none", held=held, hold_reason=reason,
-            modified_steps=modified, max_correction=max_correction, violations=violations, violation_counts=counts,
-            unexecuted_violations=unexecuted_violations, monitors=dict(self._last_monitors), p_values=[],
-            detector=self._detectors.state(), alarm=self._alarms_unreported > 0, fault=fault,
-            observed_through_chunk=self._observed_chunk)
+            chunk, self._step - k, horizon, k, self.mode, self.contract.name if self.contract is not None else "none",
+            held, reason, modified, max_correction, violations, counts, dict(self._last_monitors), [],
+            self._detectors.state(), self._alarms_unreported > 0, 0.0, fault, unexecuted_violations,
+            self._observed_chunk)
         self._alarms_unreported = 0
         return report
 

@@ -131,32 +131,38 @@ class CompiledObserver:
         det = self.detectors
         ep, llr, paper = det.episode, det.llr, det.paper
         sf, si = self._sf, self._si
+        # The statistics' state lives on the numpy objects (so both paths can alternate): moved in here,
+        # and back out below. Every chunk, so as few numpy scalar writes as possible.
         if ep is not None:
+            ep_alarms = ep.n_alarms
             sf[0], sf[1] = ep._s, ep.maximum
-            si[0], si[1], si[2] = ep._run, ep.n_alarms, ep.n_steps
-        si[3], si[4], si[5], si[6], si[7], si[8] = (llr._s, llr.n_alarms, llr.n_steps, paper._s, paper.n_alarms,
+            si[0], si[1], si[2] = ep._run, ep_alarms, ep.n_steps
+        llr_alarms, paper_alarms = llr.n_alarms, paper.n_alarms
+        si[3], si[4], si[5], si[6], si[7], si[8] = (llr._s, llr_alarms, llr.n_steps, paper._s, paper_alarms,
                                                     paper.n_steps)
-        before = si.tolist()
         out_p = np.empty(k)
-        steps = self._steps if self._steps.shape[1] >= k else np.empty((3, k), dtype=np.int64)
-        self._steps = steps
+        steps = self._steps
+        if steps.shape[1] < k:
+            steps = self._steps = np.empty((3, k), dtype=np.int64)
         soft = self._soft
         fired = self._kernel(ext, m, self.vecs, self.pf, self.pi, self.cal, self.tab, self.buckets, sf, si, out_p,
                              steps, soft)
         after = si.tolist()
-        new_tail = ext[-2:].copy()
+        new_tail = ext[-2:] if ext.shape[0] > 2 else ext  # a view of a fresh array no one writes to
         det.changed()
         if ep is not None:
             ep._s, ep.maximum = float(sf[0]), float(sf[1])
             ep._run, ep.n_alarms, ep.n_steps = after[0], after[1], after[2]
             ep._tail = new_tail  # never written to in place (update concatenates)
-            if after[1] > before[1]:
-                ep.alarm_steps.extend(steps[0, :after[1] - before[1]].tolist())
+            if after[1] > ep_alarms:
+                ep.alarm_steps.extend(steps[0, :after[1] - ep_alarms].tolist())
         if self.has_scorer:
-            for obj, base, row in ((llr, 3, 1), (paper, 6, 2)):
-                obj._s, obj.n_alarms, obj.n_steps = after[base], after[base + 1], after[base + 2]
-                if after[base + 1] > before[base + 1]:
-                    obj.alarm_steps.extend(steps[row, :after[base + 1] - before[base + 1]].tolist())
+            llr._s, llr.n_alarms, llr.n_steps = after[3], after[4], after[5]
+            paper._s, paper.n_alarms, paper.n_steps = after[6], after[7], after[8]
+            if after[4] > llr_alarms:
+                llr.alarm_steps.extend(steps[1, :after[4] - llr_alarms].tolist())
+            if after[7] > paper_alarms:
+                paper.alarm_steps.extend(steps[2, :after[7] - paper_alarms].tolist())
         counts: dict[str, int] = {}
         if self.has_soft:
             b, v, a = soft.tolist()

@@ -349,12 +349,13 @@ class StreamingMonitors:
                 np.zeros((2, tables[1].shape[0], dp)), np.zeros((2, dp)))
         st = self._run_buf
         st[0] = self._run
-        kernels.monitors_kernel(ext, m, n0, *self._compiled_args[:4], self._acc, st, self._last_sign,
-                                *self._compiled_args[4:], self._spectral_state)
+        a = self._compiled_args
+        kernels.monitors_kernel(ext, m, n0, a[0], a[1], a[2], a[3], self._acc, st, self._last_sign, a[4], a[5], a[6],
+                                a[7], a[8], a[9], a[10], self._spectral_state)
         self._run = int(st[0])
         self._n = n0 + new.shape[0]
         keep = self.config.history
-        self._tail = ext[-keep:].copy() if ext.shape[0] > keep else ext
+        self._tail = ext[-keep:] if ext.shape[0] > keep else ext  # a view: ext is fresh, never written to
         return self.values()
 
     def _update_stall(self, still: np.ndarray) -> None:

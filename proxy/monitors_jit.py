@@ -77,21 +77,29 @@ def monitors_kernel(ext: np.ndarray, m: int, n0: int, cfg_f: np.ndarray, cfg_i: 
         tv = 0.0
         sq = 0.0
         vel = False
+        # The counts are whole numbers (exact in float64, in any order): counted without branches,
+        # which the signs of a noisy stream would mispredict, and added once per step.
+        n_opp = 0
+        n_rev = 0
+        n_flip = 0
         for j in range(d):
             dj = ext[e, j] - ext[e - 1, j]
             a = abs(dj)
             tv += a
             sq += dj * dj
             vel = vel or a > max_delta[j]
-            s = _sign(dj) if (deadband == 0.0 or a > deadband) else 0.0
-            if s != 0.0:
-                if last_sign[j] != 0.0:
-                    acc[13] += 1.0
-                    if s != last_sign[j]:
-                        acc[12] += 1.0
-                last_sign[j] = s
-            if g >= 2 and _sign(dj) != _sign(ext[e - 1, j] - ext[e - 2, j]):
-                acc[0] += 1.0
+            sd = _sign(dj)
+            s = sd if (deadband == 0.0 or a > deadband) else 0.0
+            ls = last_sign[j]
+            opp = (s != 0.0) & (ls != 0.0)
+            n_opp += opp
+            n_rev += opp & (s != ls)
+            last_sign[j] = s if s != 0.0 else ls
+            if g >= 2:
+                n_flip += sd != _sign(ext[e - 1, j] - ext[e - 2, j])
+        acc[13] += n_opp
+        acc[12] += n_rev
+        acc[0] += n_flip
         acc[9] += tv
         acc[10] += 1.0 if vel else 0.0
         run = run + 1 if math.sqrt(sq) < tau else 0

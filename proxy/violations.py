@@ -96,7 +96,7 @@ class ViolationTable(Sequence[Violation]):
     magnitude).
     """
 
-    __slots__ = ("_counts", "chunk", "index", "joint", "kind", "limit", "magnitude", "step", "value")
+    __slots__ = ("_block", "_counts", "_n", "chunk", "index", "joint", "kind", "limit", "magnitude", "step", "value")
 
     def __init__(self, step: np.ndarray, chunk: np.ndarray, index: np.ndarray, joint: np.ndarray,
                  kind: np.ndarray, value: np.ndarray, limit: np.ndarray, magnitude: np.ndarray, *,
@@ -105,6 +105,26 @@ class ViolationTable(Sequence[Violation]):
         self.step, self.chunk, self.index, self.joint = step, chunk, index, joint
         self.kind, self.value, self.limit, self.magnitude = kind, value, limit, magnitude
         self._counts = counts
+        self._n = len(index)
+        self._block = None
+
+    @classmethod
+    def from_block(cls, block: np.ndarray, counts: dict[str, int] | None = None) -> ViolationTable:
+        """A table over one (8, n) int64 block, rows in ``_FIELDS`` order, the last three holding the
+        float64 columns' bits (what the compiled kernel writes). The block is owned by the table; the
+        column attributes are views of it, made on first access (the hot path reads none of them)."""
+        t = object.__new__(cls)
+        t._block, t._counts, t._n = block, counts, int(block.shape[1])
+        return t
+
+    def __getattr__(self, name: str) -> np.ndarray:
+        # Reached only for an unset slot: the columns of a table made by from_block, not yet viewed.
+        block = object.__getattribute__(self, "_block") if name in _FIELD_SET else None
+        if block is None:
+            raise AttributeError(name)
+        self.step, self.chunk, self.index, self.joint, self.kind = block[:5]
+        self.value, self.limit, self.magnitude = block[5:].view(np.float64)
+        return object.__getattribute__(self, name)
 
     @classmethod
     def empty(cls) -> ViolationTable:
@@ -131,7 +151,7 @@ class ViolationTable(Sequence[Violation]):
         return cls(*ints, np.asarray(cols[4], dtype=np.int64), *(np.asarray(c, dtype=np.float64) for c in cols[5:]))
 
     def __len__(self) -> int:
-        return int(self.index.shape[0])
+        return self._n
 
     @overload
     def __getitem__(self, i: int) -> Violation: ...
@@ -194,6 +214,7 @@ class ViolationTable(Sequence[Violation]):
 
 
 _FIELDS = ("step", "chunk", "index", "joint", "kind", "value", "limit", "magnitude")
+_FIELD_SET = frozenset(_FIELDS)
 _FLOAT_FIELDS = frozenset({"value", "limit", "magnitude"})
 _I0, _F0 = np.zeros(0, dtype=np.int64), np.zeros(0)
 _EMPTY = ViolationTable(_I0, _I0, _I0, _I0, _I0, _F0, _F0, _F0)

@@ -37,10 +37,12 @@ SLOW_FILES: frozenset[str] = frozenset(
         "test_demo_run.py",
         "test_docker.py",
         "test_experiment.py",
+        "test_lerobot_dataset.py",
         "test_lerobot_policy.py",
         "test_lerobot_through_proxy.py",
         "test_pusht.py",
         "test_runner.py",
+        "test_train.py",  # trains tiny LeRobot policies, a subprocess, PushT episodes (~45 s)
         "test_service_persistence.py",
         # Real servers in child processes, retry loops and deadlines measured in seconds:
         "test_service_openpi_exact.py",

@@ -366,3 +366,54 @@ class BlackHole:
         for c in self._held:
             c.close()
         self.sock.close()
+
+
+# --------------------------------------------------------------------------------------- large frames
+
+
+def _large_observation_main(url: str, shape: tuple[int, ...], conn: Any) -> None:
+    """Child process: connect to ``url``, send one valid observation with a uint8 ``image`` of
+    ``shape``, report ("answered" | what came back, frame bytes, seconds from send to answer)."""
+    try:
+        frame = wire.packb({**observation(0), "image": np.zeros(shape, np.uint8)})
+        with websockets.sync.client.connect(url, compression=None, max_size=None, open_timeout=10) as ws:
+            ws.recv(timeout=10)
+            conn.send("connected")
+            conn.recv()  # go
+            t0 = time.perf_counter()
+            ws.send(frame)
+            reply = ws.recv(timeout=60)
+            seconds = time.perf_counter() - t0
+        answer = wire.unpackb(reply) if isinstance(reply, bytes) else reply
+        ok = isinstance(answer, dict) and "actions" in answer
+        conn.send(("answered" if ok else repr(answer)[:80], len(frame), seconds))
+    except BaseException as exc:  # noqa: BLE001  (reported to the parent)
+        conn.send((f"failed: {exc!r}", 0, 0.0))
+
+
+class LargeObservationSender:
+    """A robot in a **child process** that sends one large valid observation when ``send()`` is
+    called: building and masking the frame (tens of ms for 48 MB) never runs in the test process,
+    whose threads serve the scripted upstream."""
+
+    def __init__(self, url: str, shape: tuple[int, ...]) -> None:
+        import multiprocessing
+
+        ctx = multiprocessing.get_context("spawn")
+        self._conn, child = ctx.Pipe()
+        self._proc = ctx.Process(target=_large_observation_main, args=(url, shape, child), daemon=True)
+        self._proc.start()
+        if not self._conn.poll(60):
+            raise RuntimeError("the large-observation robot did not connect")
+        first = self._conn.recv()
+        if first != "connected":
+            raise RuntimeError(f"the large-observation robot failed: {first}")
+
+    def send(self) -> tuple[str, int, float]:
+        """(``"answered"`` or what came back, frame bytes, seconds from send to answer)."""
+        self._conn.send("go")
+        if not self._conn.poll(90):
+            raise RuntimeError("no answer to the large observation")
+        result = self._conn.recv()
+        self._proc.join(10)
+        return result

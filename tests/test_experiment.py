@@ -386,3 +386,13 @@ def test_nominal_row_is_the_tasks_expert_first() -> None:
         cli_main(["experiment", "--help"])
     assert cli_main(["experiment", "--task", "pusht", "--policy", "pusht-expert", "--episodes", "2",
                      "--beta", "1.5", "--out", "/nonexistent/x", "--no-progress"]) == 2
+
+
+def test_a_relative_checkpoint_folder_reaches_the_stack_as_an_absolute_path(tmp_path, monkeypatch) -> None:
+    # The stack's processes run in their run folder: ./checkpoints/x must not be resolved against it.
+    from safecontract.lab.stack import absolute_local_spec
+
+    (tmp_path / "checkpoints" / "x").mkdir(parents=True)
+    monkeypatch.chdir(tmp_path)
+    assert absolute_local_spec("checkpoints/x") == str(tmp_path / "checkpoints" / "x")
+    assert absolute_local_spec("pusht-expert+stall:p=0.1") == "pusht-expert+stall:p=0.1"

@@ -275,3 +275,16 @@ def test_calibration_measures_the_detectors_false_alarms_on_holdout_demos(guard_
     # Far-off "episodes" must alarm: the count is a real measurement, not a constant.
     far = [np.tile(contract.upper + 10 * (contract.upper - contract.lower), (60, 1))] * 2
     assert holdout_false_alarms(contract, far) == {"episodes": 2, "alarmed": 2, "rate": 1.0}
+
+
+def test_chunk_report_fields_keep_the_order_the_guard_builds_them_in():
+    # SafetyGuard._report passes ChunkReport's fields by position (the hot path): a reordered or
+    # inserted field must fail here, not mislabel a report.
+    from dataclasses import fields
+
+    from safecontract.proxy.chunk_report import ChunkReport
+
+    assert [f.name for f in fields(ChunkReport)][:20] == [
+        "chunk", "step_start", "n_steps", "executed_steps", "mode", "contract", "held", "hold_reason",
+        "modified_steps", "max_correction", "violations", "violation_counts", "monitors", "p_values", "detector",
+        "alarm", "guard_us", "fault", "unexecuted_violations", "observed_through_chunk"]

@@ -8,6 +8,7 @@ path), a guard never waits for a compile unless asked to, and the backend switch
 
 from __future__ import annotations
 
+import copy
 import importlib.util
 import json
 import math
@@ -74,8 +75,12 @@ def _enforce_both(contract, mode: str, chunks, k, **kw) -> None:
         assert (a.held, a.hold_reason) == (b.held, b.hold_reason)
         if b.max_correction is not None and not b.held:
             assert b.max_correction == float(np.abs(b.actions - np.asarray(ch, dtype=np.float64)).max())
+        if b.n_modified is not None:
+            assert b.n_modified == int(np.count_nonzero(b.modified))
         step += len(ch) if k is None else min(k, len(ch))
-    np.testing.assert_array_equal(ref._hist, fast._hist)
+        # the carried state after every chunk (the compiled path updates it on its own)
+        assert fast._hist.dtype == ref._hist.dtype == np.float64 and fast._hist.shape == ref._hist.shape
+        np.testing.assert_array_equal(ref._hist, fast._hist)
 
 
 @PROPS
@@ -103,6 +108,27 @@ def test_compiled_enforcement_after_a_reset_with_the_robot_state(contract) -> No
             e.reset(contract.upper + 1.0)   # an out-of-bounds robot state: bounds win
         for i, ch in enumerate(chunks):
             np.testing.assert_array_equal(ref.enforce(ch, i).actions, fast.enforce(ch, i).actions)
+
+
+def test_compiled_records_are_columns_of_their_own(contract) -> None:
+    # The kernel's records come out as one block per chunk (its buffers are reused): a table keeps
+    # its records after later chunks, and its columns have the dtypes and values of the numpy path's.
+    rng = np.random.default_rng(5)
+    chunks = [contract.soft.lower + rng.uniform(-2, 3, size=(9, contract.dim)) * contract.max_delta
+              for _ in range(3)]
+    ref, fast = Enforcer(contract, "clip", backend="numpy"), Enforcer(contract, "clip", backend="numba")
+    tables = []
+    for i, ch in enumerate(chunks):
+        a, b = ref.enforce(ch, i, 9 * i), fast.enforce(ch, i, 9 * i)
+        assert len(b.violations) > 0 and b.violations.counts() == a.violations.counts()
+        tables.append((a.violations, b.violations))
+    for a, b in tables:
+        for name in ("step", "chunk", "index", "joint", "kind", "value", "limit", "magnitude"):
+            col_a, col_b = getattr(a, name), getattr(b, name)
+            assert col_b.dtype == col_a.dtype and col_b.shape == (len(b),), name
+            np.testing.assert_array_equal(col_a, col_b)
+        assert b.to_dicts() == a.to_dicts() and list(b) == list(a) and b[1:3] == a[1:3]
+        assert copy.deepcopy(b) == a  # (slots state: the block, or the columns once made)
 
 
 # ------------------------------------------------------------------------------------------- monitors

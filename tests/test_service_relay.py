@@ -646,3 +646,23 @@ def test_plugins_attach_to_the_bus_and_are_stopped(upstream, tmp_path) -> None:
         kinds = [e.kind for e in (seen["sub"].get(5.0), seen["sub"].get(5.0))]
         assert "stopped" not in seen
     assert kinds == ["session_start", "session_end"] and seen["stopped"] is True
+
+
+# ---------------------------------------------------------------------------------- large frames
+
+
+def test_large_frames_are_read_in_pieces_and_forwarded_verbatim(upstream, tmp_path) -> None:
+    """Frames on both sides of ws_large_frames.PIECE_BYTES (read and unmasked piece by piece) and of
+    the 2 MiB fragmenting threshold towards the upstream, at odd sizes: the upstream gets the exact
+    bytes, and a frame after a large one is still parsed right."""
+    from safecontract.proxy.service.transports.ws_large_frames import PIECE_BYTES
+
+    with running(upstream, tmp_path, contract=box_contract()) as srv:
+        with websockets.sync.client.connect(srv.ws_url, compression=None, max_size=None) as ws:
+            msgpack_numpy.unpackb(ws.recv())
+            for i, extra in enumerate((PIECE_BYTES - 3, PIECE_BYTES + 5, 3 * PIECE_BYTES + 1, 10, 5 * PIECE_BYTES)):
+                frame = msgpack_numpy.packb({**obs(i), "image": np.arange(extra, dtype=np.uint64).astype(np.uint8)})
+                ws.send(frame)
+                answer = msgpack_numpy.unpackb(ws.recv(timeout=20))
+                assert "fault" not in answer["safety"] and answer["actions"].shape == (H, D)
+                assert upstream.raw_requests[-1] == frame

@@ -39,6 +39,9 @@ exceeds the frame's size, so headers alone cannot make msgpack allocate).
 `decode_steps` is the same decoder as a generator that consumes at most `step_bytes` of input
 (128 KiB: a few ms of work, whatever the bytes are) between yields, so an event loop can serve
 others between steps (``safecontract.proxy.service.cooperative``) and stop at a deadline.
+`scan_steps` (``wire.msgpack_scan``) accepts exactly the frames `unpackb` accepts without decoding
+them (bin payloads are skipped by their length) and returns only a few top-level values: the
+proxy's check of a robot observation it forwards verbatim.
 
 Decoded arrays are **read-only, zero-copy views** over a bytes object that msgpack allocated for the
 frame (as in openpi): decoding a (50, 14) chunk or a 150 kB image costs no extra copy, and the view
@@ -60,6 +63,7 @@ import numpy as np
 
 from safecontract.wire.limits import DEFAULT_LIMITS, GEN_KEY, ND_KEY, DecodeError, WireLimits, is_supported_dtype
 from safecontract.wire.msgpack_decode import STEP_BYTES, decode_steps, unpackb
+from safecontract.wire.msgpack_scan import scan_steps
 
 __all__ = [
     "DEFAULT_LIMITS",
@@ -69,11 +73,26 @@ __all__ = [
     "decode_steps",
     "is_supported_dtype",
     "packb",
+    "scan_steps",
     "unpackb",
 ]
 
 
 # --------------------------------------------------------------------------------------- encoding
+
+
+# is_supported_dtype's verdicts for numeric dtypes (a finite set): a regex match per packed array
+# showed in the proxy's profile. String dtypes are not cached (unbounded set).
+_NUMERIC_VERDICTS: dict[np.dtype, bool] = {}
+
+
+def _supported(dtype: np.dtype) -> bool:
+    verdict = _NUMERIC_VERDICTS.get(dtype)
+    if verdict is None:
+        verdict = is_supported_dtype(dtype)
+        if dtype.kind in "biuf":
+            _NUMERIC_VERDICTS[dtype] = verdict
+    return verdict
 
 
 def _pack_default(obj: Any) -> Any:
@@ -84,7 +103,7 @@ def _pack_default(obj: Any) -> Any:
     reject itself. For every accepted value the output is byte-identical to openpi's.
     """
     if isinstance(obj, np.ndarray):
-        if not is_supported_dtype(obj.dtype):
+        if not _supported(obj.dtype):
             raise ValueError(f"Unsupported dtype: {obj.dtype}")
         return {
             ND_KEY: True,

@@ -2,7 +2,8 @@
 
 ``create_app(config)`` builds one independent instance (a ``ProxyService``, components.py), so
 several can run in one process (tests). Robots connect over the openpi WebSocket protocol on any
-path (``transports/openpi_ws.py``); the endpoint table is in ``routes/__init__.py``.
+path (``transports/openpi_ws.py``, served by uvicorn's ``ws=`` hook: ``app.state.robot_ws_protocol``,
+see server.py); the endpoint table is in ``routes/__init__.py``.
 """
 
 from __future__ import annotations
@@ -12,7 +13,7 @@ import logging
 from collections.abc import AsyncIterator, Callable, Sequence
 from contextlib import asynccontextmanager
 
-from fastapi import FastAPI, Request, WebSocket
+from fastapi import FastAPI, Request
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import JSONResponse
 
@@ -72,6 +73,7 @@ def create_app(config: ProxyConfig, *, plugins: Sequence[Plugin] = ()) -> FastAP
         try:
             yield
         finally:
+            openpi.close_connections()  # a late upgrade gets 503
             if openvla is not None:
                 await openvla.aclose()
                 await service.openvla_gateway.aclose()
@@ -100,10 +102,9 @@ def create_app(config: ProxyConfig, *, plugins: Sequence[Plugin] = ()) -> FastAP
         app.add_api_route("/act", openvla.act, methods=["POST"], tags=["robots"],
                           summary="OpenVLA-style action request (json-numpy body), guarded")
 
-    # The robot side last: it matches any path.
-    @app.websocket("/{path:path}")
-    async def robot(websocket: WebSocket, path: str) -> None:
-        await openpi.handle(websocket)
+    # The robot side: every WebSocket upgrade, on any path, goes to the openpi transport, which
+    # serves it on websockets' own protocol (server.py passes this as uvicorn's ``ws=``).
+    app.state.robot_ws_protocol = openpi.uvicorn_protocol
 
     @app.exception_handler(Exception)
     async def internal_error(request: Request, exc: Exception) -> JSONResponse:

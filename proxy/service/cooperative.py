@@ -23,7 +23,25 @@ async def unpack(data: bytes | bytearray | memoryview, limits: wire.WireLimits) 
 
     Raises ``wire.DecodeError`` exactly as ``unpackb`` does.
     """
+    if not isinstance(data, str) and len(data) <= wire.STEP_BYTES:
+        return wire.unpackb(data, limits=limits)  # one step anyway: no generator
     steps = wire.decode_steps(data, limits=limits)
+    while True:
+        try:
+            next(steps)
+        except StopIteration as done:
+            return done.value
+        await asyncio.sleep(0)
+
+
+async def scan(data: bytes | bytearray | memoryview, limits: wire.WireLimits,
+               keys: tuple[str, ...]) -> dict[str, Any] | None:
+    """``wire.scan_steps``: validate a robot frame as ``unpackb`` would, without decoding it, yielding
+    to the event loop between steps; returns the top-level ``keys`` it has (None: not a map).
+
+    Raises ``wire.DecodeError`` exactly when ``unpackb`` would.
+    """
+    steps = wire.scan_steps(data, limits=limits, keys=keys)
     while True:
         try:
             next(steps)

@@ -27,6 +27,7 @@ from websockets.protocol import State
 
 from safecontract.proxy.service import cooperative
 from safecontract.proxy.service.config import ProxyConfig
+from safecontract.proxy.service.transports.ws_large_frames import fragments
 from safecontract.wire import msgpack_numpy as wire
 
 log = logging.getLogger("safecontract.proxy")
@@ -111,7 +112,7 @@ class OpenpiUpstream:
 
     async def exchange(self, payload: bytes) -> bytes | str:
         try:
-            await self._conn.send(payload)
+            await self._conn.send(fragments(payload))  # a large observation in fragments: others keep running
             return await self._conn.recv()
         except websockets.exceptions.ConnectionClosed as exc:
             if exc.rcvd is None and exc.sent is not None and exc.sent.code == 1009:  # we refused it: too big

@@ -1,6 +1,7 @@
 """Serve any LeRobot policy saved with `save_pretrained` (ACT, Diffusion, VQ-BeT, ...) as a ChunkPolicy.
 
 Loading (LeRobot 0.6.1 API): `PreTrainedConfig.from_pretrained(path)` -> `get_policy_class(type)`
+(the project's state-only VQ-BeT plugin, type `vqbet_state` in `vqbet_state/`, is registered first)
 -> `.from_pretrained(path, config=cfg)`, plus the saved pre/post processors via
 `make_pre_post_processors(cfg, pretrained_path=path)` (normalisation lives there, not in the model).
 A local folder never touches the network; anything else is passed to LeRobot as a Hub id, which
@@ -62,6 +63,8 @@ class LeRobotPolicy:
         import torch
         from lerobot.configs.policies import PreTrainedConfig
         from lerobot.policies.factory import get_policy_class, make_pre_post_processors
+
+        import safecontract.sim_server.policies.vqbet_state  # noqa: F401  (registers type "vqbet_state")
 
         self._torch = torch
         source = str(path_or_id)
