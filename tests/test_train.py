@@ -173,3 +173,19 @@ def test_sigterm_checkpoints_the_current_step_then_resume(dataset: Path, tmp_pat
     assert stopped >= 3 and int(ckpt.name) == stopped
     result = train(_opts(dataset, out, "act", stopped + 2, resume=True))
     assert result["step"] == stopped + 2
+
+
+def test_a_fresh_process_resumes_a_state_only_vqbet_run(dataset: Path, tmp_path: Path) -> None:
+    # The resume path must register the project's "vqbet_state" type itself: nothing else in a new
+    # `safecontract train --resume` process has imported it (found on the real ladder).
+    out = tmp_path / "run"
+    base = [sys.executable, "-m", "safecontract.commands.train", "--dataset", str(dataset), "--policy", "vqbet",
+            "--out", str(out), "--tiny", "--batch-size", "8", "--eval-every", "0", "--no-progress"]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    first = subprocess.run([*base, "--steps", "2"], check=False, env=env, capture_output=True, text=True, timeout=300)
+    assert first.returncode == 0, first.stderr[-2000:]
+    again = subprocess.run([*base, "--steps", "4", "--resume"], check=False, env=env, capture_output=True, text=True,
+                           timeout=300)
+    assert again.returncode == 0, again.stderr[-2000:]
+    assert "resuming from" in again.stderr
+    assert load_training_state(resumable_checkpoints(out)[-1])["step"] == 4

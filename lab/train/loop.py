@@ -170,6 +170,8 @@ def train(opts: TrainOptions) -> dict[str, Any]:
         ckpt = existing[-1]
         state = load_training_state(ckpt)
         start_step = int(state["step"])
+        import safecontract.sim_server.policies.vqbet_state  # noqa: F401  (a fresh process must know "vqbet_state")
+
         cfg = PreTrainedConfig.from_pretrained(str(ckpt))
         cfg.device = "cpu"
         policy = get_policy_class(cfg.type).from_pretrained(str(ckpt), config=cfg)
