@@ -9,7 +9,10 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import signal
 import sys
+import threading
+from typing import Any
 
 from safecontract._version import __version__
 
@@ -56,12 +59,35 @@ def main(argv: list[str] | None = None) -> int:
     if not getattr(args, "func", None):
         parser.print_help()
         return 2
+    # SIGTERM (kill, a job scheduler, a container stop) unwinds like Ctrl-C, so that the `with` blocks
+    # of a command stop what it started (an experiment's policy server and proxies, a demo's workers)
+    # instead of leaving them running. Commands that handle SIGTERM themselves (proxy, policy-server,
+    # train) install their own handler over this one.
+    previous = None
+    if threading.current_thread() is threading.main_thread() and signal.getsignal(signal.SIGTERM) is signal.SIG_DFL:
+        previous = signal.signal(signal.SIGTERM, _exit_on_sigterm)
     try:
         rc = args.func(args)
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130
+    except _Terminated:
+        print("terminated", file=sys.stderr)
+        return 128 + signal.SIGTERM
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
     return int(rc or 0)
+
+
+class _Terminated(BaseException):
+    """SIGTERM arrived: a BaseException, so that no ``except Exception`` on the way swallows it."""
+
+
+def _exit_on_sigterm(signum: int, frame: Any) -> None:
+    # Once: a second SIGTERM must not cut the clean-up short (SIGKILL still ends everything).
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    raise _Terminated()
 
 
 if __name__ == "__main__":

@@ -104,17 +104,23 @@ class LocalStack:
 
     # ------------------------------------------------------------------ lifecycle
     def __enter__(self) -> LocalStack:
-        try:
-            self.start()
-        except BaseException:
-            self.stop()
-            raise
-        return self
+        return self.start()
 
     def __exit__(self, *exc: object) -> None:
         self.stop()
 
     def start(self) -> LocalStack:
+        """Start the policy server (if any) and the proxies; returns once all are serving.
+
+        A failure or an interrupt (Ctrl-C, SIGTERM through the CLI) part way stops what was started.
+        """
+        try:
+            return self._start()
+        except BaseException:
+            self.stop()
+            raise
+
+    def _start(self) -> LocalStack:
         self.log_dir.mkdir(parents=True, exist_ok=True)
         if self.policies:
             cmd = ["policy-server", "--host", "127.0.0.1", "--port", "0", "--log-level", "WARNING"]

@@ -140,6 +140,9 @@ class Enforcer:
         self.backend = jit.select(backend)  # see safecontract.proxy.jit; "numba" waits for the kernels here
         self._packed: dict[np.dtype, tuple[np.ndarray, np.ndarray]] = {}
         self._kbuf: KernelBuffers | None = None
+        # enforce_fast's packed limits (float64, float32 chunks), made on its first call with the kernels loaded
+        self._fast_packed: tuple[np.ndarray, np.ndarray] | None = None
+        self._fast_packed32: tuple[np.ndarray, np.ndarray] | None = None
 
     # ------------------------------------------------------------------ state
     @property
@@ -263,6 +266,72 @@ class Enforcer:
                                 unchanged=True)
         return self._handler(self, _ChunkContext(arr, raw, hist, lim, violations, out_dtype, hold_target))
 
+    def enforce_fast(self, chunk: np.ndarray, chunk_index: int, step_start: int
+                     ) -> tuple[np.ndarray, np.ndarray, ViolationTable, dict[str, int], int, float] | None:
+        """`enforce` for the hot case, with no result object: a finite float64 or float32 (H, D)
+        ndarray (what policies send), the compiled kernels loaded, mode clip / scale / monitor.
+
+        Returns (actions (H, D) in the chunk's dtype, the chunk as float64 (H, D), violations, counts
+        per kind, steps modified, max |actions - raw|): the same values and state update as `enforce`.
+        None, with nothing changed, for anything else (other dtypes, NaN/Inf, reject mode, kernels
+        not loaded yet, a float32 contract that needs float64 output): the caller then calls
+        `enforce`, which handles every case.
+        """
+        if type(chunk) is not np.ndarray:
+            return None
+        dtype = chunk.dtype
+        if dtype == _F64:
+            packed = self._fast_packed
+        elif dtype == _F32:
+            packed = self._fast_packed32
+        else:
+            return None
+        if packed is None:
+            if self.backend == "numpy" or self.mode == "reject" or jit.kernels() is None:
+                return None
+            lim = self._limits_for(dtype)
+            if lim.out_type not in (None, np.float32):  # float32 with a joint pinned off its grid: float64 output
+                return None
+            packed = pack_limits(lim, self.contract.max_jerk, self.mode)
+            if dtype == _F64:
+                self._fast_packed = packed
+            else:
+                self._fast_packed32 = packed
+        shape = chunk.shape
+        if len(shape) != 2 or shape[1] != self._dim or not shape[0]:
+            return None
+        raw = chunk
+        flags = chunk.flags
+        if dtype != _F64 or not (flags.c_contiguous and flags.writeable and flags.aligned):
+            # float32, or e.g. a read-only view of a wire frame: the kernel has one signature
+            raw = np.array(chunk, dtype=np.float64, order="C")
+        buf = self._kbuf
+        if buf is None or buf.shape != shape:
+            buf = self._kbuf = KernelBuffers(shape)
+        out = np.empty(shape)
+        lim_rows, io = packed
+        n = jit.kernels().enforce_kernel(raw, self._hist, lim_rows, step_start, chunk_index, out, buf.rec,
+                                         buf.modified, io)
+        if n < 0:
+            return None  # NaN/Inf: the general path holds (and records) it
+        h = shape[0]
+        self._last_horizon = h
+        k = h if self.executed_steps is None else min(self.executed_steps, h)
+        # float64 ``out`` holds the actions exactly (float32 corrections were rounded in the kernel)
+        self._hist = out[k - 3:k].copy() if k >= 3 else np.concatenate([self._hist, out[:k]])[-3:]
+        if n == 0 or self.mode == "monitor":  # unchanged: a bit-identical copy of the chunk
+            actions = out if dtype == _F64 else np.array(chunk, order="C")
+            if n == 0:
+                return actions, raw, _EMPTY_TABLE, {}, 0, 0.0
+        else:
+            actions = out if dtype == _F64 else out.astype(np.float32)
+        _, _, _, _, n_mod, worst, bounds, velocity, acceleration, jerk = io.tolist()
+        counts = kind_counts(bounds, velocity, acceleration, jerk)
+        viol = ViolationTable.from_block(buf.rec[:, :n].copy(), counts)
+        if self.mode == "monitor":
+            return actions, raw, viol, dict(counts), 0, 0.0
+        return actions, raw, viol, dict(counts), int(n_mod), worst
+
     def _enforce_compiled(self, kernels: Any, arr: np.ndarray, raw: np.ndarray, lim: Limits, out_dtype: np.dtype,
                           chunk_index: int, step_start: int, hold_target: np.ndarray | None) -> EnforceResult:
         """The same as the numpy path above, with records and the clip / scale recurrence compiled
@@ -349,7 +418,7 @@ class Enforcer:
         return result
 
 
-_EMPTY_TABLE, _F64 = ViolationTable.empty(), np.dtype(np.float64)
+_EMPTY_TABLE, _F64, _F32 = ViolationTable.empty(), np.dtype(np.float64), np.dtype(np.float32)
 
 
 def _check_target(target: Any, dim: int) -> np.ndarray:

@@ -161,6 +161,10 @@ class SafetyGuard:
         t0 = time.perf_counter()
         if self._pending is not None:
             self._observe_pending()  # the caller skipped observe(): never lose a chunk's monitoring
+        enforcer = self._enforcer
+        if enforcer is not None and type(chunk) is np.ndarray and (
+                fast := enforcer.enforce_fast(chunk, self._chunk_index + 1, self._step)) is not None:
+            return self._fast_report(fast, t0)
         arr = chunk if type(chunk) is np.ndarray else as_array(chunk)
         enforcer = self._enforcer
         if enforcer is None:  # the first chunk of a guard (a monitor-only one learns D from it)
@@ -212,6 +216,38 @@ class SafetyGuard:
             for kind, n in counts.items():  # (Counter.update's generic path costs more than this loop)
                 totals[kind] = totals.get(kind, 0) + n
         self._n_holds += result.held
+        report.guard_us = (time.perf_counter() - t0) * 1e6
+        return enforced, report
+
+    def _fast_report(self, fast: tuple[np.ndarray, np.ndarray, ViolationTable, dict[str, int], int, float],
+                     t0: float) -> tuple[np.ndarray, ChunkReport]:
+        """The rest of `enforce_chunk` after `Enforcer.enforce_fast` (a valid float chunk, never held):
+        the same report and state updates as the general path, without its checks."""
+        enforced, raw, table, counts, n_modified, max_correction = fast
+        chunk_index = self._chunk_index = self._chunk_index + 1
+        horizon = enforced.shape[0]
+        k = horizon if self.executed_steps is None else min(self.executed_steps, horizon)
+        self._last_horizon = horizon
+        step_start = self._step
+        self._step = step_start + k
+        n_table = len(table)
+        unexecuted = 0
+        if n_table and k < horizon:  # records of steps the robot will not execute are counted apart
+            table = table.head(int(np.searchsorted(table.index, k)))
+            counts = table.counts()
+            unexecuted = n_table - len(table)
+        contract = self.contract
+        report = ChunkReport(
+            chunk_index, step_start, horizon, k, self.mode, contract.name if contract is not None else "none",
+            False, None, n_modified,
+            max_correction, table, counts, dict(self._last_monitors), [], self._detectors.state(),
+            self._alarms_unreported > 0, 0.0, None, unexecuted, self._observed_chunk)
+        self._alarms_unreported = 0
+        self._pending = (report, raw if k == horizon else raw[:k])
+        if counts:
+            totals = self._totals
+            for kind, n in counts.items():
+                totals[kind] = totals.get(kind, 0) + n
         report.guard_us = (time.perf_counter() - t0) * 1e6
         return enforced, report
 

@@ -33,6 +33,7 @@ SLOW_FILES: frozenset[str] = frozenset(
     {
         "test_aloha.py",
         "test_aloha_proxy.py",
+        "test_cli_signals.py",
         "test_dashboard_browser.py",
         "test_demo_run.py",
         "test_docker.py",
@@ -77,6 +78,7 @@ SLOW_TESTS: frozenset[tuple[str, str]] = frozenset(
 INTEGRATION_FILES: frozenset[str] = frozenset(
     {
         "test_aloha_proxy.py",
+        "test_cli_signals.py",
         "test_dashboard_browser.py",
         "test_demo_run.py",
         "test_docker.py",

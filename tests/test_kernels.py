@@ -197,6 +197,8 @@ def test_compiled_guard_step_equals_the_numpy_guard(contract, seed: int, mode: s
         ch = (ch + rng.normal(0, noise, size=ch.shape)).astype(dtype)
         if rng.random() < 0.05:
             ch[0, 0] = np.nan
+        if rng.random() < 0.1:
+            ch = np.asfortranarray(ch)   # a layout the compiled fast path copies first
         if rng.random() < 0.2:
             ch.setflags(write=False)     # as decoded from the wire
         pos += h
@@ -211,6 +213,39 @@ def test_compiled_guard_step_equals_the_numpy_guard(contract, seed: int, mode: s
     assert (ea_.alarm_steps, ea_.n_steps, ea_._run) == (eb_.alarm_steps, eb_.n_steps, eb_._run)
     assert (ga._detectors.llr.alarm_steps, ga._detectors.paper.alarm_steps) == (
         gb._detectors.llr.alarm_steps, gb._detectors.paper.alarm_steps)
+
+
+def test_the_fast_path_takes_plain_and_wire_chunks_and_leaves_the_rest_to_enforce(contract) -> None:
+    # Enforcer.enforce_fast is what SafetyGuard.enforce_chunk takes for float64 chunks: it must take
+    # the chunks a proxy sees (read-only views of a wire frame too), give what enforce gives, and
+    # decline (changing nothing) whatever enforce alone handles.
+    rng = np.random.default_rng(3)
+    demo = _demos(seed=3)[0]
+    fast, ref = Enforcer(contract, "clip", backend="numba"), Enforcer(contract, "clip", backend="numba")
+    for i in range(8):
+        ch = demo[8 * i:8 * i + 8] + rng.normal(0, 0.05, size=(8, contract.dim))
+        if i % 4 >= 2:
+            ch = ch.astype(np.float32)   # what openpi policies send
+        if i % 2:
+            ch.setflags(write=False)
+        got = fast.enforce_fast(ch, i + 1, 8 * i)
+        want = ref.enforce(ch, i + 1, 8 * i)
+        assert got is not None, i
+        actions, raw, table, counts, n_modified, worst = got
+        assert actions.dtype == want.actions.dtype == ch.dtype
+        np.testing.assert_array_equal(actions, want.actions)
+        np.testing.assert_array_equal(raw, ch.astype(np.float64))
+        assert table == want.violations and counts == want.violations.counts() and len(table) > 0
+        assert (n_modified, worst) == (int(np.count_nonzero(want.modified)), want.max_correction)
+    hist = fast.last_action
+    bad = demo[:8].copy()
+    bad[2, 1] = np.nan
+    for declined in (bad, np.round(demo[:8] * 100).astype(np.int64), demo[:8].astype(np.float16), demo[:8, :2],
+                     demo[:0]):
+        assert fast.enforce_fast(declined, 9, 64) is None
+        np.testing.assert_array_equal(fast.last_action, hist)   # nothing changed
+    assert Enforcer(contract, "reject", backend="numba").enforce_fast(demo[:8], 1, 0) is None
+    assert Enforcer(contract, "clip", backend="numpy").enforce_fast(demo[:8], 1, 0) is None
 
 
 def test_compiled_alarms_fire_on_the_same_steps(contract) -> None:
