@@ -69,8 +69,8 @@ class ChunkReport:
             "violations": shown,
             "violations_truncated": max(0, len(self.violations) - len(shown)),
             "unexecuted_violations": self.unexecuted_violations,
-            "monitors": {k: json_float(v) for k, v in self.monitors.items()},
-            "p_values": [float(p) if p is not None and math.isfinite(p) else None for p in self.p_values],
+            "monitors": _json_floats(self.monitors),
+            "p_values": _json_list(self.p_values),
             "detector": dict(self.detector),
             "alarm": self.alarm,
             "guard_us": json_float(self.guard_us),
@@ -79,6 +79,37 @@ class ChunkReport:
             "soft_exceedances": dict(self.soft_exceedances),
             **({"fault": dict(self.fault)} if self.fault else {}),
         }
+
+
+    def observed_dict(self) -> dict[str, Any]:
+        """The `to_dict()` entries that `SafetyGuard.observe` fills in (monitors, p-values, detector,
+        alarm, soft-tier counts, observe time): ``{**d, **report.observed_dict()}`` equals
+        ``report.to_dict()`` when ``d`` is this report's ``to_dict()`` from before it was observed, without
+        converting its violation records again."""
+        return {
+            "monitors": _json_floats(self.monitors),
+            "p_values": _json_list(self.p_values),
+            "detector": dict(self.detector),
+            "alarm": self.alarm,
+            "observe_us": json_float(self.observe_us),
+            "observed_through_chunk": self.observed_through_chunk,
+            "soft_exceedances": dict(self.soft_exceedances),
+        }
+
+
+def _json_floats(values: dict[str, float]) -> dict[str, float | None]:
+    """{k: json_float(v)}; one pass when every value is already a finite Python float (the common case)."""
+    vals = values.values()
+    if all(type(v) is float for v in vals) and math.isfinite(sum(vals)):  # (a NaN/inf makes the sum non-finite)
+        return dict(values)
+    return {k: json_float(v) for k, v in values.items()}
+
+
+def _json_list(values: Sequence[float | None]) -> list[float | None]:
+    """[json_float(v)]; a copy when every value is already a finite Python float (the guard's p-values)."""
+    if all(type(v) is float for v in values) and math.isfinite(sum(values)):
+        return list(values)
+    return [float(p) if p is not None and math.isfinite(p) else None for p in values]
 
 
 def json_float(x: float | None) -> float | None:

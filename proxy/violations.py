@@ -207,7 +207,14 @@ class ViolationTable(Sequence[Violation]):
     def to_dicts(self, limit: int | None = None) -> list[dict[str, Any]]:
         """The first ``limit`` records (all for None) as ``Violation.to_dict`` dicts."""
         t = self if limit is None else self.head(limit)
+        if not len(t):
+            return []
         cols = [getattr(t, f).tolist() for f in _FIELDS]
+        if math.isfinite(sum(cols[5]) + sum(cols[6]) + sum(cols[7])):
+            # A finite sum means every value, limit and magnitude is finite (one NaN or infinity makes the
+            # sum NaN or infinite; an overflow of finite values only sends us down the checking path).
+            return [{"step": s, "chunk": c, "index": i, "joint": j, "kind": KINDS[k], "value": v, "limit": li,
+                     "magnitude": m} for s, c, i, j, k, v, li, m in zip(*cols, strict=True)]
         return [{"step": s, "chunk": c, "index": i, "joint": j, "kind": KINDS[k], "value": _json_float(v),
                  "limit": _json_float(li), "magnitude": _json_float(m)}
                 for s, c, i, j, k, v, li, m in zip(*cols, strict=True)]

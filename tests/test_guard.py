@@ -241,6 +241,8 @@ def test_deferred_observation_gives_the_same_monitoring_and_reports_alarms_one_c
         sent.append(report.to_dict())  # what goes to the robot, before observation
         assert report.p_values == [] and report.observed_through_chunk == report.chunk - 1
         observed.append(deferred.observe(report))
+        # the proxy's events: the dict sent, completed with what observe filled in, is the full report
+        assert {**sent[-1], **report.observed_dict()} == report.to_dict()
         np.testing.assert_array_equal(enforced, sync_enforced)  # the same enforcement, not delayed
     for a, b in zip(sync_reports, observed, strict=True):
         assert a.monitors == b.monitors and a.p_values == b.p_values and a.alarm == b.alarm
@@ -288,3 +290,28 @@ def test_chunk_report_fields_keep_the_order_the_guard_builds_them_in():
         "chunk", "step_start", "n_steps", "executed_steps", "mode", "contract", "held", "hold_reason",
         "modified_steps", "max_correction", "violations", "violation_counts", "monitors", "p_values", "detector",
         "alarm", "guard_us", "fault", "unexecuted_violations", "observed_through_chunk"]
+
+
+def test_report_dicts_are_json_builtins_whatever_the_values() -> None:
+    # to_dict's shortcuts (all finite Python floats) must not let NaN, infinities or numpy scalars through.
+    from safecontract.proxy.chunk_report import ChunkReport
+    from safecontract.proxy.violations import ViolationTable
+
+    def report(monitors, p_values, magnitude):
+        table = ViolationTable.of(10, 2, np.array([0, 1]), np.array([0, 1]), np.array([0, 1]), np.array([1.5, 0.2]),
+                                  np.array([1.0, 0.1]), np.array([0.5, magnitude]))
+        return ChunkReport(2, 10, 5, 5, "clip", "c", False, None, 1, 0.5, table, table.counts(), monitors,
+                           p_values, {"kind": "x"}, False)
+
+    clean = report({"a": 1.0, "b": 2.5}, [0.5, 0.25], 0.1).to_dict()
+    assert clean["monitors"] == {"a": 1.0, "b": 2.5} and clean["p_values"] == [0.5, 0.25]
+    assert [v["magnitude"] for v in clean["violations"]] == [0.5, 0.1]
+    for monitors, p_values, magnitude in (({"a": float("nan"), "b": 1.0}, [0.5, float("inf")], float("inf")),
+                                          ({"a": np.float64(1.0), "b": 2.0}, [np.float64(0.5), None], -np.inf),
+                                          ({"a": 1e308, "b": 1e308}, [1e308, 1e308], np.nan)):
+        d = report(monitors, p_values, magnitude).to_dict()
+        strictly_json(d)
+        assert all(v is None or type(v) is float for v in (*d["monitors"].values(), *d["p_values"]))
+        assert d["violations"][1]["magnitude"] is None and d["violations"][0]["magnitude"] == 0.5
+    d = report({"a": float("nan"), "b": 1e308}, [1e308, 1e308], 0.1).to_dict()
+    assert d["monitors"] == {"a": None, "b": 1e308} and d["p_values"] == [1e308, 1e308]

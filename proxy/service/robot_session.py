@@ -375,7 +375,9 @@ class GuardedSession:
         except Exception:  # monitoring must never take the session down
             log.exception("session %s: SafetyGuard.observe failed", s.id)
             return
-        report_dict = report.to_dict()
+        # The enforcement half of the dict is the one built before the send (its violation records
+        # are the costly part): only what observe filled in is converted again.
+        report_dict = {**event["report"], **report.observed_dict()}
         event["report"] = report_dict
         event["proxy_timing"] = {**event["proxy_timing"], "observe_ms": (self.clock() - t0) * 1e3}
         event["alarm"] = report.alarm
