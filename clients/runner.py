@@ -104,6 +104,17 @@ def task_factory(name: str, kwargs: dict[str, Any]) -> Callable[[dict], SimTask]
     return build
 
 
+def stop_pool(pool: ProcessPoolExecutor) -> None:
+    """Cancel the queued episodes and end the running ones' worker processes now (their episodes are
+    not recorded: a resume runs them again). ``shutdown(cancel_futures=True)`` alone would wait for
+    the running episodes to finish."""
+    processes = list((getattr(pool, "_processes", None) or {}).values())  # no public API before Python 3.14
+    pool.shutdown(wait=False, cancel_futures=True)
+    for proc in processes:
+        if proc.is_alive():
+            proc.terminate()
+
+
 def _worker_episode(cfg: RunConfig, index: int) -> dict[str, Any]:
     key = json.dumps([cfg.task, cfg.task_kwargs, cfg.server], sort_keys=True, default=str)
     out = Path(cfg.out)
@@ -205,6 +216,8 @@ def run(cfg: RunConfig, *, progress: bool = True, executor: ProcessPoolExecutor 
             # spawn: the parent may hold websocket threads; fork would copy them half-alive.
             own = executor is None
             pool = executor or ProcessPoolExecutor(max_workers=cfg.workers, mp_context=mp.get_context("spawn"))
+            finished = False
+            futures: dict[Any, int] = {}
             try:
                 futures = {pool.submit(_worker_episode, cfg, i): i for i in todo}
                 for fut in as_completed(futures):
@@ -215,8 +228,14 @@ def run(cfg: RunConfig, *, progress: bool = True, executor: ProcessPoolExecutor 
                         rec = {"index": i, "seed": cfg.seed + i, "success": False, "steps": 0,
                                "error": f"worker failed: {type(exc).__name__}: {exc}"}
                     record(rec)
+                finished = True
             finally:
-                if own:
+                if not finished:  # Ctrl-C, SIGTERM or an error: not the queued episodes too (a resume runs them)
+                    for fut in futures:
+                        fut.cancel()
+                    if own:
+                        stop_pool(pool)
+                elif own:
                     pool.shutdown()
             if not first_meta_written:
                 try:

@@ -304,9 +304,16 @@ def record_demos(task_name: str, episodes: int, seed: int, out: str | Path | Non
             import multiprocessing as mp
             from concurrent.futures import ProcessPoolExecutor
 
-            with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as pool:
+            from safecontract.clients.runner import stop_pool
+
+            pool = ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"))
+            try:
                 for res in pool.map(_record_worker, jobs):  # map keeps the seed order
                     take(res)
+            except BaseException:  # Ctrl-C, SIGTERM, a failed episode: do not record the queued ones
+                stop_pool(pool)
+                raise
+            pool.shutdown()
         kept = [(r, a) for r, a in results if (keep_failed or r["success"]) and len(a) > 0]
         path: Path | None = None
         if writer is not None and kept:
