@@ -20,7 +20,7 @@ __all__ = ["WIRE_VIOLATION_LIMIT", "ChunkReport", "json_float"]
 WIRE_VIOLATION_LIMIT = 50
 
 
-@dataclass
+@dataclass(slots=True)
 class ChunkReport:
     """What the guard did with one chunk. `to_dict()` is what the proxy sends under "safety"."""
 

@@ -140,9 +140,10 @@ class Enforcer:
         self.backend = jit.select(backend)  # see safecontract.proxy.jit; "numba" waits for the kernels here
         self._packed: dict[np.dtype, tuple[np.ndarray, np.ndarray]] = {}
         self._kbuf: KernelBuffers | None = None
-        # enforce_fast's packed limits (float64, float32 chunks), made on its first call with the kernels loaded
-        self._fast_packed: tuple[np.ndarray, np.ndarray] | None = None
-        self._fast_packed32: tuple[np.ndarray, np.ndarray] | None = None
+        # enforce_fast's (kernel, packed limits, io) for float64 / float32 chunks, made on its first call
+        # with the kernels loaded
+        self._fast_packed: tuple[Any, np.ndarray, np.ndarray] | None = None
+        self._fast_packed32: tuple[Any, np.ndarray, np.ndarray] | None = None
 
     # ------------------------------------------------------------------ state
     @property
@@ -281,22 +282,23 @@ class Enforcer:
             return None
         dtype = chunk.dtype
         if dtype == _F64:
-            packed = self._fast_packed
+            fast = self._fast_packed
         elif dtype == _F32:
-            packed = self._fast_packed32
+            fast = self._fast_packed32
         else:
             return None
-        if packed is None:
-            if self.backend == "numpy" or self.mode == "reject" or jit.kernels() is None:
+        if fast is None:
+            kernels = None if self.backend == "numpy" or self.mode == "reject" else jit.kernels()
+            if kernels is None:
                 return None
             lim = self._limits_for(dtype)
             if lim.out_type not in (None, np.float32):  # float32 with a joint pinned off its grid: float64 output
                 return None
-            packed = pack_limits(lim, self.contract.max_jerk, self.mode)
+            fast = (kernels.enforce_kernel, *pack_limits(lim, self.contract.max_jerk, self.mode))
             if dtype == _F64:
-                self._fast_packed = packed
+                self._fast_packed = fast
             else:
-                self._fast_packed32 = packed
+                self._fast_packed32 = fast
         shape = chunk.shape
         if len(shape) != 2 or shape[1] != self._dim or not shape[0]:
             return None
@@ -309,9 +311,8 @@ class Enforcer:
         if buf is None or buf.shape != shape:
             buf = self._kbuf = KernelBuffers(shape)
         out = np.empty(shape)
-        lim_rows, io = packed
-        n = jit.kernels().enforce_kernel(raw, self._hist, lim_rows, step_start, chunk_index, out, buf.rec,
-                                         buf.modified, io)
+        kernel, lim_rows, io = fast
+        n = kernel(raw, self._hist, lim_rows, step_start, chunk_index, out, buf.rec, buf.modified, io)
         if n < 0:
             return None  # NaN/Inf: the general path holds (and records) it
         h = shape[0]
@@ -327,7 +328,7 @@ class Enforcer:
             actions = out if dtype == _F64 else out.astype(np.float32)
         _, _, _, _, n_mod, worst, bounds, velocity, acceleration, jerk = io.tolist()
         counts = kind_counts(bounds, velocity, acceleration, jerk)
-        viol = ViolationTable.from_block(buf.rec[:, :n].copy(), counts)
+        viol = ViolationTable.from_block(buf.rec[:n].copy(), counts)
         if self.mode == "monitor":
             return actions, raw, viol, dict(counts), 0, 0.0
         return actions, raw, viol, dict(counts), int(n_mod), worst
@@ -336,7 +337,7 @@ class Enforcer:
                           chunk_index: int, step_start: int, hold_target: np.ndarray | None) -> EnforceResult:
         """The same as the numpy path above, with records and the clip / scale recurrence compiled
         (``enforce_jit.enforce_kernel``, bit-identical to detect_violations + clip_chunk / scale_chunk).
-        Every chunk, so few Python objects: reused buffers; the records, one (8, n) block for the table."""
+        Every chunk, so few Python objects: reused buffers; the records, one (n, 8) block for the table."""
         h = raw.shape[0]
         flags = raw.flags
         if not (flags.c_contiguous and flags.writeable):
@@ -355,7 +356,7 @@ class Enforcer:
             return self._non_finite(raw, lim, chunk_index, step_start, hold_target)
         self._last_horizon = h
         stats = io.tolist()  # io[4:]: the kernel's stats (steps changed, max correction, records per kind)
-        viol = _EMPTY_TABLE if n == 0 else ViolationTable.from_block(buf.rec[:, :n].copy(), kind_counts(*stats[6:]))
+        viol = _EMPTY_TABLE if n == 0 else ViolationTable.from_block(buf.rec[:n].copy(), kind_counts(*stats[6:]))
         n_mod, worst = stats[4], stats[5]
         mode = self.mode
         if n == 0 or mode == "monitor":  # unchanged: out is a bit-identical copy of raw (float64)

@@ -15,11 +15,11 @@ hi_l, v_l, a_l (internal limits, see ``enforce_kernels.Limits``), and two rooms 
 beyond which the braking limit cannot bind (``enforce_kernels.pack_limits``; they only skip square
 roots whose outcome is certain); ``io`` float64 (10,): in 0-3 the flags (has_accel, has_jerk, mode
 0 monitor / 1 clip / 2 scale / 3 reject, round_to_float32), 4-9 ``stats`` (below); outputs ``out``
-(H, D), ``rec`` int64 (8, 4·H·D): rows 0-4 = step (``step0`` + index), chunk, index, joint, kind,
-rows 5-7 the float64 bits of value, limit, magnitude; ``modified`` (H,) bool and ``stats`` = (steps
-changed, max |out - raw|, then the number of records of each kind: bounds, velocity, acceleration,
-jerk). Returns the number of records
-(sorted by index, joint, kind), or -1 when ``raw`` has a NaN/Inf (nothing written; the caller's
+(H, D), ``rec`` int64 (4·H·D, 8): a row per record (one cache line), columns 0-4 = step (``step0`` +
+index), chunk, index, joint, kind, columns 5-7 the float64 bits of value, limit, magnitude;
+``modified`` (H,) bool and ``stats`` = (steps changed, max |out - raw|, then the number of records
+of each kind: bounds, velocity, acceleration, jerk). Returns the number of records (sorted by index,
+joint, kind), or -1 when ``raw`` has a NaN/Inf (nothing written; the caller's
 non-finite path handles it).
 """
 
@@ -171,25 +171,25 @@ def _detect(ext: np.ndarray, k: int, lim: np.ndarray, has_a: bool, has_j: bool, 
             x = ext[e, j]
             if m & 1:
                 side = lim[0, j] if x < lim[0, j] else lim[1, j]
-                rec_i[0, n], rec_i[1, n], rec_i[2, n], rec_i[3, n], rec_i[4, n] = step0 + t, chunk, t, j, 0
-                rec_f[0, n], rec_f[1, n], rec_f[2, n] = x, side, abs(x - side)
+                rec_i[n, 0], rec_i[n, 1], rec_i[n, 2], rec_i[n, 3], rec_i[n, 4] = step0 + t, chunk, t, j, 0
+                rec_f[n, 0], rec_f[n, 1], rec_f[n, 2] = x, side, abs(x - side)
                 n += 1
             d1 = x - ext[e - 1, j] if e >= 1 else 0.0
             if m & 2:
-                rec_i[0, n], rec_i[1, n], rec_i[2, n], rec_i[3, n], rec_i[4, n] = step0 + t, chunk, t, j, 1
-                rec_f[0, n], rec_f[1, n], rec_f[2, n] = d1, lim[2, j], abs(d1) - lim[2, j]
+                rec_i[n, 0], rec_i[n, 1], rec_i[n, 2], rec_i[n, 3], rec_i[n, 4] = step0 + t, chunk, t, j, 1
+                rec_f[n, 0], rec_f[n, 1], rec_f[n, 2] = d1, lim[2, j], abs(d1) - lim[2, j]
                 n += 1
             if m & 12:
                 d1p = ext[e - 1, j] - ext[e - 2, j]
                 d2 = d1 - d1p
                 if m & 4:
-                    rec_i[0, n], rec_i[1, n], rec_i[2, n], rec_i[3, n], rec_i[4, n] = step0 + t, chunk, t, j, 2
-                    rec_f[0, n], rec_f[1, n], rec_f[2, n] = d2, lim[3, j], abs(d2) - lim[3, j]
+                    rec_i[n, 0], rec_i[n, 1], rec_i[n, 2], rec_i[n, 3], rec_i[n, 4] = step0 + t, chunk, t, j, 2
+                    rec_f[n, 0], rec_f[n, 1], rec_f[n, 2] = d2, lim[3, j], abs(d2) - lim[3, j]
                     n += 1
                 if m & 8:
                     d3 = d2 - (d1p - (ext[e - 2, j] - ext[e - 3, j]))
-                    rec_i[0, n], rec_i[1, n], rec_i[2, n], rec_i[3, n], rec_i[4, n] = step0 + t, chunk, t, j, 3
-                    rec_f[0, n], rec_f[1, n], rec_f[2, n] = d3, lim[4, j], abs(d3) - lim[4, j]
+                    rec_i[n, 0], rec_i[n, 1], rec_i[n, 2], rec_i[n, 3], rec_i[n, 4] = step0 + t, chunk, t, j, 3
+                    rec_f[n, 0], rec_f[n, 1], rec_f[n, 2] = d3, lim[4, j], abs(d3) - lim[4, j]
                     n += 1
     return n
 
@@ -441,7 +441,7 @@ def enforce_kernel(raw: np.ndarray, hist: np.ndarray, lim: np.ndarray, step0: in
                    rec: np.ndarray, modified: np.ndarray, io: np.ndarray) -> int:
     """Records + enforcement of one finite chunk (module docstring). Few arguments on purpose: each
     array costs the dispatcher ~0.1 us, so records share one block and scratch is allocated here."""
-    rec_i, rec_f = rec[:5], rec[5:].view(np.float64)
+    rec_i, rec_f = rec, rec.view(np.float64)[:, 5:]
     h, d = raw.shape
     has_a, has_j, mode, round32 = io[0] != 0.0, io[1] != 0.0, int(io[2]), io[3] != 0.0
     stats = io[4:]
@@ -465,7 +465,7 @@ def enforce_kernel(raw: np.ndarray, hist: np.ndarray, lim: np.ndarray, step0: in
     for kind in range(4):  # records per kind (bounds, velocity, acceleration, jerk)
         stats[2 + kind] = 0
     for i in range(n):
-        stats[2 + rec_i[4, i]] += 1
+        stats[2 + rec_i[i, 4]] += 1
     n_mod = 0
     for t in range(h):
         n_mod += 1 if modified[t] else 0
@@ -483,5 +483,5 @@ def warm() -> None:
             out = np.empty_like(raw)
             io = np.zeros(10)
             io[:4] = 1, 1, mode, 0
-            enforce_kernel(raw, hist, lim, 0, 0, out, np.empty((8, 24), dtype=np.int64), np.empty(3, dtype=np.bool_),
+            enforce_kernel(raw, hist, lim, 0, 0, out, np.empty((24, 8), dtype=np.int64), np.empty(3, dtype=np.bool_),
                            io)

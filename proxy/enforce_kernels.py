@@ -103,15 +103,15 @@ def pack_limits(lim: Limits, max_jerk: np.ndarray | None, mode: str) -> tuple[np
 
 
 class KernelBuffers:
-    """Scratch of ``enforce_kernel`` for one chunk shape, reused: records go to one (8, 4·H·D) int64 block
-    (step, chunk, index, joint, kind, then value, limit, magnitude as float64 bits); ``modified`` is
+    """Scratch of ``enforce_kernel`` for one chunk shape, reused: records go to one (4·H·D, 8) int64 block,
+    a row per record (step, chunk, index, joint, kind, then value, limit, magnitude as float64 bits); ``modified`` is
     the per-step flags of ``Enforcer.enforce_fast``, which returns only their count."""
 
     __slots__ = ("modified", "rec", "shape")
 
     def __init__(self, shape: tuple[int, int]) -> None:
         self.shape = shape
-        self.rec = np.empty((8, 4 * shape[0] * shape[1]), dtype=np.int64)
+        self.rec = np.empty((4 * shape[0] * shape[1], 8), dtype=np.int64)
         self.modified = np.empty(shape[0], dtype=np.bool_)  # (H,) for callers that do not keep it
 
 

@@ -110,11 +110,11 @@ class ViolationTable(Sequence[Violation]):
 
     @classmethod
     def from_block(cls, block: np.ndarray, counts: dict[str, int] | None = None) -> ViolationTable:
-        """A table over one (8, n) int64 block, rows in ``_FIELDS`` order, the last three holding the
-        float64 columns' bits (what the compiled kernel writes). The block is owned by the table; the
+        """A table over one (n, 8) int64 block, a row per record, columns in ``_FIELDS`` order, the last
+        three holding the float64 fields' bits (what the compiled kernel writes). The block is owned by the table; the
         column attributes are views of it, made on first access (the hot path reads none of them)."""
         t = object.__new__(cls)
-        t._block, t._counts, t._n = block, counts, int(block.shape[1])
+        t._block, t._counts, t._n = block, counts, int(block.shape[0])
         return t
 
     def __getattr__(self, name: str) -> np.ndarray:
@@ -122,8 +122,8 @@ class ViolationTable(Sequence[Violation]):
         block = object.__getattribute__(self, "_block") if name in _FIELD_SET else None
         if block is None:
             raise AttributeError(name)
-        self.step, self.chunk, self.index, self.joint, self.kind = block[:5]
-        self.value, self.limit, self.magnitude = block[5:].view(np.float64)
+        self.step, self.chunk, self.index, self.joint, self.kind = block[:, :5].T
+        self.value, self.limit, self.magnitude = block.view(np.float64)[:, 5:].T
         return object.__getattribute__(self, name)
 
     @classmethod
