@@ -192,8 +192,13 @@ def main(argv: list[str]) -> int:
     ap = argparse.ArgumentParser(prog="python -m safecontract.bench guard", description=__doc__)
     ap.add_argument("--quick", action="store_true", help="fewer repetitions")
     ap.add_argument("--only-step", action="store_true", help="only the issue-15 step table")
+    ap.add_argument("--calls", type=int, default=None, metavar="N",
+                    help="timed chunks per subject and workload (default 1000, 200 with --quick); more calls "
+                         "spread the medians over a longer stretch of a machine whose speed drifts")
     args = ap.parse_args(argv)
-    n = 200 if args.quick else 1000
+    n = args.calls if args.calls is not None else 200 if args.quick else 1000
+    if n < 1:
+        ap.error("--calls must be at least 1")
 
     try:
         from safecontract.proxy import jit
