@@ -193,7 +193,10 @@ class ViolationTable(Sequence[Violation]):
 
     def head(self, n: int) -> ViolationTable:
         """The first ``n`` records (all when there are fewer)."""
-        return self if n >= len(self) else self[:n]
+        if n >= len(self):
+            return self
+        block = self._block  # a table over a block: a view of its first rows (blocks are never written)
+        return self[:n] if block is None else ViolationTable.from_block(block[:n])
 
     def counts(self) -> dict[str, int]:
         """Records per kind name (kinds with none left out), in ``KINDS`` order."""
@@ -206,10 +209,15 @@ class ViolationTable(Sequence[Violation]):
 
     def to_dicts(self, limit: int | None = None) -> list[dict[str, Any]]:
         """The first ``limit`` records (all for None) as ``Violation.to_dict`` dicts."""
-        t = self if limit is None else self.head(limit)
-        if not len(t):
+        n = self._n if limit is None else max(0, min(int(limit), self._n))
+        if not n:
             return []
-        cols = [getattr(t, f).tolist() for f in _FIELDS]
+        block = self._block
+        if block is None:
+            cols = [getattr(self, f)[:n].tolist() for f in _FIELDS]
+        else:  # a row per record: two conversions instead of eight
+            rows = block[:n]
+            cols = rows[:, :5].T.tolist() + rows.view(np.float64)[:, 5:].T.tolist()
         if math.isfinite(sum(cols[5]) + sum(cols[6]) + sum(cols[7])):
             # A finite sum means every value, limit and magnitude is finite (one NaN or infinity makes the
             # sum NaN or infinite; an overflow of finite values only sends us down the checking path).

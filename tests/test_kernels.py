@@ -128,6 +128,9 @@ def test_compiled_records_are_columns_of_their_own(contract) -> None:
             assert col_b.dtype == col_a.dtype and col_b.shape == (len(b),), name
             np.testing.assert_array_equal(col_a, col_b)
         assert b.to_dicts() == a.to_dicts() and list(b) == list(a) and b[1:3] == a[1:3]
+        for n in (0, 1, len(b) - 1, len(b), len(b) + 5):  # the kernel's tables head / convert from their block
+            assert b.head(n) == a.head(n) and b.head(n).to_dicts() == a.head(n).to_dicts() == a.to_dicts()[:n]
+            assert b.to_dicts(n) == a.to_dicts(n) == a.to_dicts()[:n] and b.head(n).counts() == a.head(n).counts()
         assert copy.deepcopy(b) == a  # (slots state: the block, or the columns once made)
 
 
