@@ -64,6 +64,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--batch-size", type=int, default=64, help="batch size (default 64)")
     p.add_argument("--lr", type=float, default=None, help="learning rate (default: the config's, 1e-4)")
     p.add_argument("--warmup-steps", type=int, default=500, help="linear LR warmup (default 500)")
+    p.add_argument("--decay-steps", type=int, default=0, metavar="K",
+                   help="decay the LR to 0 along a half cosine over the last K steps before --steps (default 0: "
+                        "constant after the warmup). With --resume it applies from the resumed step on, e.g. "
+                        "to anneal a run trained at a constant LR")
     p.add_argument("--checkpoint-every", type=int, default=1000, metavar="K", help="checkpoint interval (default 1000)")
     p.add_argument("--eval-every", type=int, default=2000, metavar="K",
                    help="evaluate every K steps (default 2000; 0: never). Evaluates the checkpoint saved then")
@@ -95,6 +99,7 @@ def run(args: argparse.Namespace) -> int:
 
     opts = TrainOptions(dataset=Path(args.dataset), policy=args.policy, out=Path(args.out), steps=args.steps,
                         seed=args.seed, batch_size=args.batch_size, lr=args.lr, warmup_steps=args.warmup_steps,
+                        decay_steps=args.decay_steps,
                         checkpoint_every=args.checkpoint_every, eval_every=args.eval_every,
                         eval_episodes=args.eval_episodes, eval_seed=args.eval_seed, eval_task=args.eval_task,
                         eval_exec_steps=args.eval_exec_steps, log_every=args.log_every,
@@ -104,6 +109,9 @@ def run(args: argparse.Namespace) -> int:
         if getattr(opts, name) < 1:
             print(f"error: --{name.replace('_', '-')} must be >= 1", file=sys.stderr)
             return 2
+    if not 0 <= opts.decay_steps <= opts.steps:
+        print("error: --decay-steps must be between 0 and --steps", file=sys.stderr)
+        return 2
     try:
         result = train(opts)
     except ValueError as exc:

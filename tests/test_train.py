@@ -6,6 +6,7 @@ API): training needs numbers, not good demonstrations. Evaluation runs real Push
 
 from __future__ import annotations
 
+import itertools
 import json
 import os
 import signal
@@ -87,6 +88,18 @@ def test_old_checkpoints_drop_their_training_state(dataset: Path, tmp_path: Path
     assert folders == ["000003", "000006", "000009"]
     assert not (tmp_path / "checkpoints" / "000003" / STATE_FILE).exists()
     assert [p.name for p in resumable_checkpoints(tmp_path)] == ["000006", "000009"]
+
+
+def test_decay_anneals_a_resumed_constant_run(dataset: Path, tmp_path: Path) -> None:
+    # A run trained at a constant LR, resumed with --decay-steps: constant up to steps - K, then a
+    # half cosine down to 0 at --steps (train.jsonl's lr is the one the next step uses).
+    train(_opts(dataset, tmp_path, "act", 4, warmup_steps=0, lr=1e-3))
+    train(_opts(dataset, tmp_path, "act", 10, warmup_steps=0, lr=1e-3, decay_steps=4, resume=True))
+    lrs = {r["step"]: r["lr"] for r in map(json.loads, (tmp_path / "train.jsonl").read_text().splitlines())}
+    assert sorted(lrs) == list(range(1, 11))
+    assert all(lrs[s] == pytest.approx(1e-3) for s in range(1, 7))
+    tail = [lrs[s] for s in range(6, 11)]
+    assert all(a > b for a, b in itertools.pairwise(tail)) and tail[2] == pytest.approx(5e-4) and tail[-1] < 1e-12
 
 
 def test_in_memory_batches_match_lerobot_getitem(dataset: Path) -> None:

@@ -6,7 +6,9 @@ project's policy path, and pulls in accelerate / hub plumbing), built from LeRob
 ``data.FrameBatches`` with LeRobot's padding semantics, 20x faster here), ``EpisodeAwareSampler`` (shuffled per
 epoch from ``(seed, epoch)``, so the data order is a pure function of the step),
 ``make_pre_post_processors`` with the dataset's stats, the policy's optimizer preset, a linear
-warmup then a constant learning rate (an open-ended ladder has no "total steps" for a cosine).
+warmup then a constant learning rate (an open-ended ladder has no "total steps" for a cosine), and
+on request (``decay_steps``) a half-cosine decay to zero over the last steps before ``steps`` (a
+resumed run may add one: the schedule is a function of the options, not saved state).
 
 Determinism: one torch thread by default; torch / numpy / python RNG states are saved with every
 checkpoint and restored around each evaluation (``LeRobotPolicy.reset`` seeds torch's global
@@ -54,6 +56,7 @@ class TrainOptions:
     batch_size: int = 64
     lr: float | None = None  # None: the policy's preset (1e-4 for all three configs here)
     warmup_steps: int = 500
+    decay_steps: int = 0  # > 0: the LR falls to 0 along a half cosine over the last decay_steps before steps
     checkpoint_every: int = 1000
     eval_every: int = 2000  # 0: never
     eval_episodes: int = 20
@@ -91,13 +94,19 @@ def _scalar(v: Any) -> float | None:
     return f if math.isfinite(f) else None
 
 
-def _lr_lambda(warmup: int, offset: int) -> Any:
-    """Factor 1 for the first ``offset`` steps (VQ-BeT's VQ-VAE phase), then linear warmup, then 1."""
+def _lr_lambda(warmup: int, offset: int, total: int = 0, decay: int = 0) -> Any:
+    """Factor 1 for the first ``offset`` steps (VQ-BeT's VQ-VAE phase), then linear warmup, then 1;
+    with ``decay`` > 0, times a half cosine from 1 to 0 over the steps ``total - decay`` .. ``total``."""
+    start = total - decay
+
     def f(step: int) -> float:
         if step < offset:
             return 1.0
         k = step - offset
-        return 1.0 if warmup <= 0 or k >= warmup else (k + 1) / warmup
+        w = 1.0 if warmup <= 0 or k >= warmup else (k + 1) / warmup
+        if decay > 0 and step >= start:
+            w *= 0.5 * (1.0 + math.cos(math.pi * min(1.0, (step - start) / decay)))
+        return w
     return f
 
 
@@ -199,7 +208,8 @@ def train(opts: TrainOptions) -> dict[str, Any]:
         opt_cfg.lr = float(opts.lr)
     optimizer = opt_cfg.build(policy.get_optim_params())
     offset = int(getattr(cfg, "n_vqvae_training_steps", 0) or 0)
-    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, _lr_lambda(opts.warmup_steps, offset))
+    scheduler = torch.optim.lr_scheduler.LambdaLR(
+        optimizer, _lr_lambda(opts.warmup_steps, offset, opts.steps, opts.decay_steps))
     if state is not None:
         optimizer.load_state_dict(state["optimizer"])
         scheduler.load_state_dict(state["scheduler"])
