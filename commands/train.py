@@ -82,6 +82,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--threads", type=int, default=1, help="torch threads (default 1: see the design note)")
     p.add_argument("--set", dest="overrides", type=_override, action="append", default=[], metavar="KEY=VALUE",
                    help="override a policy config field (JSON value), e.g. --set n_action_steps=8")
+    p.add_argument("--obs-stride", type=int, default=1, metavar="K",
+                   help="space the observation history K frames apart in training (default 1: consecutive "
+                        "frames). The proxy path sends one observation per executed chunk, so a policy "
+                        "served with K actions per chunk (Diffusion here: 4) sees its history K frames "
+                        "apart; train with the same K to match. Fixed for a run (checked on --resume)")
     p.add_argument("--tiny", action="store_true", help="test-sized models (seconds per step)")
     p.add_argument("--resume", action="store_true", help="continue from the newest checkpoint in --out")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -104,8 +109,9 @@ def run(args: argparse.Namespace) -> int:
                         eval_episodes=args.eval_episodes, eval_seed=args.eval_seed, eval_task=args.eval_task,
                         eval_exec_steps=args.eval_exec_steps, log_every=args.log_every,
                         keep_state=args.keep_state, resume=args.resume, threads=args.threads, tiny=args.tiny,
-                        overrides=dict(args.overrides), progress=not args.no_progress)
-    for name in ("steps", "batch_size", "checkpoint_every", "eval_episodes", "log_every", "threads"):
+                        overrides=dict(args.overrides), progress=not args.no_progress,
+                        obs_stride=args.obs_stride)
+    for name in ("steps", "batch_size", "checkpoint_every", "eval_episodes", "log_every", "threads", "obs_stride"):
         if getattr(opts, name) < 1:
             print(f"error: --{name.replace('_', '-')} must be >= 1", file=sys.stderr)
             return 2

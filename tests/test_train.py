@@ -119,6 +119,38 @@ def test_in_memory_batches_match_lerobot_getitem(dataset: Path) -> None:
     assert bool(mine["action_is_pad"].any()) and bool(mine["observation.state_is_pad"].any())
 
 
+def test_obs_stride_spaces_the_history_as_the_served_path_sees_it(dataset: Path, tmp_path: Path) -> None:
+    from lerobot.datasets.factory import resolve_delta_timestamps
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from safecontract.lab.train.configs import make_policy_config
+    from safecontract.lab.train.data import FrameBatches
+    from safecontract.lab.train.loop import _features, _load_dataset_meta, _strided_deltas
+
+    meta = _load_dataset_meta(dataset)
+    cfg = make_policy_config("diffusion", *_features(meta), tiny=True)
+    assert cfg.n_obs_steps == 2
+    strided = _strided_deltas(resolve_delta_timestamps(cfg, meta), 4)
+    plain = LeRobotDataset("local/tiny_pusht", root=dataset)
+    ds = LeRobotDataset("local/tiny_pusht", root=dataset, delta_timestamps=strided)
+    idx = [0, 2, 4, 10, 29, 30, 33, 35, 60]  # episodes start at 0, 30, 54: the history clamps to the start
+    batch = FrameBatches(ds).batch(idx)
+    for row, i in enumerate(idx):
+        start = max(s for s in (0, 30, 54) if s <= i)
+        for col, j in enumerate((max(start, i - 4), i)):
+            assert torch.equal(batch["observation.state"][row, col], plain[j]["observation.state"]), (i, j)
+    assert torch.equal(batch["action"], FrameBatches(LeRobotDataset(
+        "local/tiny_pusht", root=dataset, delta_timestamps=resolve_delta_timestamps(cfg, meta))).batch(idx)["action"])
+
+    out = tmp_path / "strided"
+    train(_opts(dataset, out, "diffusion", 3, obs_stride=4))
+    assert json.loads((out / "run.json").read_text())["options"]["obs_stride"] == 4
+    with pytest.raises(ValueError, match="--obs-stride 4"):
+        train(_opts(dataset, out, "diffusion", 6, resume=True))
+    train(_opts(dataset, out, "diffusion", 6, resume=True, obs_stride=4))
+    assert load_training_state(resumable_checkpoints(out)[-1])["step"] == 6
+
+
 @pytest.mark.parametrize("kind", KINDS)
 def test_checkpoint_serves_through_lerobot_policy_and_server(kind: str, dataset: Path, tmp_path: Path) -> None:
     from openpi_client.websocket_client_policy import WebsocketClientPolicy
@@ -162,7 +194,10 @@ def test_cli_trains_and_evaluates_on_pusht(dataset: Path, tmp_path: Path, capsys
     assert again["successes"] == rec["successes"] and again["mean_max_coverage"] == rec["mean_max_coverage"]
 
 
-def test_sigterm_checkpoints_the_current_step_then_resume(dataset: Path, tmp_path: Path) -> None:
+@pytest.mark.parametrize("burst", [1, 400], ids=["one-signal", "repeated-signals"])
+def test_sigterm_checkpoints_the_current_step_then_resume(burst: int, dataset: Path, tmp_path: Path) -> None:
+    # burst > 1: a supervisor (or an impatient Ctrl-C) repeating the signal every 2 ms must not
+    # interrupt the checkpoint the first signal is writing (found stopping a real ladder run)
     out = tmp_path / "run"
     cmd = [sys.executable, "-m", "safecontract.commands.train", "--dataset", str(dataset), "--policy", "act",
            "--out", str(out), "--steps", "100000", "--tiny", "--batch-size", "8", "--checkpoint-every", "100000",
@@ -175,15 +210,21 @@ def test_sigterm_checkpoints_the_current_step_then_resume(dataset: Path, tmp_pat
             assert proc.poll() is None, proc.communicate()[1][-2000:]
             assert time.monotonic() < deadline, "training did not start"
             time.sleep(0.2)
-        proc.send_signal(signal.SIGTERM)
+        for _ in range(burst):
+            if proc.poll() is not None:
+                break
+            proc.send_signal(signal.SIGTERM)
+            time.sleep(0.002)
         _, err = proc.communicate(timeout=60)
     finally:
         if proc.poll() is None:
             proc.kill()
-    assert proc.returncode == 130, err[-2000:]
+    # after its checkpoint the process may still meet one of the burst with the default handler
+    assert proc.returncode == 130 or (burst > 1 and proc.returncode == -signal.SIGTERM), err[-2000:]
     (ckpt,) = resumable_checkpoints(out)  # no periodic checkpoint was due: this one is SIGTERM's
     stopped = load_training_state(ckpt)["step"]
     assert stopped >= 3 and int(ckpt.name) == stopped
+    assert "Traceback" not in err and not list((out / "checkpoints").glob("*.tmp")), err[-2000:]
     result = train(_opts(dataset, out, "act", stopped + 2, resume=True))
     assert result["step"] == stopped + 2
 

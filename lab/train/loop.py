@@ -14,7 +14,8 @@ Determinism: one torch thread by default; torch / numpy / python RNG states are 
 checkpoint and restored around each evaluation (``LeRobotPolicy.reset`` seeds torch's global
 generator), so a run resumed from checkpoint N continues exactly as the uninterrupted run would
 (the test checks identical parameters). SIGTERM / Ctrl-C write a checkpoint at the current step
-before exiting, and periodic checkpoints bound what a hard kill loses to one interval.
+before exiting (repeated signals do not interrupt it), and periodic checkpoints bound what a hard
+kill loses to one interval.
 
 Logs in ``out``: ``train.jsonl`` (step, loss, lr, steps/s over the window excluding evaluation),
 ``eval.jsonl`` (step, success rate, mean max coverage, per-episode records), ``run.json`` (options).
@@ -69,6 +70,9 @@ class TrainOptions:
     threads: int = 1
     tiny: bool = False  # test-sized models
     overrides: dict[str, Any] = field(default_factory=dict)  # policy config fields
+    # observation history spacing in frames: the served path sees one observation per executed chunk,
+    # so a policy served with K actions per chunk sees its history K frames apart
+    obs_stride: int = 1
     progress: bool = True
 
     def jsonable(self) -> dict[str, Any]:
@@ -77,8 +81,9 @@ class TrainOptions:
         return d
 
 
-class _Stop(Exception):
-    """SIGTERM arrived: checkpoint and leave."""
+class _Stop(BaseException):
+    """SIGTERM or Ctrl-C arrived: checkpoint and leave. A BaseException, like KeyboardInterrupt, so
+    that no ``except Exception`` on the way (a failed evaluation is logged, not fatal) swallows it."""
 
 
 def _append_jsonl(path: Path, record: dict[str, Any]) -> None:
@@ -130,6 +135,16 @@ def _features(meta: Any) -> tuple[dict[str, Any], dict[str, Any]]:
     return inputs, outputs
 
 
+def _strided_deltas(delta_timestamps: dict[str, list[float]] | None,
+                    stride: int) -> dict[str, list[float]] | None:
+    """The observation keys' deltas (seconds) times ``stride``; action deltas unchanged. With stride K
+    a policy with 2 observation steps learns from frames (t - K, t), the history the served path gives
+    it when it executes K actions per chunk (one observation per chunk)."""
+    if not delta_timestamps or stride == 1:
+        return delta_timestamps
+    return {k: [d * stride for d in v] if k.startswith("observation") else v for k, v in delta_timestamps.items()}
+
+
 def _batches(dataset: Any, sampler: Any, batch_size: int, seed: int) -> Iterator[dict[str, Any]]:
     """Endless batches in the sampler's order (each ``iter(sampler)`` is one epoch, its last batch
     partial, as a DataLoader with drop_last=False): in memory for numeric datasets, else LeRobot's
@@ -179,6 +194,9 @@ def train(opts: TrainOptions) -> dict[str, Any]:
         ckpt = existing[-1]
         state = load_training_state(ckpt)
         start_step = int(state["step"])
+        trained_stride = int(state.get("options", {}).get("obs_stride", 1))
+        if trained_stride != opts.obs_stride:
+            raise ValueError(f"{out} was trained with --obs-stride {trained_stride}; resume with the same stride")
         import safecontract.sim_server.policies.vqbet_state  # noqa: F401  (a fresh process must know "vqbet_state")
 
         cfg = PreTrainedConfig.from_pretrained(str(ckpt))
@@ -195,7 +213,8 @@ def train(opts: TrainOptions) -> dict[str, Any]:
     policy.train()
 
     dataset = LeRobotDataset(f"local/{Path(opts.dataset).name}", root=opts.dataset,
-                             delta_timestamps=resolve_delta_timestamps(cfg, meta))
+                             delta_timestamps=_strided_deltas(resolve_delta_timestamps(cfg, meta),
+                                                              opts.obs_stride))
     eps = dataset.meta.episodes
     sampler = EpisodeAwareSampler(list(eps["dataset_from_index"]), list(eps["dataset_to_index"]),
                                   drop_n_last_frames=int(getattr(cfg, "drop_n_last_frames", 0) or 0),
@@ -239,10 +258,18 @@ def train(opts: TrainOptions) -> dict[str, Any]:
         _append_jsonl(out / "eval.jsonl", rec)
         return rec
 
-    def on_term(signum: int, frame: Any) -> None:
-        raise _Stop()
+    stopping = False
 
-    old_handler = signal.signal(signal.SIGTERM, on_term)
+    def on_term(signum: int, frame: Any) -> None:
+        # once: a second Ctrl-C / SIGTERM (an impatient user, a supervisor repeating its signal) must
+        # not interrupt the checkpoint the first one is writing
+        nonlocal stopping
+        if not stopping:
+            stopping = True
+            raise _Stop()
+
+    old_term = signal.signal(signal.SIGTERM, on_term)
+    old_int = signal.signal(signal.SIGINT, on_term)
     bar = None
     if opts.progress:
         from tqdm import tqdm
@@ -296,12 +323,16 @@ def train(opts: TrainOptions) -> dict[str, Any]:
                     else:
                         print(msg, file=sys.stderr)
     except (KeyboardInterrupt, _Stop):
+        stopping = True
         if step > start_step and (folder is None or not folder.name.endswith(f"{step:06d}")):
+            print(f"\ninterrupted: writing a checkpoint at step {step} (further signals are ignored)",
+                  file=sys.stderr)
             folder = checkpoint(step)
-            print(f"\ninterrupted: checkpoint at step {step} -> {folder}", file=sys.stderr)
+            print(f"checkpoint at step {step} -> {folder}", file=sys.stderr)
         raise KeyboardInterrupt from None
     finally:
-        signal.signal(signal.SIGTERM, old_handler)
+        signal.signal(signal.SIGTERM, old_term)
+        signal.signal(signal.SIGINT, old_int)
         if bar is not None:
             bar.close()
     return {"step": step, "checkpoint": str(folder) if folder else None, "loss": last_loss,
