@@ -20,8 +20,11 @@ direct, then through the proxy.
 Part 3 (load, issue 14): ``--load-robots`` robots in a closed loop (each sends its next request as
 soon as the previous answer arrived), ``--load-requests`` each, direct, through the bare relay hop
 (bench/proxy_hop.py) and through the proxy:
-throughput (requests/s), latency percentiles and failed robots (0 expected). This is where the
-64-robot load lives; the reliability suite (tests/test_reliability_*.py) keeps to bounded checks.
+throughput (requests/s), latency percentiles and failed robots (0 expected), and the CPU time each
+process spent per request (robots, upstream, relay, proxy; psutil): on a machine where they share a
+few cores, that decides throughput, and the "CPU budget" line says what the 80 % target leaves the proxy.
+This is where the 64-robot load lives; the reliability suite (tests/test_reliability_*.py) keeps to
+bounded checks.
 Part 4 (sizes, issue 13; bench/proxy_hop.py): direct, a bare websockets relay hop and the proxy,
 side by side, at observations of ~3 kB, 600 kB and 2.7 MB (``--per-size`` requests each; 0 = skip).
 Printed: median and p99 per path and the added latency (proxy minus direct), plus the proxy's own
@@ -197,8 +200,57 @@ def paced_latencies(url: str, reqs: list[dict], sessions: int, hz: float, durati
     return [x for r in results for x in r]
 
 
-def closed_loop(url: str, reqs: list[dict], robots: int, per_robot: int) -> dict[str, Any]:
-    """``robots`` clients, each sending ``per_robot`` requests back to back; throughput and latency."""
+def guard_alone(contract: Any, reqs: list[dict], mode: str, sessions: int, chunks: int) -> dict[str, float]:
+    """The guard's own cost per chunk, in this process: ``sessions`` guards of ``contract`` fed
+    round-robin (as the proxy's sessions are), median µs of ``enforce_chunk``, ``to_dict`` and
+    ``observe`` (compiled kernels, warmed first). The floor under the proxy's CPU per request."""
+    from safecontract.proxy import jit
+    from safecontract.proxy.guard import SafetyGuard
+
+    jit.warm_up()
+    guards = [SafetyGuard(contract, mode) for _ in range(sessions)]
+    times: dict[str, list[float]] = {"enforce_us": [], "to_dict_us": [], "observe_us": []}
+    clock = time.perf_counter
+    for k in range(chunks):
+        for i, g in enumerate(guards):
+            chunk = reqs[(i * 7919 + k) % len(reqs)]["chunk"]
+            t0 = clock()
+            _, report = g.enforce_chunk(chunk)
+            t1 = clock()
+            report.to_dict()
+            t2 = clock()
+            g.observe(report)
+            t3 = clock()
+            if k >= 3:  # the first chunks of a guard fill its state
+                times["enforce_us"].append((t1 - t0) * 1e6)
+                times["to_dict_us"].append((t2 - t1) * 1e6)
+                times["observe_us"].append((t3 - t2) * 1e6)
+    out = {name: float(np.median(v)) for name, v in times.items()}
+    out["total_us"] = sum(out.values())
+    out["sessions"] = sessions
+    return out
+
+
+def _cpu_seconds(pids: dict[str, int]) -> dict[str, float] | None:
+    """User + system CPU seconds so far of each process (all its threads), or None without psutil."""
+    try:
+        import psutil
+    except ImportError:
+        return None
+    out = {}
+    for name, pid in pids.items():
+        t = psutil.Process(pid).cpu_times()
+        out[name] = t.user + t.system
+    return out
+
+
+def closed_loop(url: str, reqs: list[dict], robots: int, per_robot: int,
+                cpu_pids: dict[str, int] | None = None) -> dict[str, Any]:
+    """``robots`` clients, each sending ``per_robot`` requests back to back; throughput and latency.
+
+    cpu_pids: {name: pid} of the processes whose CPU time per request (ms) is reported, measured
+    over the timed part (``cpu_ms_per_request``; None when psutil is missing).
+    """
     clients = [_connect(url) for _ in range(robots)]
     times: list[list[float]] = [[] for _ in range(robots)]
     errors: list[BaseException] = []
@@ -223,16 +275,21 @@ def closed_loop(url: str, reqs: list[dict], robots: int, per_robot: int) -> dict
         t.start()
     with contextlib.suppress(threading.BrokenBarrierError):
         barrier.wait()
+    cpu0 = _cpu_seconds(cpu_pids or {})
     t_start = time.perf_counter()
     for t in threads:
         t.join()
     wall = time.perf_counter() - t_start
+    cpu1 = _cpu_seconds(cpu_pids or {})
     for c in clients:
         with contextlib.suppress(Exception):
             c._ws.close()
     flat = [x for r in times for x in r]
+    cpu = None
+    if cpu0 is not None and cpu1 is not None and flat:
+        cpu = {name: (cpu1[name] - cpu0[name]) / len(flat) * 1e3 for name in cpu0}
     return {"robots": robots, "requests_per_robot": per_robot, "failed_robots": len(errors),
-            "throughput_rps": len(flat) / wall if wall > 0 else 0.0, "wall_s": wall,
+            "throughput_rps": len(flat) / wall if wall > 0 else 0.0, "wall_s": wall, "cpu_ms_per_request": cpu,
             **(_stats(flat) if flat else {"n": 0}),
             "first_error": repr(errors[0]) if errors else None}
 
@@ -283,9 +340,12 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             by_size = measure_sizes(urls, reqs, _connect, per_size=min(args.per_size, len(reqs) - 20))
         load = None
         if args.load_robots > 0:
-            load = {"direct": closed_loop(direct_url, reqs, args.load_robots, args.load_requests),
-                    "relay": closed_loop(f"ws://127.0.0.1:{relay_port}", reqs, args.load_robots, args.load_requests),
-                    "proxy": closed_loop(proxy_url, reqs, args.load_robots, args.load_requests)}
+            guard = guard_alone(contract, reqs, args.mode, args.load_robots, 60)
+            pids = {"robots": os.getpid(), "upstream": echo.pid, "relay": relay.pid, "proxy": proxy.proc.pid}
+            n, k = args.load_robots, args.load_requests
+            load = {"direct": closed_loop(direct_url, reqs, n, k, pids),
+                    "relay": closed_loop(f"ws://127.0.0.1:{relay_port}", reqs, n, k, pids),
+                    "proxy": closed_loop(proxy_url, reqs, n, k, pids), "guard_alone": guard}
         return {
             "chunk": [H, D],
             "contract": {"conformal": contract.soft is not None and contract.soft.scorer is not None, "mode": args.mode,
@@ -348,6 +408,7 @@ def _print(res: dict[str, Any]) -> None:
         if d["n"] and p["n"]:
             print(f"  proxy throughput {100 * p['throughput_rps'] / d['throughput_rps']:.0f} % of direct, "
                   f"p99 {p['p99_ms'] / d['p99_ms']:.2f} x direct")
+        _print_cpu(load, res["cpus"])
     if res.get("by_size"):
         from safecontract.bench.proxy_hop import print_rows
 
@@ -355,6 +416,43 @@ def _print(res: dict[str, Any]) -> None:
     from safecontract.bench.proxy_hop import print_done_when
 
     print_done_when(res)
+
+
+def cpu_budget_ms(load: dict[str, Any], cpus: int, share: float = 0.8) -> float | None:
+    """CPU ms per request the proxy may spend for ``share`` of direct throughput on ``cpus`` cores
+    shared with the robots and the upstream: cpus / (share x direct req/s), less what the robots and
+    the upstream spent per request in the direct run. None without CPU figures."""
+    d = load["direct"]
+    cpu = d.get("cpu_ms_per_request")
+    if not cpu or not d["throughput_rps"]:
+        return None
+    return cpus * 1e3 / (share * d["throughput_rps"]) - cpu["robots"] - cpu["upstream"]
+
+
+def _print_cpu(load: dict[str, Any], cpus: int) -> None:
+    if not all(load[k].get("cpu_ms_per_request") for k in ("direct", "relay", "proxy")):
+        return
+    print("  CPU time per request (ms, all threads of each process; cores busy = CPU s / wall s):")
+    for name in ("direct", "relay", "proxy"):
+        x = load[name]
+        cpu = x["cpu_ms_per_request"]
+        shown = {"robots": cpu["robots"], "upstream": cpu["upstream"]}
+        if name != "direct":
+            shown[name] = cpu[name]
+        cores = sum(shown.values()) * 1e-3 * x["throughput_rps"]
+        print(f"    {name:<7} " + "  ".join(f"{k} {v:6.3f}" for k, v in shown.items())
+              + f"   cores busy {cores:4.2f} of {cpus}")
+    g = load.get("guard_alone")
+    if g:
+        print(f"  the guard alone, in this process ({g['sessions']} guards round-robin, medians): enforce "
+              f"{g['enforce_us']:.1f} + report {g['to_dict_us']:.1f} + observe {g['observe_us']:.1f} "
+              f"= {g['total_us'] / 1e3:.3f} ms per chunk")
+    budget = cpu_budget_ms(load, cpus)
+    if budget is not None:
+        floor = load["relay"]["cpu_ms_per_request"]["relay"] + (g["total_us"] / 1e3 if g else 0.0)
+        print(f"  CPU budget: 80 % of direct leaves the proxy {budget:.3f} ms per request on {cpus} cores; "
+              f"the bare relay hop spends {load['relay']['cpu_ms_per_request']['relay']:.3f}, relay + guard alone "
+              f"{floor:.3f}, the proxy {load['proxy']['cpu_ms_per_request']['proxy']:.3f}")
 
 
 def main(argv: list[str] | None = None) -> int:
