@@ -31,8 +31,6 @@ openpi behaviour: a robot that arrives before its policy server is accepted and 
 /healthz answers OK to any method (liveness, like openpi); GET /readyz is 200 only while the upstream
 answers its /healthz. proxy_timing: upstream_ms, guard_ms, total_ms and added_ms (received ->
 response built), prev_total_ms / prev_added_ms (the previous request, encode and send included).
-The proxy runs on uvloop's event loop (it adds less latency per request than asyncio's); the environment
-variable SAFECONTRACT_EVENT_LOOP=asyncio selects asyncio's.
 
 Security: binds 127.0.0.1 by default. POST/PUT/DELETE need 'Authorization: Bearer TOKEN' (or
 'Api-Key TOKEN'); the token comes from --token or, better (not visible in ps), the environment

@@ -666,24 +666,3 @@ def test_large_frames_are_read_in_pieces_and_forwarded_verbatim(upstream, tmp_pa
                 answer = msgpack_numpy.unpackb(ws.recv(timeout=20))
                 assert "fault" not in answer["safety"] and answer["actions"].shape == (H, D)
                 assert upstream.raw_requests[-1] == frame
-
-
-def test_the_proxy_loop_is_uvloop_unless_asyncio_is_asked_for(monkeypatch) -> None:
-    import asyncio
-
-    import uvloop
-
-    from safecontract.proxy.service.server import new_event_loop
-
-    monkeypatch.delenv("SAFECONTRACT_EVENT_LOOP", raising=False)
-    loop = new_event_loop()
-    try:
-        assert isinstance(loop, uvloop.Loop)
-    finally:
-        loop.close()
-    monkeypatch.setenv("SAFECONTRACT_EVENT_LOOP", "asyncio")
-    loop = new_event_loop()
-    try:
-        assert isinstance(loop, asyncio.BaseEventLoop) and not isinstance(loop, uvloop.Loop)
-    finally:
-        loop.close()

@@ -67,24 +67,6 @@ def _uvicorn_config(app: Any, config: ProxyConfig, *, log_config: Any, access_lo
     )
 
 
-def new_event_loop() -> asyncio.AbstractEventLoop:
-    """The proxy's event loop: uvloop's when it is installed (it is in the lock), as uvicorn's own
-    ``loop="auto"`` chooses; asyncio's otherwise, or when ``SAFECONTRACT_EVENT_LOOP=asyncio``.
-
-    Why: every robot request is two WebSocket round trips of socket reads, writes and timers in
-    this loop, and libuv's transports and timers are cheaper than asyncio's selector ones (issue 13:
-    ~20 % less added latency per ~3 kB request here, ~2 % less CPU per request under load).
-    """
-    if os.environ.get("SAFECONTRACT_EVENT_LOOP", "auto") != "asyncio":
-        try:
-            import uvloop
-        except ImportError:
-            pass
-        else:
-            return uvloop.new_event_loop()
-    return asyncio.new_event_loop()
-
-
 def serve(config: ProxyConfig, *, ready_stream: IO[str] | None = None, plugins: Sequence[Any] = ()) -> None:
     """Run the proxy in the foreground until interrupted. Prints one ready line when serving."""
     from safecontract.proxy.service.app import create_app
@@ -111,7 +93,7 @@ def serve(config: ProxyConfig, *, ready_stream: IO[str] | None = None, plugins: 
             task.cancel()
 
     try:
-        asyncio.run(main(), loop_factory=new_event_loop)
+        asyncio.run(main())
     finally:
         sock.close()
 
@@ -147,7 +129,7 @@ class ProxyServer:
     def start(self, timeout: float = 15.0) -> ProxyServer:
         def run() -> None:
             try:
-                asyncio.run(self._server.serve(sockets=[self._sock]), loop_factory=new_event_loop)
+                asyncio.run(self._server.serve(sockets=[self._sock]))
             except BaseException as exc:  # noqa: BLE001  (surfaced by start()/stop())
                 self._error = exc
 

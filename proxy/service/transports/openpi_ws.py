@@ -1,12 +1,11 @@
 """The openpi WebSocket transport: robots connect exactly as to openpi's ``WebsocketPolicyServer``.
 
 The robot side runs on the ``websockets`` asyncio implementation, the library openpi itself serves
-with (on uvloop's event loop: ``server.new_event_loop``), on the same port as the REST API: uvicorn
-parses the HTTP request and, at a WebSocket upgrade, hands the socket to
-``OpenpiWebsocketTransport.uvicorn_protocol`` (uvicorn's ``ws=`` protocol class, see server.py),
-which returns a websockets ``ServerConnection``. From there on the handshake, framing
-(C-accelerated masking), pings and the close handshake are websockets' own: no ASGI message dicts,
-no Starlette per message.
+with, on the same port as the REST API: uvicorn parses the HTTP request and, at a WebSocket upgrade,
+hands the socket to ``OpenpiWebsocketTransport.uvicorn_protocol`` (uvicorn's ``ws=`` protocol
+class, see server.py), which returns a websockets ``ServerConnection``. From there on the
+handshake, framing (C-accelerated masking), pings and the close handshake are websockets' own: no
+ASGI message dicts, no Starlette per message.
 
 Per robot connection:
 
