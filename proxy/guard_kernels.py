@@ -5,10 +5,17 @@ statistics into the kernel's arrays once, and per chunk moves the statistics' st
 numpy objects: ``EpisodeAlarm``, the two integer CUSUMs, the guard's tail) in and out, so the
 numpy path and the compiled one can alternate between chunks. It gives what the numpy path gives:
 the position p-values, ``SoftTier.exceedances`` and ``GuardDetectors.update``'s alarm.
+
+The packed arrays are the same for every guard of one contract and the kernel only reads them, so
+guards share one copy (``shared_tables``): a proxy's sessions then keep one contract's calibration
+tables (~0.2 MB for 16,000 calibration frames) in the CPU caches instead of evicting each other's.
 """
 
 from __future__ import annotations
 
+import hashlib
+import threading
+import weakref
 from typing import Any
 
 import numpy as np
@@ -17,7 +24,7 @@ from safecontract.proxy import jit
 from safecontract.proxy.conformal import ConformalScorer
 from safecontract.proxy.guard_alarms import GuardDetectors
 
-__all__ = ["CompiledObserver", "compiled_observer"]
+__all__ = ["CompiledObserver", "ObserverTables", "compiled_observer", "shared_tables"]
 
 _SOFT_KINDS = ("bounds", "velocity", "acceleration")
 _KIND_BIT = {"episode_cusum": 1, "bernoulli_llr_cusum": 2, "paper_cusum": 4}
@@ -45,6 +52,46 @@ def compiled_observer(guard: Any) -> CompiledObserver | None:
     return guard._observer or None
 
 
+class ObserverTables:
+    """The read-only kernel arguments of one contract (see ``alarm_jit`` for the layout): ``vecs``
+    (12, D) float64, ``pf`` float64, ``pi`` int64, ``cal`` float64, ``tab`` float64, ``buckets`` int64."""
+
+    __slots__ = ("__weakref__", "buckets", "cal", "pf", "pi", "tab", "vecs")
+
+    def __init__(self, vecs: np.ndarray, pf: np.ndarray, pi: np.ndarray, cal: np.ndarray, tab: np.ndarray,
+                 buckets: np.ndarray) -> None:
+        self.vecs, self.pf, self.pi, self.cal, self.tab, self.buckets = vecs, pf, pi, cal, tab, buckets
+
+    def arrays(self) -> tuple[np.ndarray, ...]:
+        return self.vecs, self.pf, self.pi, self.cal, self.tab, self.buckets
+
+    def same_as(self, other: ObserverTables) -> bool:
+        """Bit for bit the same arrays (dtype, shape and bytes)."""
+        return all(a.dtype == b.dtype and a.shape == b.shape and a.tobytes() == b.tobytes()
+                   for a, b in zip(self.arrays(), other.arrays(), strict=True))
+
+
+# Held while some guard uses them: a contract replaced by a new version frees its tables.
+_TABLES: weakref.WeakValueDictionary[bytes, ObserverTables] = weakref.WeakValueDictionary()
+_TABLES_LOCK = threading.Lock()
+
+
+def shared_tables(tables: ObserverTables) -> ObserverTables:
+    """``tables``, or the equal tables another live guard already uses (compared bit for bit)."""
+    h = hashlib.blake2b(digest_size=20)
+    for a in tables.arrays():
+        h.update(f"{a.dtype.str}{a.shape}".encode())
+        h.update(a.tobytes())
+    key = h.digest()
+    with _TABLES_LOCK:
+        held = _TABLES.get(key)
+        if held is not None and held.same_as(tables):
+            return held
+        if held is None:
+            _TABLES[key] = tables
+        return tables
+
+
 def _buckets(cal: np.ndarray) -> tuple[int, float, np.ndarray]:
     """(count B, step, table) with table[b] = #{cal < b·step} for b = 0..B (``alarm_jit._rank``)."""
     n_b = max(16, cal.size // 4)  # ~4 scores per bucket: a short search, and a table that stays in cache
@@ -54,7 +101,8 @@ def _buckets(cal: np.ndarray) -> tuple[int, float, np.ndarray]:
 
 
 class CompiledObserver:
-    """One guard's packed kernel arguments (see ``alarm_jit`` for the layout)."""
+    """One guard's compiled observe step: its contract's read-only ``tables`` (shared with the other
+    guards of that contract) and this guard's own scratch arrays."""
 
     def __init__(self, kernels: Any, scorer: ConformalScorer | None, soft: Any, detectors: GuardDetectors,
                  dim: int) -> None:
@@ -105,11 +153,12 @@ class CompiledObserver:
             tab.append(table)
             off += sc.cal_scores.size
             t_off += table.size
-        self.pi = np.array(pi + bucket_pi, dtype=np.int64)
-        self.pf = np.concatenate((self.pf, bucket_pf))
-        self.buckets = np.concatenate(buckets) if buckets else np.zeros(1, dtype=np.int64)
-        self.cal = np.ascontiguousarray(np.concatenate(cal) if cal else np.zeros(1), dtype=np.float64)
-        self.tab = np.ascontiguousarray(np.concatenate(tab), dtype=np.float64)
+        self.tables = shared_tables(ObserverTables(
+            self.vecs, np.concatenate((self.pf, bucket_pf)), np.array(pi + bucket_pi, dtype=np.int64),
+            np.ascontiguousarray(np.concatenate(cal) if cal else np.zeros(1), dtype=np.float64),
+            np.ascontiguousarray(np.concatenate(tab), dtype=np.float64),
+            np.concatenate(buckets) if buckets else np.zeros(1, dtype=np.int64)))
+        self.vecs, self.pf, self.pi, self.cal, self.tab, self.buckets = self.tables.arrays()
         self.has_scorer = scorer is not None
         self.has_soft = soft is not None
         self._bit = _KIND_BIT[detectors.kind]

@@ -294,6 +294,35 @@ def test_compiled_p_values_equal_the_scorer_with_ties_and_subsampled_scores(cont
     assert rb.p_values == scorer.p_values(acts).tolist()
 
 
+def test_guards_of_one_contract_share_its_tables_and_still_observe_on_their_own(contract) -> None:
+    # A proxy holds a guard per robot session: one copy of the contract's calibration tables serves
+    # them all (the kernel only reads them), loaded from the same file or not, while each guard's
+    # statistics stay its own; tables of another contract are never mixed in; unused ones are freed.
+    import gc
+    import weakref
+
+    from safecontract.proxy.contract import Contract
+    from safecontract.proxy.guard_kernels import compiled_observer
+
+    same = Contract.from_dict(json.loads(json.dumps(contract.to_dict())))   # equal, another object
+    other = calibrate_contract(_demos(seed=9), name="other")[0]
+    demo_a, demo_b = _demos(seed=2)[0], _demos(seed=3)[0] + 0.05
+    shared = [SafetyGuard(c, "clip", backend="numba") for c in (contract, same, other)]
+    alone = [SafetyGuard(c, "clip", backend="numpy") for c in (contract, same, other)]
+    for i in range(10):   # interleaved, as a proxy's sessions are
+        for g_fast, g_ref, demo in zip(shared, alone, (demo_a, demo_b, demo_a), strict=True):
+            ch = demo[12 * i:12 * i + 12]
+            _same_reports(g_ref.step(ch)[1], g_fast.step(ch)[1])
+    obs = [compiled_observer(g) for g in shared]
+    assert obs[0].tables is obs[1].tables and obs[0].cal is obs[1].cal
+    assert obs[2].tables is not obs[0].tables
+    assert obs[0].detectors is not obs[1].detectors   # the statistics are per guard
+    held = weakref.ref(obs[2].tables)
+    del obs, shared, g_fast   # (the loop variable holds the last guard)
+    gc.collect()
+    assert held() is None
+
+
 # ------------------------------------------------------------------------------------------- compilation
 def test_kernels_compile_for_one_signature_only(contract) -> None:
     # Inputs of every kind go through the same signatures: no compile ever happens on the hot path.
