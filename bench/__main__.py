@@ -1,7 +1,8 @@
 """`python -m safecontract.bench NAME [ARGS...]` (or `./dev bench NAME [ARGS...]`): run a benchmark.
 
 NAME: guard (the guard core), proxy (relay overhead), dashboard (Rerun sink on/off),
-pusht_expert, aloha_expert, or all (guard + proxy + dashboard with their defaults).
+pusht_expert, pusht_shifts (the expert in shifted worlds), aloha_expert, or all (guard + proxy +
+dashboard with their defaults).
 ARGS go to the benchmark (try `NAME --help`). Every benchmark prints a table of medians.
 """
 
@@ -10,7 +11,7 @@ from __future__ import annotations
 import importlib
 import sys
 
-SUITES = ("guard", "proxy", "dashboard", "pusht_expert", "aloha_expert")
+SUITES = ("guard", "proxy", "dashboard", "pusht_expert", "pusht_shifts", "aloha_expert")
 
 
 def main(argv: list[str]) -> int:

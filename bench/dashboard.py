@@ -39,7 +39,7 @@ from typing import Any
 
 import numpy as np
 
-from safecontract.proxy.modes import MODES
+from safecontract.proxy.enforcement.modes import mode_names
 
 H, D = 50, 14  # ALOHA-sized chunks (openpi's usual horizon)
 
@@ -56,7 +56,7 @@ def _proxy_child(upstream: str, contract_path: str, db: str, mode: str, exec_ste
     import logging
 
     logging.basicConfig(level=logging.WARNING)
-    from safecontract.proxy.contract import Contract
+    from safecontract.proxy.contract.model import Contract
     from safecontract.proxy.service.config import ProxyConfig
     from safecontract.proxy.service.server import ProxyServer
 
@@ -103,7 +103,7 @@ def _rel(on: dict[str, float], off: dict[str, float], key: str) -> float:
 
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
-    from safecontract.proxy.calibrate import calibrate
+    from safecontract.proxy.contract.calibrate import calibrate
 
     ctx = mp.get_context("spawn")
     q = ctx.Queue()
@@ -209,7 +209,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--duration", type=float, default=10.0, help="seconds per proxy (paced part)")
     p.add_argument("--rounds", type=int, default=4, help="alternating off/on rounds the paced duration is split into")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--mode", choices=MODES, default="clip")
+    p.add_argument("--mode", choices=mode_names(), default="clip")
     p.add_argument("--exec-steps", type=int, default=None, help="proxy --exec-steps (default: all 50)")
     p.add_argument("--outputs", nargs="+", choices=["web", "save"], default=["web", "save"],
                    help="sink outputs when on")

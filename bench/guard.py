@@ -2,7 +2,7 @@
 
     python -m safecontract.bench guard [--quick]
 
-The issue-15 workload: random-walk demonstrations (50 episodes of cumsum(N(0, 0.01)), 400 x 14),
+The step workload: random-walk demonstrations (50 episodes of cumsum(N(0, 0.01)), 400 x 14),
 ``SafetyGuard.from_demos(demos)`` with defaults, and chunks (50, 14) that follow a demonstration
 (chunk i of an episode = steps 50i..50i+49 of it), with N(0, 0.02) noise added (``violating``: the
 noise breaks the hard velocity / acceleration limits many times per chunk) or without (``clean``).
@@ -30,7 +30,7 @@ from safecontract.bench._timing import fmt_us, print_table, time_calls
 
 
 def walk_demos(n_episodes: int = 50, length: int = 400, dim: int = 14, seed: int = 0) -> list[np.ndarray]:
-    """The issue-15 demonstrations: cumsum(N(0, 0.01)), (length, dim) each."""
+    """The step workload's demonstrations: cumsum(N(0, 0.01)), (length, dim) each."""
     rng = np.random.default_rng(seed)
     return [np.cumsum(rng.normal(0, 0.01, size=(length, dim)), axis=0) for _ in range(n_episodes)]
 
@@ -83,7 +83,7 @@ def _make_guard(demos: list[np.ndarray], backend: str):
 
     try:
         return SafetyGuard.from_demos(demos, backend=backend)
-    except TypeError:  # a guard without backends (before issue 15): the numpy path
+    except TypeError:  # a guard without backends (an older tree): the numpy path
         return SafetyGuard.from_demos(demos) if backend == "numpy" else None
 
 
@@ -108,7 +108,7 @@ def _interleaved(episodes: list[list[np.ndarray]], subjects: dict[str, tuple[Cal
     return {k: np.asarray(v[:n_calls]) for k, v in times.items()}
 
 
-def bench_issue15(n_calls: int, backends: tuple[str, ...]) -> tuple[list[list[str]], dict]:
+def bench_step(n_calls: int, backends: tuple[str, ...]) -> tuple[list[list[str]], dict]:
     """Rows of the per-step loop vs SafetyGuard (step, enforce_chunk, observe) on both workloads."""
     demos = walk_demos()
     rows: list[list[str]] = []
@@ -130,14 +130,13 @@ def bench_issue15(n_calls: int, backends: tuple[str, ...]) -> tuple[list[list[st
         for b, g in enforcers.items():
             def enforce_only(c: np.ndarray, g=g) -> None:
                 g.enforce_chunk(c)
-                g._pending = None  # observe runs after the send; here it is dropped
+                g._unobserved = None  # observe runs after the send; here it is dropped
             subjects_e[f"enforce_chunk [{b}]"] = (g.reset, enforce_only)
             splitter = steppers[b]
 
             def split(c: np.ndarray, g=splitter, out=reports[b]) -> None:
                 _, r = g.enforce_chunk(c)
-                g.observe(r)
-                out.append(r)
+                out.append(g.observe(r))
             subjects_e[f"observe [{b}]"] = (splitter.reset, split)
         _interleaved(episodes[:1], subjects_e, 8)
         for rs in reports.values():
@@ -191,7 +190,7 @@ def first_call_rows() -> list[list[str]]:
 def main(argv: list[str]) -> int:
     ap = argparse.ArgumentParser(prog="python -m safecontract.bench guard", description=__doc__)
     ap.add_argument("--quick", action="store_true", help="fewer repetitions")
-    ap.add_argument("--only-step", action="store_true", help="only the issue-15 step table")
+    ap.add_argument("--only-step", action="store_true", help="only the step table")
     ap.add_argument("--calls", type=int, default=None, metavar="N",
                     help="timed chunks per subject and workload (default 1000, 200 with --quick); more calls "
                          "spread the medians over a longer stretch of a machine whose speed drifts")
@@ -206,18 +205,20 @@ def main(argv: list[str]) -> int:
         backends: tuple[str, ...] = ("numpy", "numba") if jit.available() else ("numpy",)
     except ImportError:
         backends = ("numpy",)
-    rows, _ = bench_issue15(n, backends)
+    rows, _ = bench_step(n, backends)
     if not args.only_step:
         rows += first_call_rows() if len(backends) > 1 else []
     print_table(
-        f"SafetyGuard on (50, 14) chunks, issue-15 workloads ({platform.processor() or platform.machine()}, "
+        f"SafetyGuard on (50, 14) chunks, step workloads ({platform.processor() or platform.machine()}, "
         f"numpy {np.__version__})",
         ["workload", "case", "median", "p99", "vs loop", "n"], rows)
     if args.only_step:
         return 0
 
-    from safecontract.proxy.calibrate import calibrate  # the function (the package attribute may be the module)
-    from safecontract.proxy.select import select_monitors
+    from safecontract.proxy.contract.calibrate import (
+        calibrate,  # the function (the package attribute may be the module)
+    )
+    from safecontract.proxy.selection.ranking import select_monitors
 
     other = []
     demos = walk_demos(seed=3)  # 20,000 frames of 14-D demos

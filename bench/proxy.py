@@ -17,7 +17,7 @@ Part 1 (sequential): ``--requests`` requests per path after ``--warmup``, in alt
 (direct, proxy, direct, ...) so that drift of the machine affects both paths alike.
 Part 2 (concurrent): ``--sessions`` robots, each paced at ``--hz`` for ``--duration`` s, first
 direct, then through the proxy.
-Part 3 (load, issue 14): ``--load-robots`` robots in a closed loop (each sends its next request as
+Part 3 (load): ``--load-robots`` robots in a closed loop (each sends its next request as
 soon as the previous answer arrived), ``--load-requests`` each, direct, through the bare relay hop
 (bench/proxy_hop.py) and through the proxy:
 throughput (requests/s), latency percentiles and failed robots (0 expected), and the CPU time each
@@ -25,10 +25,10 @@ process spent per request (robots, upstream, relay, proxy; psutil): on a machine
 few cores, that decides throughput, and the "CPU budget" line says what the 80 % target leaves the proxy.
 This is where the 64-robot load lives; the reliability suite (tests/test_reliability_*.py) keeps to
 bounded checks.
-Part 4 (sizes, issue 13; bench/proxy_hop.py): direct, a bare websockets relay hop and the proxy,
+Part 4 (sizes; bench/proxy_hop.py): direct, a bare websockets relay hop and the proxy,
 side by side, at observations of ~3 kB, 600 kB and 2.7 MB (``--per-size`` requests each; 0 = skip).
 Printed: median and p99 per path and the added latency (proxy minus direct), plus the proxy's own
-in-process time per chunk from ``proxy_timing`` (total_ms - upstream_ms), and issue 13's "Done
+in-process time per chunk from ``proxy_timing`` (total_ms - upstream_ms), and the proxy targets' "Done
 when" ratios of this run (proxy/relay added per size; proxy throughput % of direct; p99 x direct).
 """
 
@@ -49,7 +49,7 @@ from typing import Any
 
 import numpy as np
 
-from safecontract.proxy.modes import MODES
+from safecontract.proxy.enforcement.modes import mode_names
 
 H, D = 50, 14
 
@@ -295,7 +295,7 @@ def closed_loop(url: str, reqs: list[dict], robots: int, per_robot: int,
 
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
-    from safecontract.proxy.calibrate import calibrate
+    from safecontract.proxy.contract.calibrate import calibrate
     from safecontract.proxy.service.server import ProxyProcess
 
     ctx = mp.get_context("spawn")
@@ -468,7 +468,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--per-size", type=int, default=300,
                    help="requests per path and observation size, direct / relay hop / proxy (0 = skip)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--mode", choices=MODES, default="clip")
+    p.add_argument("--mode", choices=mode_names(), default="clip")
     p.add_argument("--exec-steps", type=int, default=None, help="proxy --exec-steps (default: all 50)")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     args = p.parse_args(argv)

@@ -1,9 +1,9 @@
-"""The floor of a Python proxy, and round trips by observation size (issue 13), for bench/proxy.py.
+"""The floor of a Python proxy, and round trips by observation size, for bench/proxy.py.
 
 - ``relay_server``: a child process that is a *bare* ``websockets`` asyncio relay hop: per robot
   connection it opens one upstream connection and forwards every frame verbatim both ways (metadata
   included), with no decode, guard or events. What the proxy adds beyond this is the proxy's own cost.
-- ``print_done_when``: issue 13's targets from one run of bench/proxy.py (per-size ratios, load).
+- ``print_done_when``: the proxy targets from one run of bench/proxy.py (per-size ratios, load).
 - ``by_size``: sequential round trips of openpi-client robots, direct / bare relay / proxy, in
   alternating blocks, with observations of ~1 kB (state + the chunk the echo server returns), and
   with a uint8 camera image added to reach ~600 kB and ~2.7 MB.
@@ -101,7 +101,7 @@ def print_rows(rows: list[dict[str, Any]]) -> None:
 
 
 def print_done_when(res: dict[str, Any]) -> None:
-    """Issue 13's targets, from this run: proxy/relay added <= 1.5x per size; >= 80 % of direct
+    """The proxy targets, from this run: proxy/relay added <= 1.5x per size; >= 80 % of direct
     throughput and p99 <= 2x direct under the closed-loop load."""
     parts = []
     if res.get("by_size"):
@@ -117,6 +117,6 @@ def print_done_when(res: dict[str, Any]) -> None:
                      f"{relay}) [{'met' if share >= 0.8 else 'NOT met'}], p99 {p99x:.2f}x direct (target <= 2x) "
                      f"[{'met' if p99x <= 2 else 'NOT met'}]")
     if parts:
-        print("Done when (issue 13), this run:")
+        print("Proxy targets, this run:")
         print("\n".join(parts))
 

@@ -272,6 +272,11 @@ def run_episode(task: SimTask, url: str, index: int, seed: int, *, exec_steps: i
             except Exception:  # noqa: BLE001 - already closed / broken
                 pass
     record["wall_s"] = round(time.perf_counter() - t0, 4)
+    # The world the robot ran in (clients/shifts.py): None in distribution; the policy never hears of it.
+    shift = getattr(task, "shift", None)
+    record["shift"] = None if shift is None else str(shift)
+    if getattr(task, "shift_events", None):
+        record["shift_events"] = json_safe(task.shift_events)  # type: ignore[union-attr]
     record["safety"] = tally.to_dict() if saw_safety else None
     if record["safety"] is not None:
         # Steps the robot executed that differ from what the policy asked (enforcement or a hold):

@@ -17,6 +17,10 @@ observations that start a chunk. ~2 ms per frame, so it is rendered only when as
 
 Actions: (2,) absolute agent target in px, clipped to [0, 512] (the env's action box).
 Success: coverage > 0.95 (the env terminates then). Episodes are capped at 300 steps.
+
+Shifted worlds (``shift=``, ``clients/shifts.py``): the env is built, reset, stepped and observed
+under one ``Shift`` (block_scale, damping, cog, push, obs_noise, obs_delay); ``shift_events`` lists
+what happened in the episode (the push). The policy and the proxy see only the observations.
 """
 
 from __future__ import annotations
@@ -28,6 +32,8 @@ from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
+
+from safecontract.clients.shifts import Shift, ShiftedWorld, as_shift
 
 MAX_STEPS = 300
 SUCCESS_THRESHOLD = 0.95
@@ -43,7 +49,8 @@ class PushTTask:
     camera_key = CAMERA_KEY
 
     def __init__(self, obs_keys: Sequence[str] | None = None, *, privileged: bool = True,
-                 max_steps: int = MAX_STEPS, camera_size: tuple[int, int] = (160, 160)) -> None:
+                 max_steps: int = MAX_STEPS, camera_size: tuple[int, int] = (160, 160),
+                 shift: Shift | str | None = None) -> None:
         os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")  # pygame's import banner
         import gymnasium as gym
 
@@ -52,6 +59,8 @@ class PushTTask:
         self.privileged = bool(privileged)
         self.max_steps = int(max_steps)
         obs_type = "pixels_agent_pos" if self.pixels else "environment_state_agent_pos"
+        self.shift = as_shift(shift)
+        self._world = ShiftedWorld(self.shift)
         with warnings.catch_warnings():
             # pygame (imported lazily by gym.make through gym_pusht.envs) warns about pkg_resources.
             warnings.filterwarnings("ignore", message="pkg_resources is deprecated", category=UserWarning)
@@ -59,7 +68,8 @@ class PushTTask:
 
             h, w = (int(v) for v in camera_size)
             self.env = gym.make("gym_pusht/PushT-v0", obs_type=obs_type, max_episode_steps=self.max_steps,
-                                visualization_height=h, visualization_width=w)
+                                visualization_height=h, visualization_width=w, **self._world.env_kwargs())
+        self._world.on_make(self.env.unwrapped)
         self.reset_count = 0  # env resets done through this task (tests check one per episode)
         self._steps = 0
         self._max_coverage = 0.0
@@ -83,10 +93,16 @@ class PushTTask:
     def reset(self, seed: int) -> dict[str, Any]:
         """One ``env.reset(seed=seed)``: the same seed gives the same initial state."""
         obs, _ = self.env.reset(seed=int(seed))
+        self._world.on_reset(int(seed))
         self.reset_count += 1
         self._steps = 0
         self._max_coverage = 0.0
-        return self._wire(obs)
+        return self._world.observe(self._wire(obs))
+
+    @property
+    def shift_events(self) -> list[dict[str, Any]]:
+        """What the shift did this episode, e.g. ``[{"kind": "push", "step": 42, "velocity": [vx, vy]}]``."""
+        return list(self._world.events)
 
     def step(self, action: np.ndarray) -> tuple[dict[str, Any], bool, dict[str, Any]]:
         """Apply a (2,) target (px); info has success, coverage, max_coverage, steps."""
@@ -96,13 +112,15 @@ class PushTTask:
         if not np.all(np.isfinite(a)):
             raise ValueError("PushT action is not finite")
         a = np.clip(a, 0.0, 512.0)
+        self._world.before_step(self.env.unwrapped, self._steps)
         obs, _reward, terminated, truncated, info = self.env.step(a)
+        self._world.after_step(self.env.unwrapped, self._steps)
         self._steps += 1
         coverage = float(info["coverage"])
         self._max_coverage = max(self._max_coverage, coverage)
         success = bool(coverage > SUCCESS_THRESHOLD)
         done = bool(terminated or truncated or success or self._steps >= self.max_steps)
-        return self._wire(obs), done, {
+        return self._world.observe(self._wire(obs)), done, {
             "success": success,
             "coverage": coverage,
             "max_coverage": self._max_coverage,

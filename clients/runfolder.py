@@ -92,6 +92,26 @@ def format_summary(summary: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def select_episode(arrays: dict[str, np.ndarray], success: bool, *, actions: str = "raw_actions",
+                   prefix: int | None = None) -> dict[str, Any] | None:
+    """One episode of a `POST /v1/monitors/select` body from its npz arrays (None when it has no step).
+
+    With ``chunk_start`` (T,) the steps go as chunk records: ``chunks`` = the executed steps of each
+    chunk, without ``executed`` (a robot records no chunk's unexecuted tail); else as ``actions``.
+    actions: "raw_actions" (what the policy asked for) or "executed_actions"; prefix: the first steps only.
+    """
+    acts = np.asarray(arrays[actions], dtype=np.float64)
+    if prefix is not None:
+        acts = acts[:prefix]
+    if acts.ndim != 2 or acts.shape[0] == 0:
+        return None
+    starts = np.asarray(arrays.get("chunk_start", np.zeros(0, dtype=bool)), dtype=bool)[:acts.shape[0]]
+    if starts.shape != (acts.shape[0],) or not starts[0]:
+        return {"success": bool(success), "actions": acts.tolist()}
+    cuts = np.flatnonzero(starts)[1:]
+    return {"success": bool(success), "chunks": [c.tolist() for c in np.split(acts, cuts)]}
+
+
 def select_body_from_run(
     run_dir: str | Path,
     *,
@@ -100,7 +120,7 @@ def select_body_from_run(
     seed: int = 0,
     config: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
-    """The `POST /v1/monitors/select` body for every finished episode of a run folder.
+    """The `POST /v1/monitors/select` body for every finished episode of a run folder (``select_episode``).
 
     actions: which recorded stream the monitors see: "raw_actions" (what the policy asked for, as in
     the paper's monitor runs) or "executed_actions". Episodes that ended with an `error` are left out.
@@ -114,11 +134,9 @@ def select_body_from_run(
         rec = index[i]
         if rec.get("error"):
             continue
-        arrays = load_episode(run_dir, i)
-        acts = np.asarray(arrays[actions], dtype=np.float64)
-        if acts.ndim != 2 or acts.shape[0] == 0:
-            continue
-        episodes.append({"success": bool(rec["success"]), "actions": acts.tolist()})
+        episode = select_episode(load_episode(run_dir, i), bool(rec["success"]), actions=actions)
+        if episode is not None:
+            episodes.append(episode)
     if not episodes:
         raise ValueError(f"{run_dir}: no finished episodes to analyse")
     body: dict[str, Any] = {"episodes": episodes, "bootstrap": {"resamples": resamples, "seed": seed}}

@@ -70,6 +70,18 @@ class RunConfig:
         if self.workers < 1:
             raise ValueError(f"--workers must be >= 1, got {self.workers}")
         normalize_ws_url(self.server)
+        if self.task_kwargs.get("shift"):
+            from safecontract.clients.shifts import as_shift, check_task
+
+            check_task(self.task, [as_shift(self.task_kwargs["shift"])])  # parses it too: bad text fails here
+
+    @property
+    def shift(self) -> str | None:
+        """The canonical text of the world's shift (``task_kwargs["shift"]``), None in distribution."""
+        from safecontract.clients.shifts import as_shift
+
+        s = as_shift(self.task_kwargs.get("shift") or None)
+        return None if s is None else str(s)
 
 
 def normalize_ws_url(url: str) -> str:
@@ -125,6 +137,17 @@ def _worker_episode(cfg: RunConfig, index: int) -> dict[str, Any]:
     return rec
 
 
+def check_same_shift(prev_config: dict[str, Any], cfg: RunConfig, out: Path) -> None:
+    """ValueError when ``out``'s run.json config (``prev_config``) ran in another world than ``cfg``."""
+    from safecontract.clients.shifts import as_shift
+
+    kwargs = prev_config.get("task_kwargs")
+    prev = as_shift((kwargs or {}).get("shift") or None) if isinstance(kwargs, dict) else None
+    if (None if prev is None else str(prev)) != cfg.shift:
+        raise ValueError(f"{out} holds a run with shift={prev and str(prev)!r}, not {cfg.shift!r}; "
+                         "use another --out folder")
+
+
 def write_run_json(cfg: RunConfig, out: Path, extra: dict[str, Any]) -> None:
     """Merge ``extra`` into ``DIR/run.json`` (atomic replace), with the config and package version."""
     from safecontract._version import __version__
@@ -136,7 +159,8 @@ def write_run_json(cfg: RunConfig, out: Path, extra: dict[str, Any]) -> None:
             prev = json.loads(path.read_text())
         except json.JSONDecodeError:
             prev = {}
-    body = {**prev, "config": json_safe(asdict(cfg)), "version": __version__, **json_safe(extra)}
+    body = {**prev, "config": json_safe(asdict(cfg)), "version": __version__, "shift": cfg.shift,
+            **json_safe(extra)}
     body.setdefault("created", time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()))
     tmp = path.with_suffix(".json.tmp")
     tmp.write_text(json.dumps(body, indent=2) + "\n")
@@ -166,6 +190,7 @@ def run(cfg: RunConfig, *, progress: bool = True, executor: ProcessPoolExecutor 
             if key in prev and prev[key] != getattr(cfg, key):
                 raise ValueError(f"{out} holds a run with {key}={prev[key]!r}, not {getattr(cfg, key)!r}; "
                                  "use another --out folder")
+        check_same_shift(prev, cfg, out)
     done = {i: r for i, r in read_index(out).items() if not r.get("error") and r.get("seed") == cfg.seed + i}
     todo = [i for i in range(cfg.episodes) if i not in done]
     write_run_json(cfg, out, {"started": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())})

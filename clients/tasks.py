@@ -64,19 +64,23 @@ TASKS: dict[str, tuple[str, str, dict[str, Any]]] = {
 }
 
 
-def task_names() -> tuple[str, ...]:
-    """The task names make_task accepts."""
-    return tuple(TASKS)
-
-
 def make_task(name: str, **kw: Any) -> SimTask:
     """Build a task by name; extra keyword arguments go to its constructor (e.g. ``obs_keys``).
 
-    Raises ValueError for an unknown name, and ValueError naming the missing piece when the task's
-    module or its dependencies are not installed.
+    ``shift`` (a ``clients.shifts.Shift`` or its text, e.g. ``"block_scale=1.4"``): the shifted world to
+    run in; only PushT has shifts.
+
+    Raises ValueError for an unknown name, a shift on a task without shifts, and ValueError naming the
+    missing piece when the task's module or its dependencies are not installed.
     """
     if name not in TASKS:
         raise ValueError(f"unknown task {name!r}; choose one of {', '.join(TASKS)}")
+    if "shift" in kw and (kw["shift"] is None or kw["shift"] == ""):
+        kw.pop("shift")  # no shift: every task accepts that, the ones without shifts too
+    if "shift" in kw:
+        from safecontract.clients.shifts import check_task
+
+        check_task(name, [kw["shift"]])
     module_name, cls_name, fixed = TASKS[name]
     try:
         module = importlib.import_module(module_name)

@@ -5,8 +5,9 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from safecontract.clients.shifts import shift_help
 from safecontract.clients.tasks import TASKS
-from safecontract.proxy.modes import MODES
+from safecontract.proxy.enforcement.modes import mode_names
 
 _DESCRIPTION = """\
 The main job, end to end, with nothing to configure: records PushT demonstrations with the scripted
@@ -58,7 +59,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    f"{', '.join(DEFAULT_PROFILES)})")
     p.add_argument("--policy-server", metavar="URL", default=None,
                    help="use your running PushT policy server (ws://HOST:PORT) instead of starting one")
-    p.add_argument("--mode", default="clip", choices=MODES,
+    p.add_argument("--mode", default="clip", choices=mode_names(),
                    help="the proxy's enforcement mode (default clip)")
     p.add_argument("--demos", type=int, default=DEFAULT_DEMOS, dest="demo_episodes",
                    help=f"expert demonstrations to calibrate from (default {DEFAULT_DEMOS}; cached). The alarm "
@@ -79,6 +80,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--cache-dir", type=Path, default=None,
                    help="where demonstrations are cached "
                    "(default $XDG_CACHE_HOME/safecontract or ~/.cache/safecontract)")
+    p.add_argument("--shift", action="append", default=None, metavar="KIND=VALUE",
+                   help=shift_help("one more world (repeatable): after the usual runs, the nominal expert and every "
+                                   "source run again, same seeds and proxy, in the shifted world; the summary gives "
+                                   "their success there against in distribution (default: no shifted world)."))
     p.add_argument("--quiet", action="store_true", help="no progress output")
     p.set_defaults(func=run)
 
@@ -108,13 +113,21 @@ def run(args: argparse.Namespace) -> int:
     if args.nominal_episodes < 0:
         print("error: --nominal-episodes must be >= 0", file=sys.stderr)
         return 2
+    from safecontract.clients.shifts import check_task, parse_shifts
+
+    try:
+        shifts = parse_shifts(args.shift)
+        check_task(args.task, shifts)
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     opts = DemoOptions(out=args.out, task=args.task, episodes=args.episodes, nominal_episodes=args.nominal_episodes,
                        seed=args.seed,
                        profiles=[absolute_local_spec(p) for p in args.profiles] if args.profiles else None,
                        demo_episodes=args.demo_episodes, workers=args.workers,
                        mode=args.mode, alpha=args.alpha, beta=args.beta, policy_server=args.policy_server,
                        rerun=_rerun_outputs(args.rerun), camera=args.camera, cache_dir=args.cache_dir,
-                       quiet=args.quiet)
+                       quiet=args.quiet, shifts=[str(s) for s in shifts])
     try:
         return run_demo(opts)
     except KeyboardInterrupt:

@@ -6,6 +6,7 @@ import argparse
 import logging
 import sys
 
+from safecontract.clients.shifts import shift_help
 from safecontract.clients.tasks import TASKS
 from safecontract.lab.demos import DEFAULT_DEMOS, min_alarm_episodes
 
@@ -76,6 +77,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--per-condition-selection", action="store_true",
                    help="also rank monitors on each enforced condition's episodes")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.add_argument("--shift", action="append", default=None, metavar="KIND=VALUE",
+                   help=shift_help("one more world (repeatable): every policy, the expert included, also runs "
+                                   "the same seeds in the shifted world, through the 'none' proxy (monitor mode), "
+                                   "into DIR/<policy>/shift-KIND=VALUE; results.json ('shifts') and table.md give "
+                                   "each policy's and the expert's success there, and whether the shift is "
+                                   "benign (does not lower the policy's success). Needs the expert: not with "
+                                   "--no-nominal unless it is a --policy."))
     p.add_argument("--no-rerun", action="store_true",
                    help="do not record the proxies' Rerun view (default: DIR/recordings/<condition>-group<n>.rrd)")
     p.set_defaults(func=run)
@@ -87,7 +95,14 @@ def run(args: argparse.Namespace) -> int:
     from safecontract.lab.stack import StackError, absolute_local_spec
 
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    from safecontract.clients.shifts import parse_shifts
+
     task_kwargs = {} if args.max_steps is None else {"max_steps": args.max_steps}
+    try:
+        shifts = [str(s) for s in parse_shifts(args.shift)]  # canonical text: the folder names and the identity
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     cfg = ExperimentConfig(task=args.task, policies=[absolute_local_spec(p) for p in args.policy],
                            episodes=args.episodes, out=args.out,
                            seed=args.seed, conditions=[c.strip() for c in args.conditions.split(",") if c.strip()],
@@ -95,7 +110,7 @@ def run(args: argparse.Namespace) -> int:
                            task_kwargs=task_kwargs, resamples=args.resamples, layout=args.layout,
                            alpha=args.alpha, beta=args.beta, nominal=not args.no_nominal,
                            per_condition_selection=args.per_condition_selection, progress=not args.no_progress,
-                           rerun=not args.no_rerun)
+                           rerun=not args.no_rerun, shifts=shifts)
     try:
         results = run_experiment(cfg)
     except (ExperimentError, StackError) as exc:

@@ -6,6 +6,7 @@ import argparse
 import logging
 import os
 import sys
+from typing import Any
 
 HELP = "run the safety proxy (openpi WebSocket relay + REST API)"
 
@@ -52,7 +53,8 @@ killed proxy left open are closed (reason "restart") when a proxy starts on the 
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    from safecontract.proxy.service.config import MODES, config_default, default_db_path
+    from safecontract.proxy.enforcement.modes import mode_names
+    from safecontract.proxy.service.config import config_default, default_db_path
 
     d = config_default  # every default below lives once, in ProxyConfig
     p = subparsers.add_parser(
@@ -64,7 +66,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--host", default=d("host"), help="listen address (default %(default)s)")
     p.add_argument("--port", type=int, default=d("port"), help="listen port (default %(default)s; 0 = any free port)")
     p.add_argument("--contract", metavar="NAME_OR_FILE", help="stored contract name or contract JSON file")
-    p.add_argument("--mode", choices=MODES, default=d("mode"), help="enforcement mode (default %(default)s)")
+    p.add_argument("--mode", choices=mode_names(), default=d("mode"), help="enforcement mode (default %(default)s)")
     p.add_argument("--exec-steps", type=int, metavar="K", default=d("exec_steps"),
                    help="steps of each chunk the robot executes (default: all)")
     p.add_argument("--upstream-timeout", type=float, default=d("upstream_timeout"), metavar="S",
@@ -112,7 +114,7 @@ def _dashboard_plugin(args: argparse.Namespace):  # -> Plugin
 
     def plugin(service):  # type: ignore[no-untyped-def]
         from safecontract.dashboard.cli_args import start_sink_from_args
-        from safecontract.proxy.contract import Contract
+        from safecontract.proxy.contract.model import Contract
 
         def resolve(name: str | None, version: int | None) -> Contract | None:
             if name is None:
@@ -124,6 +126,18 @@ def _dashboard_plugin(args: argparse.Namespace):  # -> Plugin
         return sink.close if sink is not None else None
 
     return plugin
+
+
+def doors_from_args(args: argparse.Namespace) -> tuple[Any, ...]:
+    """The config sections of the front doors the flags enable: openpi's always, OpenVLA's with
+    ``--openvla-upstream`` (raises ValueError for a bad URL)."""
+    from safecontract.proxy.service.transports.openpi_ws import OpenpiWsConfig
+    from safecontract.proxy.service.transports.openvla_rest import OpenvlaRestConfig
+
+    doors: list[Any] = [OpenpiWsConfig()]
+    if args.openvla_upstream is not None:
+        doors.append(OpenvlaRestConfig(upstream=args.openvla_upstream))
+    return tuple(doors)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -139,7 +153,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         config = ProxyConfig(
             upstream=args.upstream,
-            openvla_upstream=args.openvla_upstream,
+            doors=doors_from_args(args),
             host=args.host,
             port=args.port,
             contract=args.contract,

@@ -16,9 +16,11 @@ def register(sub: argparse._SubParsersAction) -> None:
             "Rank every monitor by AUROC for predicting failure from labelled episodes, with "
             "percentile-bootstrap 95%% CIs, one-sided Mann-Whitney p-values, Holm correction and a "
             "recommendation. EPISODES.json is the body of POST /v1/monitors/select: "
-            '{"episodes": [{"success": true, "actions": [[...]]} | {"success": false, "metrics": {...}}], '
-            '"bootstrap": {"resamples": 2000, "seed": 0}}. A run folder of `safecontract sim` / '
-            "`safecontract experiment` (with episodes.jsonl) is accepted too."
+            '{"episodes": [{"success": true, "actions": [[...]]} | {"success": true, "chunks": [[[...]]], '
+            '"executed": [K, ...], "states": [[...]]} | {"success": false, "metrics": {...}}], '
+            '"bootstrap": {"resamples": 2000, "seed": 0}}; chunk records let every registered monitor family be '
+            "ranked, executed actions alone only those that need nothing more. A run folder of `safecontract sim` / "
+            "`safecontract experiment` (with episodes.jsonl) is accepted too (its chunks, without their tails)."
         ),
     )
     p.add_argument("episodes", help="request body JSON file, or a run folder")
@@ -45,7 +47,7 @@ def load_body(path: str) -> dict:
 
 def run(args: argparse.Namespace) -> int:
     from safecontract.proxy import select_monitors
-    from safecontract.proxy.select import format_ranking_table
+    from safecontract.proxy.selection.ranking import format_ranking_table
 
     try:
         body = load_body(args.episodes)

@@ -6,6 +6,7 @@ import argparse
 import logging
 import sys
 
+from safecontract.clients.shifts import shift_help
 from safecontract.clients.tasks import TASKS
 
 TASK_CHOICES = tuple(TASKS)
@@ -49,6 +50,12 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="send the robot's rendered camera frame with every chunk's observation (PushT: "
                    "'observation.image', ALOHA: 'observation.images.top'), so the proxy's dashboard shows "
                    "what the robot sees; rendered only for the observations the policy is asked with")
+    p.add_argument("--shift", action="append", default=None, metavar="KIND=VALUE",
+                   help=shift_help("run in a shifted world instead of the in-distribution one (repeatable: one "
+                                   "world each; one world writes the run folder as usual, several write "
+                                   "OUT/shift-KIND=VALUE/ each). The world's "
+                                   "shift is recorded in run.json and every episode record; the policy server "
+                                   "and the proxy are not told of it."))
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
 
@@ -59,32 +66,49 @@ def run(args: argparse.Namespace) -> int:
     from safecontract.clients.runfolder import format_summary, load_episode, summarize
     from safecontract.clients.runner import RunConfig
     from safecontract.clients.runner import run as run_episodes
+    from safecontract.clients.shifts import check_task, parse_shifts
     from safecontract.lab.demos import save_demos
 
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
-    out = args.out or f"runs/sim-{args.task}-seed{args.seed}"
-    cfg = RunConfig(task=args.task, server=args.server, episodes=args.episodes, seed=args.seed, out=out,
-                    exec_steps=args.exec_steps, proxy_api=args.proxy_api, workers=args.workers,
-                    api_key=args.api_key, proxy_token=args.proxy_token, camera=args.camera)
     try:
-        records = run_episodes(cfg, progress=not args.no_progress)
+        shifts = parse_shifts(args.shift)
+        check_task(args.task, shifts)
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    summary = summarize(records)
-    print(f"{args.task}: {args.episodes} episodes from seed {args.seed} against {args.server}")
-    print(format_summary(summary))
-    print(f"run folder: {out}")
-    if args.save_demos:
-        demos = []
-        for r in records:
-            if r.get("success") and not r.get("error"):
-                arrays = load_episode(out, int(r["index"]))
-                if len(arrays["raw_actions"]):
-                    demos.append(arrays["raw_actions"])
-        if demos:
-            path = save_demos(Path(args.save_demos) / "demos.npz", demos)
-            print(f"demos: {len(demos)} successful episodes -> {path}")
-        else:
-            print("demos: no successful episode, nothing written", file=sys.stderr)
-    return 0 if summary["errors"] < max(1, summary["episodes"]) else 1
+    worlds = shifts or [None]  # None: the in-distribution world
+    base = args.out or f"runs/sim-{args.task}-seed{args.seed}" + (f"-{shifts[0].slug}" if len(shifts) == 1 else "")
+    rc = 0
+    for shift in worlds:
+        # One world: the run folder is OUT, as without shifts; several: OUT/shift-KIND=VALUE each.
+        out = str(Path(base) / shift.slug) if len(worlds) > 1 and shift is not None else base
+        cfg = RunConfig(task=args.task, server=args.server, episodes=args.episodes, seed=args.seed, out=out,
+                        exec_steps=args.exec_steps, proxy_api=args.proxy_api, workers=args.workers,
+                        api_key=args.api_key, proxy_token=args.proxy_token, camera=args.camera,
+                        task_kwargs={"shift": str(shift)} if shift is not None else {})
+        try:
+            records = run_episodes(cfg, progress=not args.no_progress)
+        except ValueError as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
+        summary = summarize(records)
+        world = f" in the shifted world {shift}" if shift is not None else ""
+        print(f"{args.task}: {args.episodes} episodes from seed {args.seed} against {args.server}{world}")
+        print(format_summary(summary))
+        print(f"run folder: {out}")
+        if args.save_demos:
+            demo_dir = Path(args.save_demos) / (shift.slug if len(worlds) > 1 and shift is not None else "")
+            demos = []
+            for r in records:
+                if r.get("success") and not r.get("error"):
+                    arrays = load_episode(out, int(r["index"]))
+                    if len(arrays["raw_actions"]):
+                        demos.append(arrays["raw_actions"])
+            if demos:
+                path = save_demos(demo_dir / "demos.npz", demos)
+                print(f"demos: {len(demos)} successful episodes -> {path}")
+            else:
+                print("demos: no successful episode, nothing written", file=sys.stderr)
+        if summary["errors"] >= max(1, summary["episodes"]):
+            rc = 1
+    return rc

@@ -14,7 +14,7 @@ Everything the sink logs lives under one subtree per proxy session::
     /sessions/{sid}/outcome              Scalars [success (0/1), coverage], one row per `outcome` event
     /sessions/{sid}/camera               Image, when a chunk event carries ``payload["image"]``
     /sessions/{sid}/camera/{key}         EncodedImage (JPEG): camera frames of the robot's own observation
-                                         (``payload["observation_msgpack"]``, decoded by observation.py)
+                                         (``payload["observation"]``, decoded by codec in observation.py)
     /sessions/{sid}/state                Scalars: the observation's state vector, at the chunk's first step
     /sessions/{sid}/panel                TextDocument (markdown): contract, recommended monitors, alarm state
     /sessions/{sid}/log                  TextLog: session/episode lifecycle, violations, holds, faults, alarms

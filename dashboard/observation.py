@@ -2,9 +2,12 @@
 
 The proxy never decodes an observation for the dashboard. Its camera hook (``proxy/service/
 robot_session.py``, "dashboard camera hook") puts the robot's observation bytes, exactly as the robot
-sent them (msgpack-numpy, already validated by the proxy's decoder), on at most 2 chunk events per
-second per session, as ``payload["observation_msgpack"]``. This module decodes them on the sink's
-worker (in its child process by default, ``isolation.py``), off the request path:
+sent them, with their codec (``proxy/service/robot_body.py``), on at most 2 chunk events per second
+per session, as ``payload["observation"] = {"codec": str, "bytes": bytes}``. This module decodes them
+by codec on the sink's worker (in its child process by default, ``isolation.py``), off the request
+path: ``msgpack-numpy`` (openpi's robots) and ``json-numpy`` (OpenVLA's ``{"image": array,
+"instruction": str}``, or deploy.py's ``{"encoded": that as a JSON string}``); another codec is
+skipped (``ObservationDecoder.skipped``), never guessed at.
 
 * camera frames: every uint8 array whose key names an image (``observation.image``,
   ``observation.images.<camera>``, LeRobot's keys; anything with "image" or "pixels" in it) of shape
@@ -25,6 +28,9 @@ import numpy as np
 STATE_KEYS = ("observation.state", "state")
 MAX_STATE_DIM = 64
 JPEG_QUALITY = 80
+# The codec names of proxy/service/robot_body.py (not imported: the sink's child process stays light).
+MSGPACK_NUMPY = "msgpack-numpy"
+JSON_NUMPY = "json-numpy"
 
 
 def as_frame(value: Any) -> np.ndarray | None:
@@ -56,20 +62,48 @@ def state_vector(obs: dict[str, Any]) -> np.ndarray | None:
     return None
 
 
+def _unpack_msgpack(data: bytes) -> Any:
+    from safecontract.wire.msgpack_numpy import unpackb
+
+    return unpackb(data)
+
+
+def _unpack_json_numpy(data: bytes) -> Any:
+    import json
+
+    from safecontract.wire.json_numpy import _hook
+
+    obs = json.loads(data, object_hook=_hook)
+    encoded = obs.get("encoded") if isinstance(obs, dict) else None
+    if isinstance(encoded, str):  # deploy.py's double-encoded form
+        obs = json.loads(encoded, object_hook=_hook)
+    return obs
+
+
+_DECODERS = {MSGPACK_NUMPY: _unpack_msgpack, JSON_NUMPY: _unpack_json_numpy}
+
+
 class ObservationDecoder:
-    """Decodes observation bytes into (frames by key, state); counts what it could not decode."""
+    """Decodes observation bodies into (frames by key, state); counts what it could not decode."""
 
     def __init__(self) -> None:
         self.decoded = 0
         self.errors = 0
+        self.skipped = 0  # bodies of a codec this module does not decode
 
-    def decode(self, data: Any) -> tuple[dict[str, np.ndarray], np.ndarray | None]:
-        from safecontract.wire.msgpack_numpy import unpackb
-
+    def decode(self, body: Any) -> tuple[dict[str, np.ndarray], np.ndarray | None]:
+        """(frames, state) of ``{"codec": str, "bytes": bytes}``; ({}, None) when it cannot be read."""
+        codec = body.get("codec") if isinstance(body, dict) else None
+        data = body.get("bytes") if isinstance(body, dict) else None
+        unpack = _DECODERS.get(codec) if isinstance(codec, str) else None
+        if unpack is None:
+            self.skipped += 1
+            return {}, None
         if not isinstance(data, (bytes, bytearray, memoryview)):
+            self.errors += 1
             return {}, None
         try:
-            obs = unpackb(bytes(data))
+            obs = unpack(bytes(data))
         except Exception:  # noqa: BLE001 - a frame the dashboard cannot read is skipped, never raised
             self.errors += 1
             return {}, None
@@ -96,9 +130,10 @@ def frame_archetype(frame: np.ndarray) -> Any:
     return image
 
 
-def log_observation(writer: Any, decoder: ObservationDecoder, st: Any, data: Any, step: int, chunk: int,
+def log_observation(writer: Any, decoder: ObservationDecoder, st: Any, body: Any, step: int, chunk: int,
                     wall: float) -> None:
-    """Log the camera frames (at ``step``) and the state vector of one observation's bytes.
+    """Log the camera frames (at ``step``) and the state vector of one observation body
+    (``{"codec", "bytes"}``, the chunk event's ``observation``).
 
     ``writer``: the translator's ColumnWriter; ``st``: the session's SessionState (columns.py).
     """
@@ -106,7 +141,7 @@ def log_observation(writer: Any, decoder: ObservationDecoder, st: Any, data: Any
 
     from safecontract.dashboard import layout as L
 
-    frames, state = decoder.decode(data)
+    frames, state = decoder.decode(body)
     rec = writer.rec
     if frames and rec is not None:
         st.has_camera = True
@@ -122,5 +157,6 @@ def log_observation(writer: Any, decoder: ObservationDecoder, st: Any, data: Any
         st.has_state = True
 
 
-__all__ = ["JPEG_QUALITY", "ObservationDecoder", "as_frame", "frame_archetype", "is_image_key", "log_observation",
+__all__ = ["JPEG_QUALITY", "JSON_NUMPY", "MSGPACK_NUMPY", "ObservationDecoder", "as_frame", "frame_archetype",
+           "is_image_key", "log_observation",
            "state_vector"]

@@ -27,7 +27,7 @@ from safecontract.dashboard.columns import num
 
 LIVE_RESAMPLES = 300  # bootstrap resamples of the live ranking (small: it reruns as outcomes arrive)
 RERANK_EVERY = 5
-MIN_PER_CLASS = 5  # = proxy.select.MIN_PER_CLASS (tests/test_dashboard.py checks): select refuses fewer
+MIN_PER_CLASS = 5  # = proxy.selection.ranking.MIN_PER_CLASS (tests/test_dashboard.py checks): select refuses fewer
 
 
 @dataclass
@@ -46,8 +46,8 @@ class LiveRanking:
         # Re-rank when the source first qualifies, then every RERANK_EVERY episodes (each costs ~30 ms).
         due = self.response is None or len(self.episodes) % RERANK_EVERY == 0
         if due and ok >= MIN_PER_CLASS and len(self.episodes) - ok >= MIN_PER_CLASS:
-            # Imported only now: proxy.select pulls in scipy.stats (1-3 s), which most sinks never need.
-            from safecontract.proxy.select import select_monitors
+            # Imported only now: proxy.selection.ranking pulls in scipy.stats (1-3 s), which most sinks never need.
+            from safecontract.proxy.selection.ranking import select_monitors
 
             try:
                 self.response = select_monitors({"episodes": self.episodes,

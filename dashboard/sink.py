@@ -52,7 +52,7 @@ from safecontract.dashboard.translate import EventTranslator
 from safecontract.proxy.service.events import Event, EventBus, Subscription
 
 if TYPE_CHECKING:
-    from safecontract.proxy.contract import Contract
+    from safecontract.proxy.contract.model import Contract
 
 log = logging.getLogger("safecontract.dashboard")
 

@@ -30,7 +30,7 @@ from safecontract.proxy.service.events import Event
 
 if TYPE_CHECKING:
     from safecontract.dashboard.blueprint import SessionView
-    from safecontract.proxy.contract import Contract
+    from safecontract.proxy.contract.model import Contract
 
 log = logging.getLogger("safecontract.dashboard")
 
@@ -260,8 +260,8 @@ class EventTranslator:
             rec.log(st.paths.camera, rr.Image(image))
 
         self.panels.chunk(st.sid, rep)
-        if p.get("observation_msgpack") is not None:  # what the robot saw at the chunk's first step
-            log_observation(self.writer, self.observations, st, p["observation_msgpack"], g_start, g_chunk, wall)
+        if p.get("observation") is not None:  # what the robot saw at the chunk's first step ({codec, bytes})
+            log_observation(self.writer, self.observations, st, p["observation"], g_start, g_chunk, wall)
         self._update_view(st)
 
     def _on_violation(self, st: SessionState, ev: Event, p: dict[str, Any]) -> None:

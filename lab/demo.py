@@ -67,6 +67,9 @@ class DemoOptions:
     camera: bool = True  # the robot sends its rendered frames (recorded in rerun.rrd)
     cache_dir: Path | None = None
     quiet: bool = False
+    # Shifted worlds (clients/shifts.py canonical texts): after the in-distribution runs, the nominal
+    # expert and every source run again in each (PushT only). Empty: the demo as it always was.
+    shifts: list[str] = field(default_factory=list)
 
 
 def task_envelope(task: str) -> dict[str, Any]:
@@ -157,8 +160,8 @@ def run_demo(opts: DemoOptions) -> int:
     from safecontract.lab.experiment.analysis import finished
     from safecontract.lab.heatmap import write_auroc_heatmap
     from safecontract.lab.stack import LocalStack, ProxySpec
-    from safecontract.proxy.calibrate import CalibrationReport
-    from safecontract.proxy.select import format_ranking_table
+    from safecontract.proxy.contract.calibrate import CalibrationReport
+    from safecontract.proxy.selection.ranking import format_ranking_table
     from safecontract.wire.msgpack_numpy import packb
 
     t_start = time.perf_counter()
@@ -260,6 +263,11 @@ def run_demo(opts: DemoOptions) -> int:
             entry["wall_s"] = round(time.perf_counter() - t0, 2)
             results["profiles"][spec] = entry
         lap("episodes_and_ranking_s", t_runs)
+        if opts.shifts:
+            t0 = time.perf_counter()
+            results["shifts"] = _shifted_worlds(opts, stack, robots, [*([nominal] if nominal else []),
+                                                                       *sources.specs], nominal, out, say)
+            lap("shifted_worlds_s", t0)
         sessions = stack.request(opts.mode, "GET", "/v1/sessions")
         results["sessions"] = len(sessions.get("sessions", sessions)) if isinstance(sessions, dict) else len(sessions)
         t0 = time.perf_counter()
@@ -276,6 +284,8 @@ def run_demo(opts: DemoOptions) -> int:
     results["wall_s"] = round(time.perf_counter() - t_start, 2)
     (out / "summary.json").write_text(json.dumps(json_safe(results), indent=2))
     say(format_demo_summary(results, format_ranking_table))
+    if results.get("shifts"):
+        say(format_shift_summary(results))
     say(f"\nrun folder: {out}")
     say(f"heat map:   {heatmap}")
     if (out / "rerun.rrd").exists():
@@ -283,6 +293,50 @@ def run_demo(opts: DemoOptions) -> int:
     say("timings: " + ", ".join(f"{k.removesuffix('_s')} {v:.0f} s" for k, v in timings.items()))
     say(f"demo finished in {results['wall_s']:.0f} s")
     return 0
+
+
+def _shifted_worlds(opts: DemoOptions, stack: Any, robots: ProcessPoolExecutor, specs: list[str], nominal: str | None,
+                    out: Path, say: Callable[[str], None]) -> dict[str, Any]:
+    """Every spec in every shifted world (same seeds, same proxy; only the robot's world changes):
+    success and trust numbers per world, into ``out/episodes/shift-KIND=VALUE/<spec>``."""
+    from safecontract.clients.runfolder import summarize
+    from safecontract.clients.runner import RunConfig, run
+    from safecontract.clients.shifts import parse_shifts
+    from safecontract.lab.experiment.alarms import trust_summary
+    from safecontract.lab.experiment.analysis import finished
+
+    worlds: dict[str, Any] = {}
+    for world in parse_shifts(opts.shifts):
+        entry: dict[str, Any] = {}
+        for spec in specs:
+            n = opts.nominal_episodes if spec == nominal else opts.episodes
+            run_dir = out / "episodes" / world.slug / _slug(spec)
+            say(f"\n== {spec} in the shifted world {world}: {n} episodes through the proxy ==")
+            cfg = RunConfig(task=opts.task, server=stack.robot_url(spec, proxy=opts.mode), episodes=n,
+                            seed=opts.seed, out=str(run_dir), proxy_api=stack.api(opts.mode), workers=opts.workers,
+                            proxy_token=stack.token, camera=opts.camera, task_kwargs={"shift": str(world)})
+            summary = summarize(run(cfg, progress=not opts.quiet, executor=robots))
+            entry[spec] = {"run_dir": str(run_dir), "summary": summary, "nominal": spec == nominal,
+                           "trust": trust_summary(finished(run_dir, n))}
+        worlds[str(world)] = entry
+    return worlds
+
+
+def format_shift_summary(results: dict[str, Any]) -> str:
+    """Lines of the demo's shifted worlds: success in the world against in distribution, per source."""
+    lines = ["", "== shifted worlds (success there / in distribution; failures alarmed there) =="]
+    for world, entry in (results.get("shifts") or {}).items():
+        lines.append(f"  {world}")
+        for spec, e in entry.items():
+            ref = (results.get("nominal") or {}) if e.get("nominal") else results["profiles"].get(spec, {})
+            ind = ref.get("summary") or {}
+            det = (e.get("trust") or {}).get("detection_on_failures") or {}
+            alarmed = f"{det['k']}/{det['n']}" if det.get("n") else "-"
+            s = e["summary"]
+            lines.append(f"    {spec:<40} {s.get('successes', 0)}/{s.get('episodes', 0)}  "
+                         f"(in distribution {ind.get('successes', '-')}/{ind.get('episodes', '-')}; "
+                         f"failures alarmed {alarmed})")
+    return "\n".join(lines)
 
 
 def _viewer_url(log_path: Path, wait_s: float = 10.0) -> str | None:
@@ -300,4 +354,5 @@ def _viewer_url(log_path: Path, wait_s: float = 10.0) -> str | None:
 
 
 __all__: Sequence[str] = ("DEFAULT_EPISODES", "DEFAULT_NOMINAL_EPISODES", "DEFAULT_PROFILES", "PREFIX_STEPS",
-                          "TASK_PROFILES", "DemoOptions", "analyse_source", "run_demo", "task_envelope")
+                          "TASK_PROFILES", "DemoOptions", "analyse_source", "format_shift_summary", "run_demo",
+                          "task_envelope")

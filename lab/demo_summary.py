@@ -92,7 +92,7 @@ def _rows(results: Mapping[str, Any]) -> list[tuple[str, Mapping[str, Any]]]:
 
 
 def _outcome_table(results: Mapping[str, Any]) -> list[str]:
-    from safecontract.proxy.stats import wilson_ci
+    from safecontract.proxy.selection.stats import wilson_ci
 
     header = (f"{'source':<40} {'success':>9} {'95% CI':>13} {'steps':>6}  {'violations by kind':<36} "
               f"{'holds':>5} {'alarms':>6}")

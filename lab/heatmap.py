@@ -16,10 +16,18 @@ from typing import Any
 
 
 def default_metrics() -> list[str]:
-    """Paper, corrected and baseline metric names, in the order of the experiment's Table I."""
-    from safecontract.proxy.monitors import BASELINE_METRICS, CORRECTED_METRICS, PAPER_METRICS
+    """Every registered metric in the order of the experiment's Table I: paper, corrected, the other
+    registered families', then the baseline."""
+    from safecontract.proxy.monitors.action_stream import (
+        ALL_METRICS,
+        BASELINE_METRICS,
+        CORRECTED_METRICS,
+        PAPER_METRICS,
+    )
+    from safecontract.proxy.monitors.base import metric_names
 
-    return [*PAPER_METRICS, *CORRECTED_METRICS, *BASELINE_METRICS]
+    return [*PAPER_METRICS, *CORRECTED_METRICS, *(m for m in metric_names() if m not in ALL_METRICS),
+            *BASELINE_METRICS]
 
 
 def cell(selection: Mapping[str, Any], metric: str) -> dict[str, Any] | None:

@@ -23,7 +23,7 @@ from typing import Any
 
 from safecontract.clients.episode import run_episode
 from safecontract.clients.runfolder import CONFIG_FILE, EPISODE_DIR, INDEX_FILE, read_index, summarize
-from safecontract.clients.runner import RunConfig, normalize_ws_url, task_factory
+from safecontract.clients.runner import RunConfig, check_same_shift, normalize_ws_url, task_factory
 from safecontract.clients.runner import write_run_json as _runner_write_run_json
 from safecontract.clients.tasks import make_task
 
@@ -105,6 +105,7 @@ def run_ray(cfg: RunConfig, *, progress: bool = True, address: str | None = None
             if key in prev and prev[key] != getattr(cfg, key):
                 raise ValueError(f"{out} holds a run with {key}={prev[key]!r}, not {getattr(cfg, key)!r}; "
                                  "use another --out folder")
+        check_same_shift(prev, cfg, out)
     done = {i: r for i, r in read_index(out).items()
             if not r.get("error") and r.get("seed") == cfg.seed + i and i < cfg.episodes}
     todo = [i for i in range(cfg.episodes) if i not in done]

@@ -112,6 +112,37 @@ def _trust_section(results: dict[str, Any]) -> list[str]:
                         "Failures alarmed", "Lead time, median [IQR] steps"], rows)
 
 
+def _shift_section(results: dict[str, Any]) -> list[str]:
+    """Shifted worlds: each policy's success there (and in distribution), the expert's, benign or not."""
+    shifts = results.get("shifts") or {}
+    if not shifts:
+        return []
+    pols = results["policies"]
+    lines = ["", "## Shifted worlds", "",
+             ("The same seeds in each shifted world (clients/shifts.py), through the proxy of condition "
+              "`none` (monitor mode); in distribution = condition `none`. Expert = the task's scripted expert in "
+              "that world: how hard the shift is. Benign = the policy's success there is not below its own in "
+              "distribution (point estimates; Fisher p in brackets). Failures alarmed: the proxy's alarms on "
+              "the world's failed episodes."), ""]
+    rows = []
+    for name, row in shifts.items():
+        e = row.get("expert") or {}
+        expert = "–" if not e.get("episodes") else f"{e['successes']}/{e['episodes']}"
+        for spec, c in row["policies"].items():
+            full = pols[spec].get("shifts", {}).get(name, {})
+            alarmed = _rate_cell((full.get("trust") or {}).get("detection_on_failures") or {})
+            ind = pols[spec]["conditions"]["none"]
+            if not c["episodes"]:
+                rows.append([f"`{name}`", pols[spec]["label"], "0 episodes", "", expert, "", ""])
+                continue
+            benign = {True: "benign", False: "harmful", None: "–"}[c["benign"]]
+            rows.append([f"`{name}`", pols[spec]["label"], f"{c['successes']}/{c['episodes']}",
+                         f"{ind['successes']}/{ind['episodes']}", expert,
+                         f"{benign} [{_p(c.get('fisher_p_vs_in_distribution'))}]", alarmed])
+    return lines + _md(["World", "Policy", "Success", "In distribution", "Expert", "Benign [Fisher p]",
+                        "Failures alarmed"], rows)
+
+
 def render_table(results: dict[str, Any]) -> str:
     """The Markdown report of results.json."""
     exp = results["experiment"]
@@ -132,7 +163,7 @@ def render_table(results: dict[str, Any]) -> str:
               "AUROC [percentile-bootstrap 95% CI]; failure = positive class; higher metric = more failure-like.", ""]
     rows = []
     for group, names in (("paper", metrics["paper"]), ("corrected", metrics["corrected"]),
-                         ("baseline", metrics["baseline"])):
+                         ("other", metrics.get("other", [])), ("baseline", metrics["baseline"])):
         for name in names:
             suffix = "" if group == "baseline" else f" ({group})"
             rows.append([ROW_NAMES.get(name, name) + suffix] + [_auroc_cell(pols[s]["selection"], name) for s in specs])
@@ -160,6 +191,7 @@ def render_table(results: dict[str, Any]) -> str:
         lines += [""] + notes
 
     lines += [""] + _trust_section(results)
+    lines += _shift_section(results)
     lines += ["", "## Success and safety per policy and condition", "",
               ("Success with Wilson 95% CI; Fisher's exact two-sided p against `none` (same seeds, independent "
                "samples); violations are the proxy's counts of the raw actions against the contract (under "
@@ -193,7 +225,7 @@ def render_table(results: dict[str, Any]) -> str:
             header.append(f"{pols[s]['label']}, k={k}")
             cols.append((s, k))
     rows = []
-    for name in list(metrics["paper"]) + list(metrics["corrected"]):
+    for name in [*metrics["paper"], *metrics["corrected"], *metrics.get("other", [])]:
         rows.append([ROW_NAMES.get(name, name)] + [_auroc_cell(pols[s]["prefix_selection"][k], name) for s, k in cols])
     rows.append(["Episodes (success/failure)"] + [
         (f"{ps['n_success']}/{ps['n_failure']}" if "error" not in ps else f"n/a ({ps['n_running']} running)")
@@ -235,7 +267,8 @@ def write_figures(results: dict[str, Any], out: str | Path) -> list[Path]:
     out = Path(out)
     pols = results["policies"]
     specs = list(pols)
-    metrics = [*results["metrics"]["paper"], *results["metrics"]["corrected"], *results["metrics"]["baseline"]]
+    groups = results["metrics"]
+    metrics = [*groups["paper"], *groups["corrected"], *groups.get("other", []), *groups["baseline"]]
     paths = []
 
     fig, ax = plt.subplots(figsize=(max(8.0, 0.7 * len(metrics) * max(1, len(specs)) / 1.5), 4.8))

@@ -14,31 +14,33 @@ from typing import Any
 
 _EXPORTS: dict[str, str] = {
     # contract.py
-    "Contract": "contract",
-    "SCHEMA_VERSION": "contract",
-    "SoftTier": "contract",
-    "AlarmCalibration": "contract",
-    "ContractUpgradeWarning": "contract",
+    "Contract": "contract.model",
+    "SCHEMA_VERSION": "contract.model",
+    "SoftTier": "contract.model",
+    "AlarmCalibration": "contract.model",
+    "ContractUpgradeWarning": "contract.model",
     # enforce.py
-    "Enforcer": "enforce",
-    "EnforceResult": "enforce",
-    "Violation": "enforce",
-    "MODES": "enforce",
-    "KINDS": "enforce",
-    "NoSafeActionError": "enforce",
+    "Enforcer": "enforcement.enforcer",
+    "EnforceResult": "enforcement.enforcer",
+    "Violation": "enforcement.enforcer",
+    "KINDS": "enforcement.enforcer",
+    "NoSafeActionError": "enforcement.enforcer",
+    "Mode": "enforcement.modes",
+    "mode_names": "enforcement.modes",
+    "register_mode": "enforcement.modes",
     # calibrate.py
-    "calibrate": "calibrate",
-    "CalibrationReport": "calibrate",
-    "ConformalScorer": "calibrate",
+    "calibrate": "contract.calibrate",
+    "CalibrationReport": "contract.calibrate",
+    "ConformalScorer": "contract.calibrate",
     # monitors.py
-    "MonitorConfig": "monitors",
-    "StreamingMonitors": "monitors",
-    "episode_metrics": "monitors",
+    "MonitorConfig": "monitors.action_stream",
+    "StreamingMonitors": "monitors.action_stream",
+    "episode_metrics": "monitors.action_stream",
     # detect.py
-    "BernoulliCUSUM": "detect",
-    "PaperCUSUM": "detect",
+    "BernoulliCUSUM": "alarm.cusum",
+    "PaperCUSUM": "alarm.cusum",
     # select.py
-    "select_monitors": "select",
+    "select_monitors": "selection.ranking",
     # guard.py
     "SafetyGuard": "guard",
     "ChunkReport": "guard",

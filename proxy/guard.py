@@ -18,30 +18,43 @@ Invariants (for every mode, every input):
   limits start at the first executed action.
 - Monitors and the alarm see the **raw** executed steps of each chunk (what the policy asked for),
   not the enforced ones; an invalid chunk updates nothing.
-- The report's `to_dict()` holds only JSON/msgpack builtins (no ndarrays).
+- Monitors (every registered family, ``safecontract.proxy.monitors.base``) see each chunk as a
+  ``ChunkView``: the raw executed steps, the whole raw chunk (its unexecuted tail too), the previous
+  chunk, the robot's state given with the chunk and its arrival time.
+- Reports are immutable (``safecontract.proxy.reports``): `enforce_chunk` returns this chunk's
+  enforcement with the latest monitoring, `observe` a new report with this chunk's monitoring. A chunk
+  whose `observe` the caller skipped is observed before the next chunk is enforced (or by `summary`),
+  so monitoring never misses a chunk. Every `to_dict()` holds only JSON/msgpack builtins.
 """
 
 from __future__ import annotations
 
 import time
 from collections import Counter
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
 
 from safecontract.proxy import jit
-from safecontract.proxy.calibration_report import CalibrationReport
-from safecontract.proxy.chunk_report import WIRE_VIOLATION_LIMIT, ChunkReport, json_float
-from safecontract.proxy.conformal import ConformalScorer
-from safecontract.proxy.contract import Contract
-from safecontract.proxy.enforce import Enforcer, NoSafeActionError
-from safecontract.proxy.guard_alarms import DetectorConfig, GuardDetectors
+from safecontract.proxy.alarm.detectors import DetectorConfig, GuardDetectors
+from safecontract.proxy.alarm.observer import CompiledObserver, compiled_observer
+from safecontract.proxy.contract.calibration_report import CalibrationReport
+from safecontract.proxy.contract.conformal import ConformalScorer
+from safecontract.proxy.contract.model import Contract
+from safecontract.proxy.enforcement.enforcer import Enforcer, NoSafeActionError
+from safecontract.proxy.enforcement.modes import check_mode
+from safecontract.proxy.enforcement.violations import ViolationTable
 from safecontract.proxy.guard_inputs import as_array, is_valid_raw, unbounded_contract
-from safecontract.proxy.guard_kernels import CompiledObserver, compiled_observer
-from safecontract.proxy.modes import check_mode
-from safecontract.proxy.monitors import MonitorConfig, StreamingMonitors
-from safecontract.proxy.violations import ViolationTable
+from safecontract.proxy.monitors.base import ChunkView, MonitorSet
+from safecontract.proxy.monitors.config import MonitorConfig
+from safecontract.proxy.reports import (
+    WIRE_VIOLATION_LIMIT,
+    ChunkReport,
+    EnforcementReport,
+    MonitoringReport,
+    json_float,
+)
 
 _F64 = np.dtype(np.float64)
 
@@ -51,12 +64,14 @@ class SafetyGuard:
 
     contract: the contract to enforce, or None for monitor-only mode (nothing is enforced except
         that non-finite / wrongly shaped / non-numeric chunks are still replaced by a hold).
-    mode: one of `safecontract.proxy.modes.MODES`.
+    mode: a registered mode (`safecontract.proxy.enforcement.modes.mode_names()`).
     executed_steps: K, how many leading steps of each chunk the robot executes (openpi's
         ActionChunkBroker action_horizon). None = the whole chunk. Monitors, p-values, the alarm
         and the carried "last executed action" use only these K steps.
     monitor_config: thresholds for the streaming monitors (default: `contract.metadata["monitors"]`,
         else from the contract's soft velocity limit).
+    monitor_families: registry names of the monitor families to run (None = every registered one).
+    monitor_params: the families' fitted parameters by name (default: ``contract.metadata["monitor_params"]``).
     scorer: conformal scorer for p-values (default: the contract's soft tier scorer, if any).
     detector: which alarm statistic raises alarms (default: the contract's calibrated one).
     backend: "auto" (default), "numpy" or "numba": who computes enforcement, monitors, p-values and the
@@ -70,6 +85,8 @@ class SafetyGuard:
         *,
         executed_steps: int | None = None,
         monitor_config: MonitorConfig | None = None,
+        monitor_families: Sequence[str] | None = None,
+        monitor_params: Mapping[str, Mapping[str, Any]] | None = None,
         scorer: ConformalScorer | None = None,
         detector: DetectorConfig | None = None,
         backend: str = "auto",
@@ -91,23 +108,23 @@ class SafetyGuard:
             monitor_config = MonitorConfig.from_dict(contract.metadata["monitors"])
         self.scorer = scorer
         self._monitor_config = monitor_config
+        self._monitor_families = None if monitor_families is None else tuple(monitor_families)
+        if monitor_params is None and contract is not None:
+            monitor_params = contract.metadata.get("monitor_params")
+        self._monitor_params = monitor_params
         self._soft = contract.soft_limits if contract is not None else None
         self._dim: int | None = contract.dim if contract is not None else None
+        self._contract_name = contract.name if contract is not None else "none"
         self._enforcer: Enforcer | None = None
-        self._monitors: StreamingMonitors | None = None
+        self._monitors: MonitorSet | None = None
         self._detectors = GuardDetectors(contract, self.detector_config)
         self._observer: CompiledObserver | bool | None = None  # built once the kernels are loaded; False = never
         self._last_horizon = 1
-        self._last_monitors: dict[str, float] = {}
         #: the calibration report when the guard was built by `from_demos`, else None
         self.calibration_report: CalibrationReport | None = None
         self.reset()
 
     # ------------------------------------------------------------------ construction helpers
-    @classmethod
-    def from_contract(cls, contract: Contract, mode: str = "clip", **kwargs: Any) -> SafetyGuard:
-        return cls(contract, mode, **kwargs)
-
     @classmethod
     def from_demos(
         cls,
@@ -137,36 +154,41 @@ class SafetyGuard:
         return guard
 
     # ------------------------------------------------------------------ the hot path
-    def step(self, chunk: Any, *, current_state: Any = None) -> tuple[np.ndarray, ChunkReport]:
+    def step(self, chunk: Any, *, current_state: Any = None, received_at: float | None = None,
+             observation: Mapping[str, np.ndarray] | None = None) -> tuple[np.ndarray, ChunkReport]:
         """Validate, enforce and monitor one chunk. chunk: (H, D) numeric, env units.
 
-        Same as `enforce_chunk` followed by `observe`: the report is complete (this chunk's
-        monitors, p-values and alarm). Raises NoSafeActionError as `enforce_chunk` does.
+        `enforce_chunk` followed by `observe`: the report carries this chunk's monitors, p-values and
+        alarm (an alarm it reports is not reported again). Raises NoSafeActionError as `enforce_chunk` does.
         """
-        enforced, report = self.enforce_chunk(chunk, current_state=current_state)
-        self.observe(report)
+        enforced, report = self.enforce_chunk(chunk, current_state=current_state, received_at=received_at,
+                                              observation=observation)
+        observed = self.observe(report)
         self._alarms_unreported = 0  # delivered in this very report
-        return enforced, report
+        return enforced, observed
 
-    def enforce_chunk(self, chunk: Any, *, current_state: Any = None) -> tuple[np.ndarray, ChunkReport]:
+    def enforce_chunk(self, chunk: Any, *, current_state: Any = None, received_at: float | None = None,
+                      observation: Mapping[str, np.ndarray] | None = None) -> tuple[np.ndarray, ChunkReport]:
         """The latency-critical half of `step`: validate and enforce; monitors are not updated yet.
 
-        current_state: (D,) robot position (action units), used only if this chunk must be held
-        before any action was executed; without it such a hold raises NoSafeActionError and the
-        guard's state is unchanged. The report's monitors and detector show the state observed
-        through the previous chunk (`observed_through_chunk`), its p-values are empty, and `alarm`
-        is True when an alarm raised while observing an earlier chunk has not been reported yet.
-        Call `observe(report)` before the next chunk.
+        current_state: (D,) robot position (action units, ``obs[guard.state_key]``): the hold target if
+        this chunk must be held before any action was executed (without it such a hold raises
+        NoSafeActionError and the guard's state is unchanged), and what monitors see as the chunk's
+        state. received_at: the request's arrival (``time.perf_counter`` seconds), for monitors.
+        observation: the robot's values of ``observation_keys`` at this request (float64 arrays), for monitors.
+        The report's monitoring part is the state observed through the previous chunk (monitors and
+        detector; no p-values or soft-tier counts: those are per chunk); its `alarm` is True when an alarm
+        raised while observing an earlier chunk has not been reported yet. Pass the report to `observe`
+        after the send.
         """
         t0 = time.perf_counter()
-        if self._pending is not None:
-            self._observe_pending()  # the caller skipped observe(): never lose a chunk's monitoring
+        if self._unobserved is not None:
+            self._observe(self._unobserved)  # the caller skipped observe(): never lose a chunk's monitoring
         enforcer = self._enforcer
         if enforcer is not None and type(chunk) is np.ndarray and (
                 fast := enforcer.enforce_fast(chunk, self._chunk_index + 1, self._step)) is not None:
-            return self._fast_report(fast, t0)
+            return self._fast_report(fast, t0, current_state, received_at, observation)
         arr = chunk if type(chunk) is np.ndarray else as_array(chunk)
-        enforcer = self._enforcer
         if enforcer is None:  # the first chunk of a guard (a monitor-only one learns D from it)
             if self._dim is None and arr is not None and arr.ndim == 2 and arr.shape[1] >= 1:
                 self._dim = arr.shape[1]
@@ -175,8 +197,9 @@ class SafetyGuard:
                 raise NoSafeActionError(
                     "first chunk is not a 2-D numeric (H, D) array and the guard has no contract to hold at")
         chunk_index = self._chunk_index + 1
-        # The robot's position matters only to a hold before any executed action (Enforcer._hold_value).
-        target = None if current_state is None or enforcer.has_history else self._state_target(current_state)
+        state = self._state_target(current_state)
+        # The robot's position matters to a hold before any executed action (Enforcer._hold_value).
+        target = None if enforcer.has_history else state
         result = enforcer.enforce(chunk, chunk_index, self._step, hold_target=target)  # may raise: nothing changed
         self._chunk_index = chunk_index
         enforced = result.actions
@@ -188,6 +211,7 @@ class SafetyGuard:
         # (A chunk the enforcer did not hold was valid: finite, real-numeric, (H, D).)
         raw_ok = not result.held or (is_valid_raw(arr, self._dim) and arr.shape == enforced.shape)
         self._last_horizon = horizon
+        step_start = self._step
         self._step += k
 
         # Violations of steps the robot will not execute (index >= K) are not violations of the
@@ -207,20 +231,18 @@ class SafetyGuard:
             max_correction = float(np.abs(enforced - np.asarray(arr, dtype=np.float64)).max())
         else:
             max_correction = 0.0  # every step passed bit-identical
-        report = self._report(chunk_index, k, horizon, result.held, result.hold_reason, n_modified, max_correction,
-                              executed, counts, n_table - len(executed))
-        whole = raw_ok and k == horizon and type(arr) is np.ndarray and arr.dtype == _F64  # asarray: a view anyway
-        self._pending = (report, arr if whole else np.asarray(arr[:k], dtype=_F64) if raw_ok else None)
-        if counts:
-            totals = self._totals
-            for kind, n in counts.items():  # (Counter.update's generic path costs more than this loop)
-                totals[kind] = totals.get(kind, 0) + n
+        self._count(counts)
         self._n_holds += result.held
-        report.guard_us = (time.perf_counter() - t0) * 1e6
-        return enforced, report
+        raw = np.asarray(arr, dtype=_F64) if raw_ok else None
+        enforcement = EnforcementReport(
+            chunk_index, step_start, horizon, k, self.mode, self._contract_name, result.held, result.hold_reason,
+            n_modified, max_correction, executed, counts, n_table - len(executed),
+            (time.perf_counter() - t0) * 1e6, None, raw, state, received_at, observation)
+        return enforced, self._issue(enforcement)
 
     def _fast_report(self, fast: tuple[np.ndarray, np.ndarray, ViolationTable, dict[str, int], int, float],
-                     t0: float) -> tuple[np.ndarray, ChunkReport]:
+                     t0: float, current_state: Any, received_at: float | None,
+                     observation: Mapping[str, np.ndarray] | None) -> tuple[np.ndarray, ChunkReport]:
         """The rest of `enforce_chunk` after `Enforcer.enforce_fast` (a valid float chunk, never held):
         the same report and state updates as the general path, without its checks."""
         enforced, raw, table, counts, n_modified, max_correction = fast
@@ -236,42 +258,61 @@ class SafetyGuard:
             table = table.head(int(np.searchsorted(table.index, k)))
             counts = table.counts()
             unexecuted = n_table - len(table)
-        contract = self.contract
-        report = ChunkReport(
-            chunk_index, step_start, horizon, k, self.mode, contract.name if contract is not None else "none",
-            False, None, n_modified,
-            max_correction, table, counts, dict(self._last_monitors), [], self._detectors.state(),
-            self._alarms_unreported > 0, 0.0, None, unexecuted, self._observed_chunk)
-        self._alarms_unreported = 0
-        self._pending = (report, raw if k == horizon else raw[:k])
         if counts:
-            totals = self._totals
-            for kind, n in counts.items():
-                totals[kind] = totals.get(kind, 0) + n
-        report.guard_us = (time.perf_counter() - t0) * 1e6
-        return enforced, report
+            self._count(counts)
+        state = None if current_state is None else self._state_target(current_state)
+        enforcement = EnforcementReport(
+            chunk_index, step_start, horizon, k, self.mode, self._contract_name, False, None, n_modified,
+            max_correction, table, counts, unexecuted, (time.perf_counter() - t0) * 1e6, None, raw, state,
+            received_at, observation)
+        return enforced, self._issue(enforcement)
 
     def observe(self, report: ChunkReport) -> ChunkReport:
-        """The monitoring half of `step`: streaming monitors, p-values, soft-tier exceedances and the
-        alarm for the raw executed steps of the chunk `enforce_chunk` returned `report` for.
-        Completes `report` in place (its `alarm` then means: an alarm fired on this chunk) and
-        returns it. Idempotent; a report of an older chunk, or after `reset()`, is returned unchanged.
+        """The monitoring half of `step`: every monitor family, p-values, soft-tier exceedances and the
+        alarm for the chunk `enforce_chunk` returned `report` for.
+
+        Returns a new report: the same enforcement, this chunk's monitoring (its `alarm`: an alarm fired
+        on this chunk). Observing the same report again returns the same result; a report of a chunk
+        that is already observed (or from before `reset()`) is returned unchanged.
         """
-        if self._pending is not None and self._pending[0] is report:
-            self._observe_pending()
+        enforcement = report.enforcement
+        if self._unobserved is enforcement:
+            return ChunkReport(enforcement, self._observe(enforcement))
+        last = self._last_observed
+        if last is not None and last[0] is enforcement:
+            return ChunkReport(enforcement, last[1])
         return report
 
-    def _observe_pending(self) -> None:
+    def _issue(self, enforcement: EnforcementReport, *, observable: bool = True) -> ChunkReport:
+        """The report `enforce_chunk` / `hold` returns: this enforcement with the latest monitoring,
+        whose alarm flag says whether an alarm is still unreported. An observable chunk (every chunk the
+        policy sent; not a watchdog hold) is the one `observe` takes next."""
+        unreported = self._alarms_unreported > 0
+        self._alarms_unreported = 0
+        m = self._monitoring  # the state through the last observed chunk; p-values and soft counts were its own
+        monitoring = MonitoringReport(m.observed_through_chunk, m.monitors, [], m.detector, unreported, {})
+        if observable:
+            self._unobserved = enforcement
+        return ChunkReport(enforcement, monitoring)
+
+    def _observe(self, enforcement: EnforcementReport) -> MonitoringReport:
+        """Monitor one chunk (its raw executed steps; an unusable chunk updates nothing) and remember it."""
         t0 = time.perf_counter()
-        report, raw_exec = self._pending  # type: ignore[misc]
-        self._pending = None
-        alarm = False
-        p_values: list[float] = []
-        soft_counts: dict[str, int] = {}
-        if raw_exec is not None:
-            self._last_monitors = self._monitors.update_valid(raw_exec) if self._monitors else {}
+        self._unobserved = None
+        raw = enforcement.raw
+        if raw is None:  # NaN, a wrong shape or dtype: nothing the policy asked for can be monitored
+            monitoring = MonitoringReport(enforcement.chunk, self._monitoring.monitors, [], self._detectors.state(),
+                                          False, {}, (time.perf_counter() - t0) * 1e6)
+        else:
+            k = enforcement.executed_steps
+            raw_exec = raw if k == raw.shape[0] else raw[:k]
+            view = ChunkView(raw_exec, raw, self._prev_raw, self._prev_executed, enforcement.state,
+                             enforcement.step_start, enforcement.chunk, enforcement.received_at,
+                             enforcement.observation)
+            self._prev_raw, self._prev_executed = raw, k
+            monitors = self._monitors.update(view) if self._monitors is not None else {}
             observer = compiled_observer(self)
-            if observer is not None:  # the same results, one compiled call (guard_kernels.py)
+            if observer is not None:  # the same results, one compiled call (alarm/observer.py)
                 p, soft_counts, alarm, self._soft_tail = observer.update(self._soft_tail, raw_exec)
             else:
                 p = self.scorer.p_values(raw_exec) if self.scorer is not None else None
@@ -279,17 +320,14 @@ class SafetyGuard:
                 alarm = self._detectors.update(raw_exec, p)
                 tail = raw_exec[-2:]
                 self._soft_tail = np.concatenate((self._soft_tail, tail))[-2:] if self._soft_tail.size else tail
-            p_values = [] if p is None else p.tolist()
-        self._observed_chunk = report.chunk
-        report.monitors = dict(self._last_monitors)
-        report.p_values = p_values
-        report.soft_exceedances = soft_counts
-        report.detector = self._detectors.state()
-        report.alarm = alarm
-        report.observed_through_chunk = report.chunk
-        report.observe_us = (time.perf_counter() - t0) * 1e6
-        self._n_alarms += int(alarm)
-        self._alarms_unreported += int(alarm)
+            self._n_alarms += int(alarm)
+            self._alarms_unreported += int(alarm)
+            monitoring = MonitoringReport(enforcement.chunk, monitors, [] if p is None else p.tolist(),
+                                          self._detectors.state(), alarm, soft_counts,
+                                          (time.perf_counter() - t0) * 1e6)
+        self._monitoring = monitoring
+        self._last_observed = (enforcement, monitoring)
+        return monitoring
 
     def hold(self, horizon: int | None = None, reason: str = "fault", fault: dict[str, Any] | None = None, *,
              current_state: Any = None) -> tuple[np.ndarray, ChunkReport]:
@@ -299,8 +337,9 @@ class SafetyGuard:
         robot position, the hold target when nothing was executed yet; without it that case raises
         NoSafeActionError. Monitors are not updated: no policy output was seen.
         """
-        if self._pending is not None:
-            self._observe_pending()
+        t0 = time.perf_counter()
+        if self._unobserved is not None:
+            self._observe(self._unobserved)
         enforcer = self._ensure_enforcer()
         if enforcer is None:
             raise NoSafeActionError("cannot hold: a monitor-only guard that has seen no chunk knows no pose")
@@ -311,11 +350,13 @@ class SafetyGuard:
             enforcer.reset(chunk[0])  # the robot is told to stay where it is: that is now the executed action
         self._chunk_index += 1
         k = h if self.executed_steps is None else min(self.executed_steps, h)
+        step_start = self._step
         self._step += k
         self._n_holds += 1
-        report = self._report(self._chunk_index, k, h, True, reason, h, float("nan"), ViolationTable.empty(), {},
-                              fault=fault)
-        return chunk, report
+        enforcement = EnforcementReport(
+            self._chunk_index, step_start, h, k, self.mode, self._contract_name, True, reason, h, float("nan"),
+            ViolationTable.empty(), {}, 0, (time.perf_counter() - t0) * 1e6, fault)
+        return chunk, self._issue(enforcement, observable=False)
 
     # ------------------------------------------------------------------ episode bookkeeping
     def reset(self) -> None:
@@ -325,26 +366,29 @@ class SafetyGuard:
         self._n_holds = 0
         self._n_alarms = 0
         self._totals: Counter[str] = Counter()
-        self._last_monitors = {}
-        self._pending: tuple[ChunkReport, np.ndarray | None] | None = None
+        self._unobserved: EnforcementReport | None = None  # the chunk observe() takes next
+        self._last_observed: tuple[EnforcementReport, MonitoringReport] | None = None
+        self._prev_raw: np.ndarray | None = None  # the last observed chunk's raw (H, D), for monitors
+        self._prev_executed = 0
         self._alarms_unreported = 0
-        self._observed_chunk = -1
         self._soft_tail = np.empty((0, self._dim or 0))
         self._detectors.reset()
+        self._monitoring = MonitoringReport(-1, {}, [], self._detectors.state(), False, {})
         if self._enforcer is not None:
             self._enforcer.reset()
         if self._monitors is not None:
             self._monitors.reset()
 
     def episode_metrics(self) -> dict[str, float]:
-        """Per-episode monitor values so far (same numbers as the offline `episode_metrics`)."""
-        if self._pending is not None:
-            self._observe_pending()
+        """Per-episode values of every monitor family so far (as their offline metrics)."""
+        if self._unobserved is not None:
+            self._observe(self._unobserved)
         return dict(self._monitors.values()) if self._monitors is not None else {}
 
     def summary(self) -> dict[str, Any]:
-        if self._pending is not None:
-            self._observe_pending()
+        """The episode so far: steps, chunks, holds, alarms, violation totals, monitors, detector state."""
+        if self._unobserved is not None:
+            self._observe(self._unobserved)
         return {
             "steps": self._step,
             "chunks": self._chunk_index + 1,
@@ -369,23 +413,23 @@ class SafetyGuard:
         return None if self.contract is None else self.contract.state_key
 
     @property
+    def observation_keys(self) -> tuple[str, ...]:
+        """The observation keys the monitor families read (from their fitted parameters): what a caller
+        passes as ``observation`` with each chunk. Empty when no family reads any."""
+        if self._monitors is None:
+            self._ensure_enforcer()
+        return () if self._monitors is None else self._monitors.observation_keys
+
+    @property
     def next_chunk(self) -> int:
         """The episode chunk index the next `step` / `enforce_chunk` / `hold` will report."""
         return self._chunk_index + 1
 
     # ------------------------------------------------------------------ internals
-    def _report(self, chunk: int, k: int, horizon: int, held: bool, reason: str | None, modified: int,
-                max_correction: float, violations: ViolationTable, counts: dict[str, int],
-                unexecuted_violations: int = 0, *,
-                fault: dict[str, Any] | None = None) -> ChunkReport:
-        # Positional, in ChunkReport's field order (half the cost of keywords; test_guard checks the order).
-        report = ChunkReport(
-            chunk, self._step - k, horizon, k, self.mode, self.contract.name if self.contract is not None else "none",
-            held, reason, modified, max_correction, violations, counts, dict(self._last_monitors), [],
-            self._detectors.state(), self._alarms_unreported > 0, 0.0, fault, unexecuted_violations,
-            self._observed_chunk)
-        self._alarms_unreported = 0
-        return report
+    def _count(self, counts: dict[str, int]) -> None:
+        totals = self._totals
+        for kind, n in counts.items():  # (Counter.update's generic path costs more than this loop)
+            totals[kind] = totals.get(kind, 0) + n
 
     def _state_target(self, current_state: Any) -> np.ndarray | None:
         """The robot's position as a hold target, or None when absent or unusable (not finite (D,))."""
@@ -403,11 +447,10 @@ class SafetyGuard:
         if self._dim is None:
             return None
         contract = self.contract if self.contract is not None else unbounded_contract(self._dim)
-        # invent_first_hold=False: a hold before any executed action needs the robot's own position.
-        self._enforcer = Enforcer(contract, self.mode, executed_steps=self.executed_steps, invent_first_hold=False,
-                                  backend=self.backend)
+        self._enforcer = Enforcer(contract, self.mode, executed_steps=self.executed_steps, backend=self.backend)
         config = self._monitor_config or MonitorConfig.for_contract(contract)
-        self._monitors = StreamingMonitors(config, self._dim, backend=self.backend)
+        self._monitors = MonitorSet(config, self._dim, backend=self.backend, families=self._monitor_families,
+                                    params=self._monitor_params)
         if self._soft_tail.shape[1] != self._dim:
             self._soft_tail = np.empty((0, self._dim))
         return self._enforcer
@@ -425,6 +468,8 @@ __all__ = [
     "WIRE_VIOLATION_LIMIT",
     "ChunkReport",
     "DetectorConfig",
+    "EnforcementReport",
+    "MonitoringReport",
     "NoSafeActionError",
     "SafetyGuard",
     "calibrate_contract",

@@ -12,10 +12,10 @@ from typing import Any
 
 import numpy as np
 
-from safecontract.proxy.calibrate import calibrate
-from safecontract.proxy.calibration_report import CalibrationReport
-from safecontract.proxy.contract import Contract
-from safecontract.proxy.monitor_config import MonitorConfig
+from safecontract.proxy.contract.calibrate import calibrate
+from safecontract.proxy.contract.calibration_report import CalibrationReport
+from safecontract.proxy.contract.model import Contract
+from safecontract.proxy.monitors.config import MonitorConfig
 
 __all__ = ["calibrate_contract", "holdout_false_alarms", "monitor_config_from_demos"]
 

@@ -6,7 +6,7 @@ from typing import Any
 
 import numpy as np
 
-from safecontract.proxy.contract import Contract
+from safecontract.proxy.contract.model import Contract
 
 __all__ = ["as_array", "is_valid_raw", "unbounded_contract"]
 

@@ -20,7 +20,8 @@ Backends (``SafetyGuard(..., backend=...)``):
            numpy; a missing numba does too.
 
 Nothing here imports numba at module import: ``import safecontract.proxy`` and the CLI stay light.
-Kernel modules (``*_jit.py``) import numba at their top and are imported only by :func:`warm_up`.
+Kernel modules (``KERNEL_MODULES``: ``numba_kernels.py`` and ``*_numba.py`` in the concept folders) import
+numba at their top and are imported only by :func:`warm_up`.
 numba's on-disk cache is keyed by the file of each compiled function, so a kernel calls only
 kernels of its own module (a change in another file would not invalidate its cached code).
 Their inputs are normalised by the callers (C-contiguous, writable float64 / int64 arrays), so a
@@ -39,20 +40,24 @@ from pathlib import Path
 from types import ModuleType
 from typing import Any
 
-__all__ = ["BACKENDS", "available", "cached", "kernels", "ready", "request", "select", "warm_up"]
+__all__ = ["BACKENDS", "available", "cached", "computes", "kernels", "ready", "request", "select", "warm_up"]
 
 BACKENDS: tuple[str, ...] = ("auto", "numpy", "numba")
 ENV = "SAFECONTRACT_JIT"
 #: Modules holding compiled kernels; each has ``warm() -> None`` that runs every kernel once.
-KERNEL_MODULES: tuple[str, ...] = ("enforce_jit", "monitors_jit", "alarm_jit")
+KERNEL_MODULES: tuple[str, ...] = ("enforcement.numba_kernels", "monitors.action_stream_numba", "alarm.numba_kernels")
 #: The entry kernel of each module (what :func:`cached` looks for in numba's cache).
-_ENTRY = {"enforce_jit": "enforce_kernel", "monitors_jit": "monitors_kernel", "alarm_jit": "observe_kernel"}
+_ENTRY = {"enforcement.numba_kernels": "enforce_kernel", "monitors.action_stream_numba": "monitors_kernel",
+          "alarm.numba_kernels": "observe_kernel"}
 
 _lock = threading.Lock()
 _done = threading.Event()
 _thread: threading.Thread | None = None
 _kernels: ModuleType | None = None
 _result: dict[str, Any] = {}
+#: (kind, name) pairs the loaded kernels declare they compute: each kernel module's ``COMPUTES``
+#: ``{"monitor": (family names), "mode": (mode names)}``; anything not declared runs its numpy reference.
+_computes: frozenset[tuple[str, str]] = frozenset()
 
 
 def _disabled() -> bool:
@@ -70,8 +75,16 @@ def ready() -> bool:
 
 
 def kernels() -> ModuleType | None:
-    """The namespace of loaded kernels (attributes of every ``*_jit`` module), or None if not ready."""
+    """The namespace of loaded kernels (attributes of every ``KERNEL_MODULES`` module), or None if not ready."""
     return _kernels
+
+
+def computes(kind: str, name: str) -> bool:
+    """True when the loaded kernels declare that they compute ``name`` of ``kind`` ("monitor" or "mode").
+
+    False while the kernels are not loaded, and always for a monitor family or mode no kernel declares:
+    the caller then runs the numpy reference (a new family or mode works before anyone writes a kernel)."""
+    return (kind, name) in _computes
 
 
 def select(backend: str) -> str:
@@ -96,12 +109,14 @@ def cached() -> bool:
     ``NUMBA_CACHE_DIR`` or the user-wide cache), so loading them needs no compile. A heuristic: an
     entry left by an older source is recompiled on load."""
     user_dir = os.environ.get("NUMBA_CACHE_DIR")  # when set, numba uses it alone
-    here = [] if user_dir else [Path(__file__).resolve().parent / "__pycache__"]
+    proxy_dir = Path(__file__).resolve().parent
     user_wide = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "numba"
     roots = [Path(user_dir)] if user_dir else [user_wide]
     for mod, fn in _ENTRY.items():
-        pattern = f"{mod}.{fn}-*.nbi"
-        if any(h.is_dir() and any(h.glob(pattern)) for h in here):
+        folder, _, stem = mod.rpartition(".")
+        pattern = f"{stem}.{fn}-*.nbi"  # numba names a cache entry after the kernel's file and function
+        here = proxy_dir / folder / "__pycache__"
+        if not user_dir and here.is_dir() and any(here.glob(pattern)):
             continue
         if not any(r.is_dir() and any(r.rglob(pattern)) for r in roots):
             return False
@@ -143,18 +158,21 @@ def warm_up(timeout: float | None = None) -> dict[str, Any]:
 
 
 def _load() -> None:
-    global _kernels
+    global _kernels, _computes
     t0 = time.perf_counter()
     try:
         import numba  # noqa: F401  (timed apart: most of a warm load is this import)
 
         t1 = time.perf_counter()
         ns = ModuleType("safecontract.proxy.jit.kernels")
+        declared: set[tuple[str, str]] = set()
         for name in KERNEL_MODULES:
             mod = importlib.import_module(f"safecontract.proxy.{name}")
             mod.warm()
             for attr in getattr(mod, "__all__", ()):
                 setattr(ns, attr, getattr(mod, attr))
+            declared.update((kind, n) for kind, names in getattr(mod, "COMPUTES", {}).items() for n in names)
+        _computes = frozenset(declared)
         _result.update(backend="numba", seconds=time.perf_counter() - t0, import_s=t1 - t0, error=None)
         _kernels = ns
     except Exception as exc:  # noqa: BLE001  (any failure leaves the numpy path in place, and says why)

@@ -7,8 +7,14 @@ import math
 import numpy as np
 import pytest
 
-from safecontract.proxy.alarm import EpisodeAlarm, EvidenceModel, calibrate_threshold, episode_maximum, statistic_path
-from safecontract.proxy.calibrate import calibrate
+from safecontract.proxy.alarm.episode_alarm import (
+    EpisodeAlarm,
+    EvidenceModel,
+    calibrate_threshold,
+    episode_maximum,
+    statistic_path,
+)
+from safecontract.proxy.contract.calibrate import calibrate
 from safecontract.proxy.guard import DetectorConfig, SafetyGuard, calibrate_contract
 
 

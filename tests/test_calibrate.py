@@ -8,14 +8,14 @@ import math
 import numpy as np
 import pytest
 
-from safecontract.proxy.calibrate import (
+from safecontract.proxy.contract.calibrate import (
     MAX_STORED_SCORES,
     CalibrationReport,
     ConformalScorer,
     calibrate,
     conformal_quantile_index,
 )
-from safecontract.proxy.contract import Contract
+from safecontract.proxy.contract.model import Contract
 
 
 def iid_episodes(seed: int, n_eps: int = 20, T: int = 60, D: int = 3) -> list[np.ndarray]:

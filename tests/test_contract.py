@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from safecontract.proxy.contract import SCHEMA_VERSION, Contract
+from safecontract.proxy.contract.model import SCHEMA_VERSION, Contract
 
 
 def make(**kw) -> Contract:

@@ -40,7 +40,7 @@ def test_the_compiled_kernels_are_imported_only_when_a_guard_may_use_them() -> N
                           "g = SafetyGuard(Contract.box(-np.ones(2), np.ones(2), 0.5), backend='numpy')\n"
                           "g.step(np.zeros((3, 2)))")
     assert not any(m.split(".")[0] in ("numba", "llvmlite") for m in mods)
-    assert not any(m.startswith("safecontract.proxy") and m.endswith("_jit") for m in mods)
+    assert not any(m.startswith("safecontract.proxy") and "numba" in m for m in mods)
 
 
 def test_package_import_is_light() -> None:

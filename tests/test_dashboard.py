@@ -20,7 +20,7 @@ from safecontract.dashboard.cli_args import add_rerun_arguments, start_sink_from
 from safecontract.dashboard.outputs import OutputSpec, spawn_viewer_command, web_viewer_command, web_viewer_url
 from safecontract.dashboard.readback import read_recording
 from safecontract.dashboard.sink import RerunSink
-from safecontract.proxy.contract import Contract
+from safecontract.proxy.contract.model import Contract
 from safecontract.proxy.guard import SafetyGuard
 from safecontract.proxy.service.events import EventBus
 
@@ -435,9 +435,9 @@ def test_robot_observation_frames_state_and_the_session_panel(tmp_path: Path) ->
             payload = {"chunk": report.chunk, "raw": raw, "enforced": enforced, "report": d, "proxy_timing": {},
                        "fault": None}
             if c == 0:  # the observation bytes exactly as a robot sends them (HWC and LeRobot CHW frames)
-                payload["observation_msgpack"] = packb({"observation.state": np.arange(D, dtype=np.float64) + i,
-                                                        "observation.images.top": green,
-                                                        "observation.image": green.transpose(2, 0, 1).copy()})
+                payload["observation"] = {"codec": "msgpack-numpy", "bytes": packb({
+                    "observation.state": np.arange(D, dtype=np.float64) + i, "observation.images.top": green,
+                    "observation.image": green.transpose(2, 0, 1).copy()})}
             bus.publish("chunk", sid, payload)
         if i == 0:
             bus.publish("alarm", sid, {"chunk": 1, "source": "detector", "message": "change detector alarm",
@@ -483,6 +483,6 @@ def test_panel_states_the_alarm_guarantee_and_stored_recommendations() -> None:
     monitor_only = markdown(SessionPanel("s2"), None)
     assert "monitor-only" in monitor_only
     from safecontract.dashboard import panel
-    from safecontract.proxy import select
+    from safecontract.proxy.selection import ranking as select
 
     assert panel.MIN_PER_CLASS == select.MIN_PER_CLASS

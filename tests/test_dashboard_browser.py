@@ -32,7 +32,7 @@ from openpi_client.websocket_client_policy import WebsocketClientPolicy
 from PIL import Image
 
 from safecontract.dashboard.sink import RerunSink
-from safecontract.proxy.contract import Contract
+from safecontract.proxy.contract.model import Contract
 from safecontract.proxy.service.config import ProxyConfig
 from safecontract.proxy.service.server import ProxyServer
 

@@ -121,7 +121,7 @@ def test_the_finding_says_whether_the_signatures_differ() -> None:
 
 
 def test_the_summary_prints_readings_the_length_check_and_trust_numbers() -> None:
-    from safecontract.proxy.select import format_ranking_table
+    from safecontract.proxy.selection.ranking import format_ranking_table
 
     noise = _selection({"jerk_violations": 0.99, "jerk_violation_rate": 0.97}, length=1.0)
     text = format_demo_summary(_results(noise, None), format_ranking_table)

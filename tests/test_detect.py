@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from safecontract.proxy.detect import (
+from safecontract.proxy.alarm.cusum import (
     BernoulliCUSUM,
     PaperCUSUM,
     cusum_alarm_probability,

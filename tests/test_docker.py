@@ -931,7 +931,7 @@ def test_ports_health_checks_volumes_and_paths_agree(variant: str) -> None:
     proxy_port = int(flag(proxy_args, "--port"))
     assert flag(proxy_args, "--upstream") == f"ws://policy:{policy_port}"
     assert flag(proxy_args, "--host") == "0.0.0.0"
-    assert flag(proxy_args, "--mode") in proxy_config.MODES
+    assert flag(proxy_args, "--mode") in proxy_config.mode_names()
     assert urlsplit(healthcheck_url(svc["proxy"])) == urlsplit(f"http://127.0.0.1:{proxy_port}/healthz")
     assert published(svc["proxy"]) == [(bind, proxy_port, proxy_port)]
 

@@ -15,8 +15,9 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from safecontract.proxy.contract import Contract
-from safecontract.proxy.enforce import KINDS, MODES, Enforcer, EnforceResult, Violation
+from safecontract.proxy.contract.model import Contract
+from safecontract.proxy.enforcement.enforcer import KINDS, Enforcer, EnforceResult, NoSafeActionError, Violation
+from safecontract.proxy.enforcement.modes import Mode, check_mode, get_mode, mode_names, register_mode, unregister_mode
 
 PROPS = settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 
@@ -284,17 +285,17 @@ def test_monitor_is_bit_identical_and_records_match_reject(seed: int, dtype) -> 
         assert res.actions.dtype == raw.dtype and res.actions.tobytes() == raw.tobytes()
         assert res.actions is not raw and not res.modified.any() and not res.held
     # reject holds exactly the chunks that monitor finds violations in (first chunk: same history).
-    r = Enforcer(contract, "reject").enforce(chunks[0], 0, 0)
+    r = Enforcer(contract, "reject").enforce(chunks[0], 0, 0, hold_target=chunks[0][0])
     assert r.held == bool(mon[0].violations)
     assert [v.to_dict() for v in r.violations] == [v.to_dict() for v in mon[0].violations]
 
 
 @PROPS
-@given(seed=st.integers(0, 2**32 - 1), mode=st.sampled_from(MODES), bad=st.sampled_from(["nan", "inf", "-inf"]))
+@given(seed=st.integers(0, 2**32 - 1), mode=st.sampled_from(mode_names()), bad=st.sampled_from(["nan", "inf", "-inf"]))
 def test_non_finite_never_passes(seed: int, mode: str, bad: str) -> None:
     contract, chunks, K = random_case(seed)
     e = Enforcer(contract, mode, executed_steps=K)
-    e.enforce(chunks[0], 0, 0)
+    e.enforce(chunks[0], 0, 0, hold_target=chunks[0][0])  # (the robot's position, for a reject hold)
     last = e.last_action
     rng = np.random.default_rng(seed)
     ch = chunks[-1].copy()
@@ -368,9 +369,12 @@ def test_scale_keeps_direction(c2: Contract) -> None:
 
 def test_reject_holds_last_safe_action_and_first_chunk_rules(c2: Contract) -> None:
     e = Enforcer(c2, "reject")
-    res = e.enforce(np.array([[5.0, 5.0], [0.0, 5.0]]), 0, 0)  # first chunk, no predecessor
+    with pytest.raises(NoSafeActionError):  # first chunk, no predecessor, no robot position: never a made-up pose
+        e.enforce(np.array([[5.0, 5.0], [0.0, 5.0]]), 0, 0)
+    assert e.last_action is None
+    res = e.enforce(np.array([[5.0, 5.0], [0.0, 5.0]]), 0, 0, hold_target=np.array([5.0, 5.0]))
     assert res.held and res.hold_reason == "reject: bounds, velocity violation"
-    np.testing.assert_array_equal(res.actions, [[1.0, 5.0], [1.0, 5.0]])  # first finite row, clipped
+    np.testing.assert_array_equal(res.actions, [[1.0, 5.0], [1.0, 5.0]])  # the robot's position, clipped
     ok = e.enforce(np.array([[0.95, 5.5]]), 1, 2)
     assert not ok.held and ok.violations == []
     res = e.enforce(np.array([[0.0, 5.5]]), 2, 3)
@@ -378,7 +382,7 @@ def test_reject_holds_last_safe_action_and_first_chunk_rules(c2: Contract) -> No
     np.testing.assert_array_equal(res.actions, [[0.95, 5.5]])
 
 
-@pytest.mark.parametrize("mode", MODES)
+@pytest.mark.parametrize("mode", mode_names())
 @pytest.mark.parametrize(
     "chunk, kind",
     [
@@ -396,7 +400,9 @@ def test_reject_holds_last_safe_action_and_first_chunk_rules(c2: Contract) -> No
 )
 def test_invalid_chunks_are_held(c2: Contract, mode: str, chunk, kind: str) -> None:
     e = Enforcer(c2, mode)
-    first = e.enforce(chunk, 0, 0)  # no predecessor yet: the contract midpoint
+    with pytest.raises(NoSafeActionError):  # no predecessor yet and no robot position
+        e.enforce(chunk, 0, 0)
+    first = e.enforce(chunk, 0, 0, hold_target=c2.midpoint)  # no predecessor yet: the robot's position
     assert first.held and first.hold_reason.startswith(kind)
     assert [(v.kind, v.joint) for v in first.violations] == [(kind, -1)]
     assert first.actions.shape[1] == 2 and np.isfinite(first.actions).all()
@@ -444,7 +450,7 @@ def test_jerk_is_detected_not_enforced() -> None:
         np.testing.assert_array_equal(res.actions, chunk)
         assert [(v.kind, v.index, v.value) for v in res.violations] == [
             ("jerk", 3, 1.0), ("jerk", 4, -2.0)]  # Δ³ at index 3: 1, at index 4: 1 - 3 = -2
-    assert Enforcer(c, "reject").enforce(chunk, 0, 0).held
+    assert Enforcer(c, "reject").enforce(chunk, 0, 0, hold_target=chunk[0]).held
 
 
 def test_acceleration_braking_before_a_bound() -> None:
@@ -500,7 +506,7 @@ def test_out_of_bounds_predecessor_bounds_win(c2: Contract) -> None:
 
 
 def test_public_constants() -> None:
-    assert MODES == ("monitor", "clip", "scale", "reject")
+    assert mode_names() == ("monitor", "clip", "scale", "reject")
     assert KINDS == ("bounds", "velocity", "acceleration", "jerk", "non_finite", "shape", "dtype")
 
 
@@ -552,3 +558,51 @@ def test_violation_records_match_a_brute_force_scan(seed: int) -> None:
         np.testing.assert_allclose([g[3:] for g in got], [e[3:] for e in expected], rtol=1e-9, atol=1e-9)
         assert all(v.step == step + v.index and v.chunk == ci for v in res.violations)
         step += len(raw) if K is None else min(K, len(raw))
+
+
+def test_the_mode_registry_refuses_what_the_enforcer_could_not_run() -> None:
+    class Clip2(Mode):
+        name = "clip"  # a built-in name, another class
+
+        def correct(self, raw, hist, lim):
+            return raw
+
+    with pytest.raises(ValueError, match="registered already"):
+        register_mode(Clip2)
+    assert type(get_mode("clip")).__name__ == "ClipMode"
+
+    class NoCorrect(Mode):
+        name = "no_correct"  # changes actions, does not hold, says nothing about how: refused
+
+    class HoldsButRecords(Mode):
+        name = "holds_but_records"
+        changes_actions = False
+        holds_on_violation = True
+
+    class BadName(Mode):
+        name = "Bad Name"
+        holds_on_violation = True
+
+    for cls in (NoCorrect, HoldsButRecords, BadName, int):
+        with pytest.raises(TypeError):
+            register_mode(cls)  # type: ignore[arg-type]
+    assert mode_names() == ("monitor", "clip", "scale", "reject")
+    with pytest.raises(ValueError, match="built-in"):
+        unregister_mode("clip")
+    choices = r"unknown enforcement mode .*; choose one of monitor, clip, scale, reject$"
+    for bad in ("warn", "", "CLIP", None, ["clip"]):
+        with pytest.raises(ValueError, match=choices):
+            check_mode(bad)  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="unknown enforcement mode"):
+        unregister_mode("warn")
+
+
+def test_the_mode_names_come_without_numpy() -> None:
+    # The CLI offers --mode choices and the service config checks them without importing the guard core.
+    import subprocess
+    import sys
+
+    code = ("import json, sys\nfrom safecontract.proxy.enforcement.modes import check_mode, mode_names\n"
+            "check_mode('clip')\nprint(json.dumps([mode_names(), 'numpy' in sys.modules]))")
+    out = subprocess.run([sys.executable, "-c", code], check=True, capture_output=True, text=True).stdout
+    assert json.loads(out.strip().splitlines()[-1]) == [["monitor", "clip", "scale", "reject"], False]

@@ -36,8 +36,8 @@ from safecontract.lab.experiment import (
 )
 from safecontract.lab.report import render_table
 from safecontract.proxy.guard import calibrate_contract
-from safecontract.proxy.select import select_monitors
-from safecontract.proxy.stats import fisher_exact_p
+from safecontract.proxy.selection.ranking import select_monitors
+from safecontract.proxy.selection.stats import fisher_exact_p
 
 POLICIES = ["pusht-expert+spike:p=0.01", "pusht-expert+noise:sigma=25"]
 
@@ -179,7 +179,9 @@ def test_run_folder_reopens_in_the_dashboard_and_in_select(run_a: tuple[Path, di
     assert len(folders) == len(POLICIES) == len(results["policies"])
     for folder in folders:
         body = load_body(str(folder / "none"))  # what `safecontract select DIR/<policy>/none` reads
-        assert len(body["episodes"]) == 3 and all("actions" in e for e in body["episodes"])
+        # Each episode carries its recorded steps, as chunk records (the chunk boundaries the proxy saw).
+        assert len(body["episodes"]) == 3 and all("chunks" in e and "actions" not in e for e in body["episodes"])
+        assert all(sum(len(c) for c in e["chunks"]) >= len(e["chunks"]) >= 1 for e in body["episodes"])
 
 
 def test_same_command_same_table(run_a: tuple[Path, dict[str, Any]], tmp_path: Path) -> None:

@@ -280,28 +280,36 @@ def test_calibration_measures_the_detectors_false_alarms_on_holdout_demos(guard_
 
 
 def test_chunk_report_fields_keep_the_order_the_guard_builds_them_in():
-    # SafetyGuard._report passes ChunkReport's fields by position (the hot path): a reordered or
-    # inserted field must fail here, not mislabel a report.
-    from dataclasses import fields
+    # SafetyGuard builds both reports by position (the hot path): a reordered or inserted field must
+    # fail here, not mislabel a report.
+    from safecontract.proxy.reports import ChunkReport, EnforcementReport, MonitoringReport
 
-    from safecontract.proxy.chunk_report import ChunkReport
-
-    assert [f.name for f in fields(ChunkReport)][:20] == [
+    assert list(EnforcementReport._fields) == [
         "chunk", "step_start", "n_steps", "executed_steps", "mode", "contract", "held", "hold_reason",
-        "modified_steps", "max_correction", "violations", "violation_counts", "monitors", "p_values", "detector",
-        "alarm", "guard_us", "fault", "unexecuted_violations", "observed_through_chunk"]
+        "modified_steps", "max_correction", "violations", "violation_counts", "unexecuted_violations", "guard_us",
+        "fault", "raw", "state", "received_at", "observation"]
+    assert list(MonitoringReport._fields) == [
+        "observed_through_chunk", "monitors", "p_values", "detector", "alarm", "soft_exceedances", "observe_us"]
+    assert list(ChunkReport._fields) == ["enforcement", "monitoring"]
+    # Every field of both parts reads through the pair by name.
+    guard = SafetyGuard(Contract.box(-np.ones(2), np.ones(2), 0.5), "clip", backend="numpy")
+    _, report = guard.step(np.zeros((4, 2)))
+    for part in (report.enforcement, report.monitoring):
+        for name in part._fields:
+            if name not in ("raw", "state", "received_at", "observation"):
+                assert getattr(report, name) is getattr(part, name)
 
 
 def test_report_dicts_are_json_builtins_whatever_the_values() -> None:
     # to_dict's shortcuts (all finite Python floats) must not let NaN, infinities or numpy scalars through.
-    from safecontract.proxy.chunk_report import ChunkReport
-    from safecontract.proxy.violations import ViolationTable
+    from safecontract.proxy.enforcement.violations import ViolationTable
+    from safecontract.proxy.reports import ChunkReport, EnforcementReport, MonitoringReport
 
     def report(monitors, p_values, magnitude):
         table = ViolationTable.of(10, 2, np.array([0, 1]), np.array([0, 1]), np.array([0, 1]), np.array([1.5, 0.2]),
                                   np.array([1.0, 0.1]), np.array([0.5, magnitude]))
-        return ChunkReport(2, 10, 5, 5, "clip", "c", False, None, 1, 0.5, table, table.counts(), monitors,
-                           p_values, {"kind": "x"}, False)
+        return ChunkReport(EnforcementReport(2, 10, 5, 5, "clip", "c", False, None, 1, 0.5, table, table.counts()),
+                           MonitoringReport(1, monitors, p_values, {"kind": "x"}, False, {}))
 
     clean = report({"a": 1.0, "b": 2.5}, [0.5, 0.25], 0.1).to_dict()
     assert clean["monitors"] == {"a": 1.0, "b": 2.5} and clean["p_values"] == [0.5, 0.25]

@@ -9,6 +9,7 @@ path), a guard never waits for a compile unless asked to, and the backend switch
 from __future__ import annotations
 
 import copy
+import importlib
 import importlib.util
 import json
 import math
@@ -22,10 +23,11 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from safecontract.proxy import jit
-from safecontract.proxy.conformal import ConformalScorer
-from safecontract.proxy.enforce import MODES, Enforcer
+from safecontract.proxy.contract.conformal import ConformalScorer
+from safecontract.proxy.enforcement.enforcer import Enforcer
+from safecontract.proxy.enforcement.modes import mode_names
 from safecontract.proxy.guard import SafetyGuard, calibrate_contract
-from safecontract.proxy.monitors import ALL_METRICS, MonitorConfig, StreamingMonitors, episode_metrics
+from safecontract.proxy.monitors.action_stream import ALL_METRICS, MonitorConfig, StreamingMonitors, episode_metrics
 
 
 def _helpers(name: str):
@@ -41,6 +43,8 @@ _monitor_helpers = _helpers("test_monitors")
 _assert_same, _stream = _monitor_helpers._assert_same, _monitor_helpers._stream
 
 PROPS = settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+#: the modes the equivalence tests run (each declared by the compiled kernel: checked below)
+MODES = mode_names()
 TIMING = ("guard_us", "observe_us")
 
 
@@ -66,8 +70,9 @@ def _enforce_both(contract, mode: str, chunks, k, **kw) -> None:
     ref = Enforcer(contract, mode, executed_steps=k, backend="numpy", **kw)
     fast = Enforcer(contract, mode, executed_steps=k, backend="numba", **kw)
     step = 0
+    robot = contract.midpoint  # the robot's position, for a hold before any executed action
     for i, ch in enumerate(chunks):
-        a, b = ref.enforce(ch, i, step), fast.enforce(ch, i, step)
+        a, b = ref.enforce(ch, i, step, hold_target=robot), fast.enforce(ch, i, step, hold_target=robot)
         assert a.actions.dtype == b.actions.dtype
         np.testing.assert_array_equal(a.actions, b.actions)
         assert a.violations == b.violations          # every column, exactly
@@ -95,6 +100,16 @@ def test_compiled_enforcement_equals_the_numpy_reference(seed: int, mode: str, a
             chunks = [c.copy() for c in chunks]
             chunks[-1][0, 0] = np.nan if seed % 2 else np.inf
     _enforce_both(contract, mode, chunks, k)
+
+
+def test_the_equivalence_tests_cover_every_declared_mode() -> None:
+    # The compiled enforcement kernel declares the modes it computes (numba_kernels.COMPUTES, built from its
+    # MODE_CODES); each must be a registered mode, and the equivalence tests run every one of them.
+    declared = set(jit.kernels().MODE_CODES)
+    assert declared == {m for m in mode_names() if jit.computes("mode", m)}
+    assert declared <= set(MODES)
+    assert {"monitor", "clip", "scale", "reject"} <= declared
+    assert not jit.computes("mode", "no_such_mode")
 
 
 def test_compiled_enforcement_after_a_reset_with_the_robot_state(contract) -> None:
@@ -169,6 +184,18 @@ def test_compiled_spectral_monitors_stay_exact_over_a_long_episode(chunk: int) -
     for i in range(0, a.shape[0], chunk):
         sm.update(a[i:i + chunk])
     _assert_same(episode_metrics(a, cfg), sm.values())
+
+
+#: The monitor families whose compiled kernels the tests above compare with their numpy references.
+MONITOR_EQUIVALENCE_TESTED = {"action_stream"}
+
+
+def test_every_declared_monitor_kernel_has_an_equivalence_test() -> None:
+    # A kernel module that declares a family in COMPUTES must come with its equivalence test here.
+    modules = [importlib.import_module(f"safecontract.proxy.{module}") for module in jit.KERNEL_MODULES]
+    declared = {name for module in modules for name in getattr(module, "COMPUTES", {}).get("monitor", ())}
+    assert declared == MONITOR_EQUIVALENCE_TESTED
+    assert all(jit.computes("monitor", name) for name in declared)
 
 
 # ------------------------------------------------------------------------------------------- the guard
@@ -301,8 +328,8 @@ def test_guards_of_one_contract_share_its_tables_and_still_observe_on_their_own(
     import gc
     import weakref
 
-    from safecontract.proxy.contract import Contract
-    from safecontract.proxy.guard_kernels import compiled_observer
+    from safecontract.proxy.alarm.observer import compiled_observer
+    from safecontract.proxy.contract.model import Contract
 
     same = Contract.from_dict(json.loads(json.dumps(contract.to_dict())))   # equal, another object
     other = calibrate_contract(_demos(seed=9), name="other")[0]

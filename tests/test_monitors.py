@@ -11,7 +11,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from safecontract.proxy.monitors import (
+from safecontract.proxy.monitors.action_stream import (
     ALL_METRICS,
     BASELINE_METRICS,
     CORRECTED_METRICS,
@@ -267,3 +267,62 @@ def test_corrected_rates_remove_the_length_signal() -> None:
     assert long_["total_variation"] > 1.8 * short["total_variation"]
     assert long_["total_variation_per_step"] == pytest.approx(short["total_variation_per_step"], rel=0.15)
     assert long_["velocity_violation_rate"] == pytest.approx(short["velocity_violation_rate"], abs=0.05)
+
+
+# ------------------------------------------------------------------------------------------- the registry
+def test_accumulator_record_is_the_slot_array_by_name() -> None:
+    from safecontract.proxy.monitors.action_stream import ACC_RECORD, Acc, _new_accumulators
+
+    acc = _new_accumulators()
+    record = acc.view(ACC_RECORD)
+    assert ACC_RECORD.names == tuple(slot.name for slot in Acc) and record.shape == (1,)
+    for slot in Acc:   # what the compiled kernel writes by field name lands in the numpy path's slot
+        record[0][slot.name] = 10.0 + slot
+        assert acc[slot] == 10.0 + slot
+
+
+def test_registry_refuses_malformed_or_clashing_families() -> None:
+    from safecontract.proxy.monitors.base import FAMILIES, MonitorFamily, families, families_for, register, unregister
+
+    class Bare(MonitorFamily):
+        name = "bare"
+        metrics = ("bare",)
+
+        def reset(self) -> None: ...
+        def update(self, view) -> None: ...
+        def values(self) -> dict[str, float]:
+            return {"bare": 0.0}
+
+    for attrs in ({"needs": frozenset({"video"})}, {"needs": {"chunks"}}, {"metrics": []}, {"name": ""}):
+        with pytest.raises(TypeError):
+            register(type("Bad", (Bare,), attrs))
+    with pytest.raises(TypeError):
+        register(int)  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="already reported"):
+        register(type("Clash", (Bare,), {"name": "clash", "metrics": ("jerk_rms",)}))
+    with pytest.raises(ValueError, match="registered already"):
+        register(type("Twin", (Bare,), {"name": "action_stream"}))
+    with pytest.raises(ValueError, match="unknown records"):
+        families_for(["video"])
+    with pytest.raises(ValueError, match="unknown monitor family"):
+        unregister("bare")
+    with pytest.raises(ValueError, match="unknown monitor family"):
+        families(["bare"])
+    assert "bare" not in FAMILIES and "action_stream" in [f.name for f in families()]
+
+
+def test_offline_metrics_are_the_literal_reference_and_the_stream_agrees() -> None:
+    from safecontract.proxy.monitors.base import ChunkView, MonitorSet, offline_metrics
+
+    rng = np.random.default_rng(5)
+    cfg = MonitorConfig.for_task("pusht")
+    chunks = [100 + np.cumsum(rng.normal(size=(8, 2)), axis=0) for _ in range(12)]
+    views = [ChunkView(c[:5], c, step_start=5 * i, chunk_index=i) for i, c in enumerate(chunks)]
+    executed = np.vstack([c[:5] for c in chunks])
+    assert offline_metrics(views, cfg) == episode_metrics(executed, cfg)    # the reference itself, exactly
+    assert offline_metrics([], cfg, dim=2) == episode_metrics(np.empty((0, 2)), cfg)
+    streamed = MonitorSet(cfg, 2, backend="numpy")
+    for v in views:
+        values = streamed.update(v)
+    _assert_same(episode_metrics(executed, cfg), values)
+    assert streamed.n_steps == 60

@@ -22,7 +22,7 @@ import pytest
 import websockets.exceptions
 import websockets.sync.client
 
-from safecontract.proxy.contract import Contract
+from safecontract.proxy.contract.model import Contract
 from safecontract.proxy.service.server import ProxyProcess
 from safecontract.wire import msgpack_numpy as wire
 
@@ -59,14 +59,17 @@ def _stream(url: str, stop: threading.Event, sessions: list[str]) -> None:
         pass  # the SIGKILL
 
 
-def _audit(url: str) -> list[dict]:
+def _audit(url: str, limit: int = 10_000) -> list[dict]:
+    """Every audit row visible now. A short page means caught up: while robots stream, rows keep
+    arriving, and waiting for an empty page could page on for ever on a slow machine."""
     rows, after = [], 0
-    while True:
-        page = httpx.get(f"{url}/v1/audit", params={"after": after, "limit": 10_000}, timeout=30).json()
-        rows += page["events"]
-        if not page["events"]:
-            return rows
-        after = page["next_after"]
+    with httpx.Client(timeout=30) as http:
+        while True:
+            page = http.get(f"{url}/v1/audit", params={"after": after, "limit": limit}).json()
+            rows += page["events"]
+            if len(page["events"]) < limit:
+                return rows
+            after = page["next_after"]
 
 
 def _spawn(upstream: ScriptedUpstream, db: Path, tmp: Path, *extra: str) -> ProxyProcess:

@@ -30,7 +30,7 @@ import pytest
 import websockets.exceptions
 import websockets.sync.client
 
-from safecontract.proxy.contract import Contract
+from safecontract.proxy.contract.model import Contract
 from safecontract.proxy.service.server import ProxyProcess
 from safecontract.wire import msgpack_numpy as wire
 

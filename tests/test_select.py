@@ -11,7 +11,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from safecontract.proxy.select import format_ranking_table, select_monitors
+from safecontract.proxy.selection.ranking import format_ranking_table, select_monitors
 
 DATA = Path(__file__).resolve().parents[1] / "data" / "paper_table1"
 
@@ -204,3 +204,115 @@ def test_arbitrary_json_only_ever_raises_value_error(garbage, where: str) -> Non
     except ValueError:
         return
     json.dumps(res, allow_nan=False)      # a body that is accepted still gives a JSON-safe answer
+
+
+# ------------------------------------------------------------------------------------------- chunk records
+def _as_chunks(ep: dict, k: int, tails: bool) -> dict:
+    """An actions episode as chunk records: K executed steps per chunk (+ a 3-step tail when ``tails``)."""
+    a = np.asarray(ep["actions"])
+    chunks, executed = [], []
+    for s in range(0, a.shape[0], k):
+        raw = a[s:s + k]
+        if tails:
+            raw = np.vstack((raw, raw[-1:] + np.arange(1, 4)[:, None]))
+        chunks.append(raw.tolist())
+        executed.append(min(k, a.shape[0] - s))
+    out = {"success": ep["success"], "chunks": chunks}
+    if tails:
+        out["executed"] = executed
+        out["states"] = [c[0] for c in chunks]
+        out["received_at"] = [0.1 * i for i in range(len(chunks))]
+    return out
+
+
+@pytest.mark.parametrize("tails", [False, True])
+def test_chunk_records_give_the_executed_stream_the_same_metrics(tails: bool) -> None:
+    rng = np.random.default_rng(2)
+    actions = {"episodes": [_episode(rng, i % 2 == 0, t=int(rng.integers(60, 90))) for i in range(12)],
+               "config": {"task": "pusht"}, "bootstrap": {"resamples": 200, "seed": 0}}
+    chunked = copy.deepcopy(actions)
+    chunked["episodes"] = [_as_chunks(ep, 8, tails) for ep in actions["episodes"]]
+    assert select_monitors(chunked) == select_monitors(actions)   # the tails never reach the executed stream
+
+
+def _chunk_body() -> dict:
+    rng = np.random.default_rng(3)
+    return {"episodes": [_as_chunks(_episode(rng, i % 2 == 0, t=40), 8, True) for i in range(10)],
+            "bootstrap": {"resamples": 100}}
+
+
+@pytest.mark.parametrize("mutate, message", [
+    (lambda e: e.update(actions=[[1.0, 2.0]]), "cannot come with chunk records"),
+    (lambda e: e.pop("chunks"), "describe 'chunks'"),
+    (lambda e: e.update(chunks=[]), "non-empty list of chunks"),
+    (lambda e: e["chunks"][1].append([1.0]), "different lengths"),
+    (lambda e: e["chunks"][1].__setitem__(0, [1.0, 2.0, 3.0]), "different lengths"),
+    (lambda e: e["chunks"].__setitem__(1, [[1.0, 2.0, 3.0]] * 3), "different joint counts"),
+    (lambda e: e["chunks"][0].__setitem__(0, [float("nan"), 1.0]), "NaN or Inf"),
+    (lambda e: e["chunks"][0].__setitem__(0, [10 ** 400, 1.0]), "too large"),
+    (lambda e: e["executed"].__setitem__(0, 99), r"executed\[0\] must be an integer in \[1, H\]"),
+    (lambda e: e["executed"].__setitem__(0, 0), "executed"),
+    (lambda e: e["executed"].__setitem__(0, True), "executed"),
+    (lambda e: e["executed"].pop(), "one entry per chunk"),
+    (lambda e: e["states"].pop(), "one entry per chunk"),
+    (lambda e: e["states"].__setitem__(1, [1.0]), "states have different lengths"),
+    (lambda e: e["states"].__setitem__(1, ["a"]), "only numbers"),
+    (lambda e: e["received_at"].__setitem__(1, None), "only numbers"),
+])
+def test_invalid_chunk_records_raise_value_error(mutate, message: str) -> None:
+    body = _chunk_body()
+    mutate(body["episodes"][0])
+    with pytest.raises(ValueError, match=message):
+        select_monitors(body)
+
+
+def test_a_chunk_without_a_state_is_null() -> None:
+    body = _chunk_body()
+    body["episodes"][0]["states"][2] = None
+    res = select_monitors(body)
+    assert res["n_success"] == res["n_failure"] == 5
+
+
+@settings(max_examples=80, deadline=None)
+@given(garbage=_json, where=st.sampled_from(["chunks", "executed", "states", "received_at"]))
+def test_arbitrary_chunk_records_only_ever_raise_value_error(garbage, where: str) -> None:
+    body = _chunk_body()
+    body["episodes"][3][where] = garbage
+    try:
+        res = select_monitors(body)
+    except ValueError:
+        return
+    json.dumps(res, allow_nan=False)
+
+
+def test_the_body_schema_accepts_every_body_select_accepts() -> None:
+    # The REST API publishes BODY_SCHEMA as its requestBody: it must describe what select accepts.
+    from jsonschema import Draft202012Validator
+
+    from safecontract.proxy.selection.schema import BODY_SCHEMA
+
+    Draft202012Validator.check_schema(BODY_SCHEMA)
+    validator = Draft202012Validator(BODY_SCHEMA)
+    rng = np.random.default_rng(0)
+    for path in sorted(DATA.glob("*.json")):   # (test_reproduces_paper_table1 runs select on them)
+        validator.validate(json.loads(path.read_text()))
+    for body in (_chunk_body(), _metric_body(),
+                 {"episodes": [_episode(rng, i % 2 == 0, t=40) for i in range(10)], "config": {"task": "pusht"},
+                  "alpha": 0.1, "bootstrap": {"resamples": 100, "seed": 2, "scheme": "pooled"}}):
+        select_monitors(body)
+        validator.validate(body)
+    assert not validator.is_valid({"episodes": [{"success": True, "bogus": 1}]})
+    assert not validator.is_valid({"episodes": [{"success": True, "executed": [0]}]})
+
+
+def test_run_folder_episodes_go_as_chunk_records_without_tails() -> None:
+    from safecontract.clients.runfolder import select_episode
+
+    raw = np.arange(20.0).reshape(10, 2)
+    starts = np.arange(10) % 4 == 0
+    ep = select_episode({"raw_actions": raw, "chunk_start": starts}, True)
+    assert ep == {"success": True, "chunks": [raw[0:4].tolist(), raw[4:8].tolist(), raw[8:].tolist()]}
+    assert select_episode({"raw_actions": raw, "chunk_start": starts}, False, prefix=6)["chunks"] == [
+        raw[0:4].tolist(), raw[4:6].tolist()]
+    assert select_episode({"raw_actions": raw}, True) == {"success": True, "actions": raw.tolist()}  # older folders
+    assert select_episode({"raw_actions": np.empty((0, 2)), "chunk_start": np.empty(0, bool)}, True) is None

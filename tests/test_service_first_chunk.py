@@ -16,7 +16,7 @@ import pytest
 import websockets.exceptions
 from openpi_client.websocket_client_policy import WebsocketClientPolicy
 
-from safecontract.proxy.contract import Contract
+from safecontract.proxy.contract.model import Contract
 from safecontract.proxy.service.config import ProxyConfig
 from safecontract.proxy.service.server import ProxyServer
 

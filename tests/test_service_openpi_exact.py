@@ -26,7 +26,7 @@ from openpi_client import msgpack_numpy
 from openpi_client.action_chunk_broker import ActionChunkBroker
 from openpi_client.websocket_client_policy import WebsocketClientPolicy as PypiClientPolicy
 
-from safecontract.proxy.contract import Contract
+from safecontract.proxy.contract.model import Contract
 from safecontract.proxy.service.config import ProxyConfig, config_default
 from safecontract.proxy.service.server import ProxyServer
 from safecontract.proxy.service.transports import openpi_ws

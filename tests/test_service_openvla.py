@@ -20,9 +20,11 @@ import numpy as np
 import pytest
 import requests
 
-from safecontract.proxy.contract import Contract
+from safecontract.proxy.contract.model import Contract
 from safecontract.proxy.service.config import ProxyConfig
 from safecontract.proxy.service.server import ProxyServer
+from safecontract.proxy.service.transports.openpi_ws import OpenpiWsConfig
+from safecontract.proxy.service.transports.openvla_rest import OpenvlaRestConfig
 
 SERVER = Path(__file__).parent / "openvla_deploy_server.py"
 IMAGE = np.zeros((224, 224, 3), dtype=np.uint8)
@@ -54,7 +56,8 @@ def deploy_server() -> Iterator[str]:
 def proxy(openvla_url: str, tmp_path: Path, **overrides) -> Iterator[ProxyServer]:
     cfile = tmp_path / "arm7.json"
     Contract.box(lower=-1.0, upper=1.0, max_delta=10.0, dim=D, name="arm7").to_json(cfile)
-    cfg = ProxyConfig(upstream="ws://127.0.0.1:9", openvla_upstream=openvla_url, port=0, contract=str(cfile),
+    doors = (OpenpiWsConfig(), OpenvlaRestConfig(upstream=openvla_url))
+    cfg = ProxyConfig(upstream="ws://127.0.0.1:9", doors=doors, port=0, contract=str(cfile),
                       token=TOKEN, db_path=tmp_path / "p.db", log_level="warning", **overrides)
     with ProxyServer(cfg) as srv:
         yield srv
@@ -123,3 +126,17 @@ def test_robots_must_send_the_token_when_it_is_required(deploy_server, tmp_path)
         served = act(srv.http_url, "stay", headers={"Authorization": f"Api-Key {TOKEN}"})
     assert refused.status_code == 401
     assert served.status_code == 200 and served.json().shape == (D,)
+
+
+def test_the_chunk_event_carries_the_robots_json_numpy_body_and_the_dashboard_decodes_its_camera(
+        deploy_server, tmp_path) -> None:
+    from safecontract.dashboard.observation import ObservationDecoder
+
+    with proxy(deploy_server, tmp_path) as srv:
+        events = srv.service.bus.subscribe("test", kinds=["chunk"])
+        act(srv.http_url, "stay")
+        event = events.get(timeout=5)
+    body = event.payload["observation"]
+    assert body["codec"] == "json-numpy" and json_numpy.loads(body["bytes"])["instruction"] == "stay"
+    frames, _ = ObservationDecoder().decode(body)
+    np.testing.assert_array_equal(frames["image"], IMAGE)

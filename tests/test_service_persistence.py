@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 from openpi_client.websocket_client_policy import WebsocketClientPolicy
 
-from safecontract.proxy.contract import Contract
+from safecontract.proxy.contract.model import Contract
 from safecontract.proxy.service.server import ProxyProcess
 
 sys.path.insert(0, str(Path(__file__).parent))

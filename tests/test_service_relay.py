@@ -18,7 +18,7 @@ from openpi_client import msgpack_numpy
 from openpi_client.action_chunk_broker import ActionChunkBroker
 from openpi_client.websocket_client_policy import WebsocketClientPolicy
 
-from safecontract.proxy.contract import Contract
+from safecontract.proxy.contract.model import Contract
 from safecontract.proxy.service.config import ProxyConfig
 from safecontract.proxy.service.server import ProxyServer
 
@@ -517,7 +517,7 @@ def test_faults_sent_to_the_robot_name_no_upstream_address(upstream, tmp_path) -
 
 
 def test_stored_calibrated_contract_runs_every_monitor_and_feeds_subscribers(upstream, tmp_path) -> None:
-    from safecontract.proxy.calibrate import calibrate
+    from safecontract.proxy.contract.calibrate import calibrate
     from safecontract.proxy.service.store import Store
 
     rng = np.random.default_rng(0)
@@ -655,7 +655,7 @@ def test_large_frames_are_read_in_pieces_and_forwarded_verbatim(upstream, tmp_pa
     """Frames on both sides of ws_large_frames.PIECE_BYTES (read and unmasked piece by piece) and of
     the 2 MiB fragmenting threshold towards the upstream, at odd sizes: the upstream gets the exact
     bytes, and a frame after a large one is still parsed right."""
-    from safecontract.proxy.service.transports.ws_large_frames import PIECE_BYTES
+    from safecontract.proxy.service.ws_large_frames import PIECE_BYTES
 
     with running(upstream, tmp_path, contract=box_contract()) as srv:
         with websockets.sync.client.connect(srv.ws_url, compression=None, max_size=None) as ws:

@@ -10,7 +10,7 @@ import httpx
 import numpy as np
 import pytest
 
-from safecontract.proxy.contract import Contract
+from safecontract.proxy.contract.model import Contract
 from safecontract.proxy.service.config import ProxyConfig
 from safecontract.proxy.service.server import ProxyServer
 from safecontract.wire import msgpack_numpy as wire

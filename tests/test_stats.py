@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 from scipy import stats as sst
 
-from safecontract.proxy.stats import (
-    _auroc_rows,
+from safecontract.proxy.selection.stats import (
     auroc,
+    auroc_rows,
     bootstrap_auroc_ci,
     fisher_exact_p,
     holm,
@@ -51,7 +51,7 @@ def test_vectorised_rank_auroc_equals_scalar() -> None:
     rng = np.random.default_rng(2)
     f = rng.integers(0, 6, (7, 12)).astype(float)
     s = rng.integers(0, 6, (7, 9)).astype(float)
-    got = _auroc_rows(f, s)
+    got = auroc_rows(f, s)
     assert got == pytest.approx([auroc(a, b) for a, b in zip(f, s, strict=True)])
 
 

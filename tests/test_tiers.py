@@ -11,11 +11,17 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from safecontract.proxy.calibrate import calibrate
-from safecontract.proxy.contract import SCHEMA_VERSION, AlarmCalibration, Contract, ContractUpgradeWarning, SoftTier
-from safecontract.proxy.enforce import _MODE_HANDLERS, Enforcer
+from safecontract.proxy.contract.calibrate import calibrate
+from safecontract.proxy.contract.model import (
+    SCHEMA_VERSION,
+    AlarmCalibration,
+    Contract,
+    ContractUpgradeWarning,
+    SoftTier,
+)
+from safecontract.proxy.enforcement.enforcer import Enforcer
+from safecontract.proxy.enforcement.modes import get_mode, mode_names
 from safecontract.proxy.guard import NoSafeActionError, SafetyGuard
-from safecontract.proxy.modes import MODES
 
 PROPS = settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 
@@ -33,7 +39,7 @@ def smooth_episodes(n: int, length: int = 80, seed: int = 0) -> list[np.ndarray]
 
 # ---------------------------------------------------------------------------------------- dispatch
 def test_mode_table_covers_exactly_the_modes_and_unknown_modes_raise() -> None:
-    assert set(_MODE_HANDLERS) == set(MODES)
+    assert all(get_mode(name).name == name for name in mode_names())  # every name has its mode class
     for bad in ("teleport", "", "CLIP"):
         with pytest.raises(ValueError, match="unknown enforcement mode"):
             Enforcer(two_tier(), bad)
@@ -77,7 +83,7 @@ def test_no_enforced_action_leaves_its_hard_bounds(stream, mode: str, s0) -> Non
 
 
 @PROPS
-@given(stream=chunks, mode=st.sampled_from(list(MODES)))
+@given(stream=chunks, mode=st.sampled_from(list(mode_names())))
 def test_soft_tier_never_changes_an_action(stream, mode: str) -> None:
     with_soft = two_tier()
     hard_only = Contract.box(0.0, 10.0, 2.0, dim=2, state_key="observation.state")
@@ -120,7 +126,7 @@ def test_first_chunk_fault_holds_at_the_robots_position_or_raises() -> None:
     np.testing.assert_allclose(out, [[8.0, 4.0]], atol=1e-12)  # 10 - max_delta (a few ulps inside)
 
 
-@pytest.mark.parametrize("mode", MODES)
+@pytest.mark.parametrize("mode", mode_names())
 def test_first_chunk_rules_in_every_mode(mode: str) -> None:
     bad_shape = np.zeros((3, 5))
     with pytest.raises(NoSafeActionError):

@@ -3,7 +3,8 @@
 The reference is ``unpackb``: the scan must accept exactly the frames it accepts, and return the
 same top-level values for the keys asked for. Checked on the decoder fuzz's frame classes
 (tests/test_reliability_decoder.py, adversarial ones included), property-based documents and
-mutations, and the issue's expensive frames at full size (bounded steps). ``small_bytes=0`` and a
+mutations, each check of an ndarray map on its own (one reason on both sides), and the issue's
+expensive frames at full size (bounded steps). ``small_bytes=0`` and a
 huge ``walk_tokens`` force the walk (the proxy decodes frames of at most 128 KiB, and floods of
 more than 4096 values, with the decoder itself).
 """
@@ -15,11 +16,13 @@ import sys
 import time
 from pathlib import Path
 
+import msgpack
 import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from safecontract.wire import msgpack_scan
 from safecontract.wire.msgpack_numpy import DEFAULT_LIMITS, DecodeError, WireLimits, packb, scan_steps, unpackb
 
 sys.path.insert(0, str(Path(__file__).parent))
@@ -151,3 +154,88 @@ def test_a_large_valid_frame_is_one_header_per_array() -> None:
     mask.view(np.uint8)[-1] = 2  # one bool byte that is not 0/1, at the end of the mask
     with pytest.raises(DecodeError, match="bool"):
         _drive(scan_steps(packb({"image": np.zeros(1 << 20, np.uint8), "mask": mask}), limits=big, keys=()))
+
+
+def _ndarray_map(**fields: object) -> dict:
+    base: dict = {b"__ndarray__": True, b"data": b"\x00" * 8, b"dtype": "<f4", b"shape": [2]}
+    for key, value in fields.items():
+        if value is _DROP:
+            base.pop(key.encode())
+        else:
+            base[key.encode()] = value
+    return base
+
+
+_DROP = object()
+_STRICT = WireLimits(allow_strings=False)
+# One map per check of an ndarray map, each with the reason both sides must give (None: accepted).
+_NDARRAY_CASES: list[tuple[str, dict, WireLimits, str | None]] = [
+    ("valid", _ndarray_map(), DEFAULT_LIMITS, None),
+    ("0-d", _ndarray_map(data=b"\x00" * 4, shape=[]), DEFAULT_LIMITS, None),
+    ("empty bool", _ndarray_map(data=b"", dtype="|b1", shape=[0, 3]), DEFAULT_LIMITS, None),
+    ("valid bool", _ndarray_map(data=b"\x00\x01", dtype="|b1"), DEFAULT_LIMITS, None),
+    ("valid unicode", _ndarray_map(data="aé€😀".encode("utf-32-le"), dtype="<U2"), DEFAULT_LIMITS, None),
+    ("extra key", {**_ndarray_map(), b"extra": 1}, DEFAULT_LIMITS, "exactly __ndarray__"),
+    ("missing key", _ndarray_map(shape=_DROP), DEFAULT_LIMITS, "exactly __ndarray__"),
+    ("marker 1", _ndarray_map(__ndarray__=1), DEFAULT_LIMITS, "marker must be true"),
+    ("data str", _ndarray_map(data="\x00" * 8), DEFAULT_LIMITS, "data must be msgpack bin"),
+    ("dtype bin", _ndarray_map(dtype=b"<f4"), DEFAULT_LIMITS, "dtype must be a msgpack str"),
+    ("dtype object", _ndarray_map(dtype="|O"), DEFAULT_LIMITS, "unsupported dtype"),
+    ("strings off", _ndarray_map(dtype="<U1"), _STRICT, "string arrays are not accepted"),
+    ("string too wide", _ndarray_map(dtype="<U5000"), DEFAULT_LIMITS, "string dtype too wide"),
+    ("shape int", _ndarray_map(shape=2), DEFAULT_LIMITS, "shape must be an array of ints"),
+    ("rank 9", _ndarray_map(shape=[1] * 9), DEFAULT_LIMITS, "rank too large"),
+    ("negative dim", _ndarray_map(shape=[-2]), DEFAULT_LIMITS, "non-negative ints"),
+    ("bool dim", _ndarray_map(shape=[True, 2]), DEFAULT_LIMITS, "non-negative ints"),
+    ("float dim", _ndarray_map(shape=[2.0]), DEFAULT_LIMITS, "non-negative ints"),
+    ("huge dim", _ndarray_map(shape=[(1 << 26) + 1, 0]), DEFAULT_LIMITS, "dimension too large"),
+    ("too many elements", _ndarray_map(shape=[8193, 8192]), DEFAULT_LIMITS, "too many elements"),
+    ("short data", _ndarray_map(shape=[3]), DEFAULT_LIMITS, "data length does not match"),
+    ("bool byte 2", _ndarray_map(data=b"\x00\x02", dtype="|b1"), DEFAULT_LIMITS, "bytes other than 0/1"),
+    ("surrogate", _ndarray_map(data=b"\x00\xd8\x00\x00", dtype="<U1", shape=[1]), DEFAULT_LIMITS, "code points"),
+    ("past U+10FFFF", _ndarray_map(data=b"\x00\x00\x11\x00", dtype="<U1", shape=[1]), DEFAULT_LIMITS, "code points"),
+    ("big-endian surrogate", _ndarray_map(data=b"\x00\x00\xd8\x00", dtype=">U1", shape=[1]), DEFAULT_LIMITS,
+     "code points"),
+]
+
+
+@pytest.mark.parametrize(("name", "ndarray", "limits", "reason"), _NDARRAY_CASES, ids=[c[0] for c in _NDARRAY_CASES])
+def test_every_ndarray_check_gives_the_decoder_and_the_scan_the_same_verdict(
+        name: str, ndarray: dict, limits: WireLimits, reason: str | None) -> None:
+    frame = msgpack.packb({"x": ndarray, "state": ndarray}, use_bin_type=True)
+    verdicts = []
+    for check in (lambda: unpackb(frame, limits=limits),
+                  lambda: _drive(scan_steps(frame, limits=limits, keys=("state",), small_bytes=0))):
+        try:
+            check()
+        except DecodeError as exc:
+            verdicts.append(exc.reason)
+        else:
+            verdicts.append(None)
+    assert verdicts[0] == verdicts[1], name
+    if reason is None:
+        assert verdicts[0] is None, name
+    else:
+        assert verdicts[0] is not None and reason in verdicts[0], (name, verdicts[0])
+
+
+@pytest.mark.parametrize("dtype", [np.bool_, np.dtype("<U3"), np.dtype(">U3")], ids=["bool", "<U", ">U"])
+def test_contents_are_checked_in_slices_up_to_the_last_element(monkeypatch: pytest.MonkeyPatch,
+                                                                 dtype: np.dtype) -> None:
+    monkeypatch.setattr(msgpack_scan, "_CONTENT_STEP", 64)  # bytes per slice: 1 kB of contents is 16+ slices
+    good = np.zeros(1000, dtype) if dtype == np.bool_ else np.full(250, "ab€", dtype)
+    value, steps = _drive(scan_steps(packb({"a": good}), limits=DEFAULT_LIMITS, keys=("a",), small_bytes=0))
+    np.testing.assert_array_equal(value["a"], good)
+    assert steps >= good.nbytes // 64 - 1  # a yield between slices
+    bad = good.copy()
+    raw = bad.view(np.uint8)
+    if dtype == np.bool_:
+        raw[-1] = 2
+    else:  # the last code point of the last element: a surrogate, in the array's byte order
+        raw[-4:] = np.frombuffer(np.array([0xDFFF], dtype.byteorder.replace("=", "<") + "u4").tobytes(), np.uint8)
+    frame = packb({"a": bad})
+    with pytest.raises(DecodeError) as scanned:
+        _drive(scan_steps(frame, limits=DEFAULT_LIMITS, keys=(), small_bytes=0))
+    with pytest.raises(DecodeError) as decoded:
+        unpackb(frame)
+    assert scanned.value.reason == decoded.value.reason

@@ -49,29 +49,20 @@ def _parse_dtype(value: Any, limits: WireLimits) -> np.dtype:
     raise DecodeError("unsupported dtype (allowed: bool, int, uint, float16/32/64, S<n>, U<n>)")
 
 
-def _check_contents(arr: np.ndarray) -> None:
-    """Reject byte patterns that are not valid values of the dtype (bool, unicode)."""
-    if arr.size == 0:
-        return
-    kind = arr.dtype.kind
-    flat = arr.reshape(-1)  # a 0-d array cannot be viewed with a different itemsize
-    if kind == "b":
-        if flat.view(np.uint8).max() > 1:
-            raise DecodeError("bool array holds bytes other than 0/1")
-    elif kind == "U":
-        order = ">" if arr.dtype.byteorder == ">" else "<"
-        codes = flat.view(np.dtype(f"{order}u4"))
-        if codes.max() > 0x10FFFF or np.any((codes >= 0xD800) & (codes <= 0xDFFF)):
-            raise DecodeError("unicode array holds invalid code points")
+def ndarray_fields(obj: dict, limits: WireLimits, bin_type: type) -> tuple[Any, np.dtype, list[int]]:
+    """Check an ndarray map as openpi writes it; return its (data, dtype, shape), or raise DecodeError.
 
-
-def _decode_ndarray(obj: dict, limits: WireLimits, copy: bool) -> np.ndarray:
+    The one copy of these checks: the decoder (``data`` is ``bytes``) and the scanner
+    (``msgpack_scan``, ``data`` is a ``memoryview`` of the frame: ``bin_type``) both call it, so they
+    accept the same maps. On return ``len(data) == prod(shape) * dtype.itemsize`` exactly; the
+    contents of bool and unicode arrays are checked by ``contents_steps``.
+    """
     if obj.keys() != ND_KEYS:
         raise DecodeError("ndarray map must have exactly __ndarray__, data, dtype, shape")
     if obj[ND_KEY] is not True:
         raise DecodeError("ndarray marker must be true")
     data = obj[b"data"]
-    if not isinstance(data, bytes):
+    if not isinstance(data, bin_type):
         raise DecodeError("ndarray data must be msgpack bin")
     dtype = _parse_dtype(obj[b"dtype"], limits)
     shape = obj[b"shape"]
@@ -91,8 +82,48 @@ def _decode_ndarray(obj: dict, limits: WireLimits, copy: bool) -> np.ndarray:
         raise DecodeError("ndarray has too many elements")
     if len(data) != count * dtype.itemsize:
         raise DecodeError("ndarray data length does not match shape and dtype")
+    return data, dtype, shape
+
+
+# dtype kinds with byte patterns that are not values (bool, unicode): `contents_steps` checks them.
+CHECKED_KINDS = "bU"
+
+
+def contents_steps(data: Any, dtype: np.dtype, step_bytes: int) -> Generator[None, None, None]:
+    """Reject a bool array's bytes other than 0/1 and a unicode array's invalid code points.
+
+    ``data`` is the array's buffer (``ndarray_fields``); at most ``step_bytes`` are checked between
+    yields, so a 256 MiB bool array costs bounded steps (``step_bytes >= len(data)``: no yield).
+    """
+    if dtype.kind == "b":
+        raw = np.frombuffer(data, dtype=np.uint8)
+        check, problem = _bool_bytes_ok, "bool array holds bytes other than 0/1"
+    else:
+        order = ">" if dtype.byteorder == ">" else "<"
+        raw = np.frombuffer(data, dtype=np.dtype(f"{order}u4"))
+        check, problem = _code_points_ok, "unicode array holds invalid code points"
+    step = max(1, step_bytes // raw.itemsize)
+    for i in range(0, raw.size, step):
+        if not check(raw[i:i + step]):
+            raise DecodeError(problem)
+        if i + step < raw.size:
+            yield
+
+
+def _bool_bytes_ok(part: np.ndarray) -> bool:
+    return int(part.max()) <= 1
+
+
+def _code_points_ok(part: np.ndarray) -> bool:
+    return int(part.max()) <= 0x10FFFF and not np.any((part >= 0xD800) & (part <= 0xDFFF))
+
+
+def _decode_ndarray(obj: dict, limits: WireLimits, copy: bool) -> np.ndarray:
+    data, dtype, shape = ndarray_fields(obj, limits, bytes)
     arr = np.ndarray(shape=tuple(shape), dtype=dtype, buffer=data)
-    _check_contents(arr)
+    if data and dtype.kind in CHECKED_KINDS:
+        for _ in contents_steps(data, dtype, len(data)):
+            pass
     return arr.copy() if copy else arr
 
 

@@ -25,15 +25,15 @@ import struct
 from collections.abc import Generator, Iterable
 from typing import Any
 
-import numpy as np
-
-from safecontract.wire.limits import GEN_KEY, ND_KEY, ND_KEYS, DecodeError, WireLimits
+from safecontract.wire.limits import GEN_KEY, ND_KEY, DecodeError, WireLimits
 from safecontract.wire.msgpack_decode import (
+    CHECKED_KINDS,
     STEP_BYTES,
     _check_input,
     _decode_generic,
-    _parse_dtype,
+    contents_steps,
     decode_steps,
+    ndarray_fields,
     unpackb,
 )
 
@@ -267,65 +267,15 @@ def _close(frame: _Frame, limits: WireLimits, counts: list[int]) -> Generator[No
     if not frame.is_map:
         return items, frame.height + 1
     if ND_KEY in items:
-        yield from _check_ndarray(items, limits)
+        # The decoder's checks, on a view of the data (never copied); contents in bounded slices.
+        data, dtype, _ = ndarray_fields(items, limits, memoryview)
+        if data and dtype.kind in CHECKED_KINDS:
+            yield from contents_steps(data, dtype, _CONTENT_STEP)
         return _LEAF, 0
     if GEN_KEY in items:
         _check_generic(items, limits)
         return _LEAF, 0
     return _MAP, frame.height + 1
-
-
-def _check_ndarray(obj: dict, limits: WireLimits) -> Generator[None, None, None]:
-    """``msgpack_decode._decode_ndarray``'s checks, on a view of the data (never copied)."""
-    if obj.keys() != ND_KEYS:
-        raise DecodeError("ndarray map must have exactly __ndarray__, data, dtype, shape")
-    if obj[ND_KEY] is not True:
-        raise DecodeError("ndarray marker must be true")
-    data = obj[b"data"]
-    if not isinstance(data, memoryview):
-        raise DecodeError("ndarray data must be msgpack bin")
-    dtype = _parse_dtype(obj[b"dtype"], limits)
-    shape = obj[b"shape"]
-    if not isinstance(shape, list):
-        raise DecodeError("ndarray shape must be an array of ints")
-    if len(shape) > limits.max_ndim:
-        raise DecodeError("ndarray rank too large")
-    count = 1
-    for dim in shape:
-        if type(dim) is not int or dim < 0:
-            raise DecodeError("ndarray shape entries must be non-negative ints")
-        if dim > limits.max_elements:
-            raise DecodeError("ndarray dimension too large")
-        count *= dim
-    if count > limits.max_elements:
-        raise DecodeError("ndarray has too many elements")
-    if len(data) != count * dtype.itemsize:
-        raise DecodeError("ndarray data length does not match shape and dtype")
-    kind = dtype.kind
-    if count == 0 or kind not in "bU":
-        return
-    # Contents, in slices (a 256 MiB bool array is checked in bounded steps).
-    if kind == "b":
-        raw = np.frombuffer(data, dtype=np.uint8)
-        check, problem = _bool_bytes_ok, "bool array holds bytes other than 0/1"
-    else:
-        order = ">" if dtype.byteorder == ">" else "<"
-        raw = np.frombuffer(data, dtype=np.dtype(f"{order}u4"))
-        check, problem = _code_points_ok, "unicode array holds invalid code points"
-    step = max(1, _CONTENT_STEP // raw.itemsize)
-    for i in range(0, raw.size, step):
-        if not check(raw[i:i + step]):
-            raise DecodeError(problem)
-        if i + step < raw.size:
-            yield
-
-
-def _bool_bytes_ok(part: np.ndarray) -> bool:
-    return int(part.max()) <= 1
-
-
-def _code_points_ok(part: np.ndarray) -> bool:
-    return int(part.max()) <= 0x10FFFF and not np.any((part >= 0xD800) & (part <= 0xDFFF))
 
 
 def _check_generic(obj: dict, limits: WireLimits) -> None:

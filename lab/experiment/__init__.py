@@ -25,7 +25,13 @@ Folder ``DIR``::
     contract.json            the calibrated contract as stored by the proxy; calibration.json its report
     stack/                   proxy.db (contracts, audit), logs/ of every service
     <policy>/<condition>/    a runner run folder (episodes.jsonl, episodes/NNNNN.npz, run.json)
+    <policy>/shift-KIND=VALUE/  the same in a shifted world (``--shift``, through the ``none`` proxy)
     results.json, table.md, fig_auroc.png, fig_auroc_heatmap.png (policy x monitor), fig_violations.png
+
+Shifted worlds (``cfg.shifts``, PushT only, ``clients/shifts.py``): every policy, the task's expert included,
+also runs the same seeds in each world; ``analysis.shift_results`` gives per world each policy's success
+against its own in distribution (condition ``none``), the expert's success there (the world's difficulty),
+and whether the world is benign for it (success not lowered).
 
 Modules: ``config`` (what to run, the folder's config file), ``calibration`` (demos, contract),
 ``runs`` (stacks and runner calls), ``analysis`` and ``alarms`` (numbers from the run folders);

@@ -37,7 +37,7 @@ def _r(x: float | None, nd: int = 6) -> float | None:
 
 def rate(k: int, n: int) -> dict[str, Any]:
     """{"k", "n", "rate", "wilson_ci95"} of k events in n trials (rate/CI None when n = 0)."""
-    from safecontract.proxy.stats import wilson_ci
+    from safecontract.proxy.selection.stats import wilson_ci
 
     if n == 0:
         return {"k": 0, "n": 0, "rate": None, "wilson_ci95": None}
@@ -106,7 +106,7 @@ def _step_or_skip(guard: Any, chunk: np.ndarray) -> Any:
 
 def replay_alarms(eps: Episodes, contract: dict[str, Any], exec_steps: int | None) -> dict[str, Any]:
     """Alarm lead times of the contract's detector by exact replay of the raw executed chunks."""
-    from safecontract.proxy.contract import Contract
+    from safecontract.proxy.contract.model import Contract
     from safecontract.proxy.guard import SafetyGuard
 
     c = Contract.from_dict(contract)

@@ -24,6 +24,7 @@ from safecontract.lab.experiment.config import (
     CONDITIONS,
     DEMO_SEED_OFFSET,
     SELECTION_ALPHA,
+    SHIFT_CONDITION,
     ExperimentConfig,
     policy_label,
 )
@@ -34,9 +35,9 @@ Episodes = list[tuple[dict[str, Any], dict[str, np.ndarray]]]
 def monitor_config_for(contract: dict[str, Any], demos: Sequence[np.ndarray]) -> Any:
     """Monitor thresholds for the offline analysis: the contract's stored ones, else derived from the demos
     in their own units (guard.monitor_config_from_demos), never the library defaults (px-sized for ALOHA)."""
-    from safecontract.proxy.contract import Contract
+    from safecontract.proxy.contract.model import Contract
     from safecontract.proxy.guard import monitor_config_from_demos
-    from safecontract.proxy.monitors import MonitorConfig
+    from safecontract.proxy.monitors.action_stream import MonitorConfig
 
     c = Contract.from_dict(contract)
     if "monitors" in c.metadata:
@@ -70,8 +71,8 @@ def condition_summary(eps: Episodes, config: Any, errors: int) -> dict[str, Any]
 
     Jerk RMS and stall steps are computed on the EXECUTED actions (what the robot did under enforcement).
     """
-    from safecontract.proxy.monitors import episode_metrics
-    from safecontract.proxy.stats import wilson_ci
+    from safecontract.proxy.monitors.action_stream import episode_metrics
+    from safecontract.proxy.selection.stats import wilson_ci
 
     n = len(eps)
     k = sum(1 for r, _ in eps if r.get("success"))
@@ -102,7 +103,7 @@ def condition_summary(eps: Episodes, config: Any, errors: int) -> dict[str, Any]
 def rank_monitors(episodes: list[dict[str, Any]], config: Any, resamples: int, seed: int,
                   alpha: float) -> dict[str, Any]:
     """select_monitors on (success, actions) episodes; {'error': why} when it refuses (too few per class)."""
-    from safecontract.proxy.select import select_monitors
+    from safecontract.proxy.selection.ranking import select_monitors
 
     if not episodes:
         return {"error": "no finished episodes"}
@@ -127,17 +128,18 @@ def round_tree(x: Any) -> Any:
 
 
 def body_episodes(eps: Episodes, prefix: int | None = None) -> list[dict[str, Any]]:
-    """select_monitors episodes {success, actions} of the raw actions (the first ``prefix`` steps, and
-    only episodes still running at ``prefix``, when given)."""
+    """select_monitors episodes of the raw actions, as chunk records where the run folder has the chunk
+    boundaries (``runfolder.select_episode``); the first ``prefix`` steps, and only episodes still running
+    at ``prefix``, when given."""
+    from safecontract.clients.runfolder import select_episode
+
     out = []
     for rec, arrs in eps:
-        raw = np.asarray(arrs["raw_actions"], dtype=np.float64)
-        if prefix is not None:
-            if raw.shape[0] < prefix:
-                continue  # ended before k: not "still running at k"
-            raw = raw[:prefix]
-        if raw.ndim == 2 and raw.shape[0] >= 1:
-            out.append({"success": bool(rec["success"]), "actions": raw.tolist()})
+        if prefix is not None and np.asarray(arrs["raw_actions"]).shape[0] < prefix:
+            continue  # ended before k: not "still running at k"
+        episode = select_episode(arrs, bool(rec["success"]), prefix=prefix)
+        if episode is not None:
+            out.append(episode)
     return out
 
 
@@ -145,8 +147,14 @@ def analyze_experiment(out: Path, cfg: ExperimentConfig, folders: dict[str, str]
                        demos: Sequence[np.ndarray]) -> dict[str, Any]:
     """results.json's body (no timings) from the run folders under `out`."""
     from safecontract.clients.runfolder import read_index
-    from safecontract.proxy.monitors import BASELINE_METRICS, CORRECTED_METRICS, PAPER_METRICS
-    from safecontract.proxy.stats import fisher_exact_p
+    from safecontract.proxy.monitors.action_stream import (
+        ALL_METRICS,
+        BASELINE_METRICS,
+        CORRECTED_METRICS,
+        PAPER_METRICS,
+    )
+    from safecontract.proxy.monitors.base import metric_names
+    from safecontract.proxy.selection.stats import fisher_exact_p
 
     config = monitor_config_for(contract, demos)
     policies: dict[str, Any] = {}
@@ -191,6 +199,7 @@ def analyze_experiment(out: Path, cfg: ExperimentConfig, folders: dict[str, str]
                 cond: rank_monitors(body_episodes(per_cond_eps[cond]), config, cfg.resamples, cfg.seed, SELECTION_ALPHA)
                 for cond in cfg.conditions if cond != "none"}
         policies[spec] = entry
+    shifts = shift_results(out, cfg, folders, config, policies)
     # Rounded (6 d.p.) and with non-finite values as None: strict JSON, stable across platforms.
     return round_tree({
         "experiment": {**cfg.identity(), "seeds": [cfg.seed, cfg.seed + cfg.episodes - 1],
@@ -202,9 +211,62 @@ def analyze_experiment(out: Path, cfg: ExperimentConfig, folders: dict[str, str]
                        "monitor_config": config.to_dict(),
                        "condition_modes": {c: CONDITIONS[c] for c in cfg.conditions}},
         "metrics": {"paper": list(PAPER_METRICS), "corrected": list(CORRECTED_METRICS),
+                    "other": [m for m in metric_names() if m not in ALL_METRICS],   # other registered families
                     "baseline": list(BASELINE_METRICS)},
         "policies": policies,
+        "shifts": shifts,
     })
 
 
-__all__ = ["analyze_experiment", "condition_summary", "finished", "monitor_config_for", "rank_monitors", "round_tree"]
+def shift_results(out: Path, cfg: ExperimentConfig, folders: dict[str, str], config: Any,
+                  policies: dict[str, Any]) -> dict[str, Any]:
+    """Per shifted world: each policy's success there against its own in distribution (condition
+    ``none``), and the expert's (the world's difficulty). Adds ``policies[spec]["shifts"][world]`` (the
+    run's condition summary and trust numbers) and returns the table keyed by the shift's text.
+
+    A world is *benign* for a policy when its success rate there is not below its in-distribution rate
+    (point estimates; ``fisher_p_vs_in_distribution`` says how sure that is).
+    """
+    from scipy.stats import fisher_exact  # the guard core's fisher_exact_p is this; its module is not public API
+
+    from safecontract.clients.runfolder import read_index
+
+    def fisher_p(k_a: int, n_a: int, k_b: int, n_b: int) -> float:
+        return float(fisher_exact([[k_a, n_a - k_a], [k_b, n_b - k_b]], alternative="two-sided").pvalue)
+
+    expert = EXPERTS.get(cfg.task)
+    table: dict[str, Any] = {}
+    for world in cfg.shift_worlds():
+        name = str(world)
+        row: dict[str, Any] = {"folder": world.slug, "condition": SHIFT_CONDITION, "expert": None, "policies": {}}
+        for spec in cfg.policies:
+            rel = f"{folders[spec]}/{world.slug}"
+            eps = finished(out / rel, cfg.episodes)
+            index = read_index(out / rel)
+            errors = sum(1 for i in range(cfg.episodes) if (index.get(i) or {}).get("error"))
+            summ = condition_summary(eps, config, errors)
+            summ["trust"] = trust_summary(eps)
+            summ["missing"] = sum(1 for i in range(cfg.episodes) if i not in index)
+            summ["folder"] = rel
+            ref = policies[spec]["conditions"][SHIFT_CONDITION]
+            both = bool(summ["episodes"] and ref["episodes"])
+            summ["success_rate_in_distribution"] = ref["success_rate"]
+            p = fisher_p(summ["successes"], summ["episodes"], ref["successes"], ref["episodes"]) if both else None
+            summ["fisher_p_vs_in_distribution"] = _r(p)
+            summ["benign"] = bool(summ["success_rate"] >= ref["success_rate"]) if both else None
+            policies[spec].setdefault("shifts", {})[name] = summ
+            brief = {k: summ[k] for k in ("episodes", "successes", "success_rate", "wilson_ci95",
+                                          "success_rate_in_distribution", "fisher_p_vs_in_distribution", "benign")}
+            row["policies"][spec] = {"label": policies[spec]["label"], **brief}
+            if spec == expert:
+                row["expert"] = {"spec": spec, **brief}
+        expert_rate = (row["expert"] or {}).get("success_rate")
+        for spec in cfg.policies:
+            row["policies"][spec]["expert_success_rate"] = expert_rate
+            policies[spec]["shifts"][name]["expert_success_rate"] = expert_rate
+        table[name] = row
+    return table
+
+
+__all__ = ["analyze_experiment", "condition_summary", "finished", "monitor_config_for", "rank_monitors", "round_tree",
+           "shift_results"]

@@ -2,7 +2,7 @@
 
 ``ExperimentConfig`` is what ``safecontract experiment`` runs; ``identity()`` is the part that decides
 the results and is checked when an existing folder is resumed (``prepare_folder``). Conditions are
-the proxy modes (``proxy/modes.py``, the one home of the mode names): ``none`` is the proxy in
+the proxy modes (``proxy/enforcement/modes.py``, the one home of the mode names): ``none`` is the proxy in
 ``monitor`` mode, every other mode is its own condition.
 """
 
@@ -19,10 +19,10 @@ from typing import Any
 
 from safecontract.clients.tasks import TASKS as task_registry
 from safecontract.lab.demos import DEFAULT_DEMOS, EXPERTS
-from safecontract.proxy.modes import MODES
+from safecontract.proxy.enforcement.modes import mode_names
 
 # condition name -> proxy mode: "none" is the proxy in monitor mode; every other mode is its own condition.
-CONDITIONS: dict[str, str] = {"none": "monitor", **{m: m for m in MODES if m != "monitor"}}
+CONDITIONS: dict[str, str] = {"none": "monitor", **{m: m for m in mode_names() if m != "monitor"}}
 TASKS: tuple[str, ...] = tuple(task_registry)
 CONTRACT_NAME = "experiment"
 CONFIG_FILE = "experiment.json"
@@ -34,7 +34,12 @@ DEMO_SEED_OFFSET = 1_000_000
 DEFAULT_PREFIXES: tuple[int, ...] = (25, 50, 100)
 #: Config keys that decide the results: they must match when an existing folder is resumed.
 IDENTITY_KEYS = ("task", "policies", "episodes", "seed", "conditions", "demos", "exec_steps", "task_kwargs",
-                 "resamples", "alpha", "beta", "prefixes")
+                 "resamples", "alpha", "beta", "prefixes", "shifts")
+#: What an identity key reads as in a folder written before the key existed.
+IDENTITY_DEFAULTS: dict[str, Any] = {"shifts": []}
+#: The condition (proxy) every shifted world runs through: monitor mode, so the world's own failures and
+#: the alarms on them are measured without enforcement changing the outcome.
+SHIFT_CONDITION = "none"
 #: Significance level of the monitor selection's Holm-corrected tests (not the contract's conformal alpha).
 SELECTION_ALPHA = 0.05
 
@@ -67,6 +72,9 @@ class ExperimentConfig:
     per_condition_selection: bool = False
     progress: bool = True
     rerun: bool = True  # each condition's proxy records DIR/recordings/<condition>-group<n>.rrd
+    # Shifted worlds (clients/shifts.py canonical texts, e.g. "block_scale=1.4"): each runs every policy
+    # through the SHIFT_CONDITION proxy, beside the in-distribution conditions. PushT only.
+    shifts: list[str] = field(default_factory=list)
 
     def validate(self) -> None:
         if self.task not in TASKS:
@@ -102,6 +110,27 @@ class ExperimentConfig:
             raise ExperimentError(f"prefix lengths must be >= 4 steps, got {self.prefixes}")
         if self.layout not in ("auto", "shared", "per-policy"):
             raise ExperimentError(f"layout must be auto, shared or per-policy, got {self.layout!r}")
+        self.shift_worlds()
+
+    def shift_worlds(self) -> list[Any]:
+        """The parsed shifts (``clients.shifts.Shift``), checked: PushT only, no world twice, canonical
+        text, and the task's expert among the policies (its success in each world is the difficulty)."""
+        from safecontract.clients.shifts import check_task, parse_shifts
+
+        try:
+            worlds = parse_shifts(self.shifts)
+            check_task(self.task, worlds)
+        except ValueError as exc:
+            raise ExperimentError(str(exc)) from None
+        odd = [f"{s!r} (write {str(w)!r})" for s, w in zip(self.shifts, worlds, strict=True) if s != str(w)]
+        if odd:
+            raise ExperimentError(f"shifts must be in their canonical form: {', '.join(odd)}")
+        expert = EXPERTS.get(self.task)
+        if worlds and expert not in self.policies:
+            raise ExperimentError(f"shifted worlds need the task's expert ({expert}) among the policies: its "
+                                  "success in each world says how hard the shift is. Drop --no-nominal or add "
+                                  f"--policy {expert}")
+        return worlds
 
     def with_nominal(self) -> ExperimentConfig:
         """This config with the task's expert as the first policy (when ``nominal`` and not given)."""
@@ -163,7 +192,7 @@ def prepare_folder(cfg: ExperimentConfig, out: Path) -> dict[str, str]:
         except json.JSONDecodeError as exc:
             raise ExperimentError(f"{path} is not valid JSON ({exc}); use another --out folder") from None
         prev_ident = prev.get("config", {})
-        diff = [k for k in IDENTITY_KEYS if prev_ident.get(k) != ident.get(k)]
+        diff = [k for k in IDENTITY_KEYS if prev_ident.get(k, IDENTITY_DEFAULTS.get(k)) != ident.get(k)]
         if diff:
             details = "; ".join(f"{k}: folder has {prev_ident.get(k)!r}, asked {ident.get(k)!r}" for k in diff)
             raise ExperimentError(f"{out} holds an experiment with another configuration ({details}). "

@@ -18,6 +18,7 @@ from typing import Any
 from safecontract.lab.experiment.config import (
     CONDITIONS,
     CONTRACT_NAME,
+    SHIFT_CONDITION,
     ExperimentConfig,
     ExperimentError,
     is_url,
@@ -140,15 +141,27 @@ def post_missing_outcomes(stack: Any, cond: str, records: list[dict[str, Any]]) 
             return
 
 
+def cells(cfg: ExperimentConfig, spec: str, folders: dict[str, str]) -> list[tuple[str, str, str | None]]:
+    """The runs of one policy: (run folder relative to DIR, condition whose proxy it goes through, shift).
+
+    First each condition in distribution (``<policy>/<condition>``), then each shifted world through the
+    ``SHIFT_CONDITION`` proxy (``<policy>/shift-KIND=VALUE``).
+    """
+    out: list[tuple[str, str, str | None]] = [(f"{folders[spec]}/{c}", c, None) for c in cfg.conditions]
+    out += [(f"{folders[spec]}/{w.slug}", SHIFT_CONDITION, str(w)) for w in cfg.shift_worlds()]
+    return out
+
+
 def run_all(cfg: ExperimentConfig, out: Path, folders: dict[str, str], db: Path, token: str) -> dict[str, float]:
-    """Run every (policy, condition); returns wall seconds per run folder (relative path)."""
+    """Run every (policy, condition) and (policy, shifted world); returns wall seconds per run folder
+    (relative path)."""
     from safecontract.clients.runfolder import read_index
     from safecontract.clients.runner import RunConfig
     from safecontract.clients.runner import run as run_local
 
     groups = _plan_groups(cfg)
     walls: dict[str, float] = {}
-    total = len(cfg.policies) * len(cfg.conditions)
+    total = len(cfg.policies) * (len(cfg.conditions) + len(cfg.shifts))
     done = 0
     gi = 0
     while groups:
@@ -168,17 +181,19 @@ def run_all(cfg: ExperimentConfig, out: Path, folders: dict[str, str], db: Path,
                 groups = [[s] for s in group] + groups
                 continue
             for spec in group:
-                for cond in cfg.conditions:
+                for rel, cond, shift in cells(cfg, spec, folders):
                     done += 1
-                    rel = f"{folders[spec]}/{cond}"
                     if cfg.progress:
-                        print(f"[{done}/{total}] {policy_label(spec)} / {cond}", file=sys.stderr, flush=True)
+                        where = cond if shift is None else f"{shift} (through {cond})"
+                        print(f"[{done}/{total}] {policy_label(spec)} / {where}", file=sys.stderr, flush=True)
+                    # The shifted world is the robot's (its task); the policy server and proxy never hear of it.
+                    task_kwargs = dict(cfg.task_kwargs) if shift is None else {**cfg.task_kwargs, "shift": shift}
                     # The runner posts each outcome while its session is open, so the record carries
                     # the proxy's own alarm count (the robot hears of an alarm one chunk late).
                     rc = RunConfig(task=cfg.task, server=stack.robot_url(None if is_url(spec) else spec, proxy=cond),
                                    episodes=cfg.episodes, seed=cfg.seed, out=str(out / rel),
                                    exec_steps=cfg.exec_steps, proxy_api=stack.api(cond), proxy_token=stack.token,
-                                   workers=cfg.workers, task_kwargs=dict(cfg.task_kwargs))
+                                   workers=cfg.workers, task_kwargs=task_kwargs)
                     before = {i for i, r in read_index(out / rel).items() if not r.get("error")}
                     t0 = time.perf_counter()
                     if cfg.ray:
@@ -198,4 +213,4 @@ def run_all(cfg: ExperimentConfig, out: Path, folders: dict[str, str], db: Path,
     return walls
 
 
-__all__ = ["post_missing_outcomes", "run_all"]
+__all__ = ["cells", "post_missing_outcomes", "run_all"]

@@ -16,7 +16,7 @@ contracts + audit log; ``store_upkeep``: instances, orphaned sessions, retention
 ``audit_writer`` (AuditWriter), ``metrics`` (Prometheus), ``auth`` (tokens), ``server`` (serve /
 ProxyServer / ProxyProcess).
 
-Isolation rules (issue 14): no single frame or body may hold the event loop for more than a few ms
+Isolation rules: no single frame or body may hold the event loop for more than a few ms
 (bounded, stepped decoding; bodies parsed off the loop; ``gc.freeze()`` after start-up so a full
 collection never scans the start-up heap), and no slow work (a reset's reconnect) holds a lock a
 robot request needs.

@@ -1,9 +1,12 @@
-"""The proxy service as a FastAPI app: the REST routers (``routes/``) plus the robot transport.
+"""The proxy service as a FastAPI app: the REST routers (``routes/``) plus the robots' front doors.
 
 ``create_app(config)`` builds one independent instance (a ``ProxyService``, components.py), so
-several can run in one process (tests). Robots connect over the openpi WebSocket protocol on any
-path (``transports/openpi_ws.py``, served by uvicorn's ``ws=`` hook: ``app.state.robot_ws_protocol``,
-see server.py); the endpoint table is in ``routes/__init__.py``.
+several can run in one process (tests). Every enabled front door (``service.doors``, built from
+``config.doors`` through the ``transports.DOORS`` table) is served the way it declares: its
+``routes()`` are mounted here, its ``ws_protocol`` becomes uvicorn's ``ws=`` hook
+(``app.state.robot_ws_protocol``, see server.py; openpi's door: robots upgrade on any path), and its
+``start()`` / ``stop()`` run in the lifespan, after the service starts and before it stops. The REST
+endpoint table is in ``routes/__init__.py``.
 """
 
 from __future__ import annotations
@@ -22,7 +25,7 @@ from safecontract.proxy.service.components import ProxyService
 from safecontract.proxy.service.config import ProxyConfig, is_loopback
 from safecontract.proxy.service.contract_source import ContractSource
 from safecontract.proxy.service.routes import ROUTERS
-from safecontract.proxy.service.transports.openpi_ws import OpenpiWebsocketTransport
+from safecontract.proxy.service.transports import FrontDoor
 
 log = logging.getLogger("safecontract.proxy")
 
@@ -54,16 +57,24 @@ def create_app(config: ProxyConfig, *, plugins: Sequence[Plugin] = ()) -> FastAP
     """
     service = ProxyService(config)
     _warn_about_config(config, service.contracts)
-    openpi = OpenpiWebsocketTransport(service.gateway, limits=config.wire_limits())
-    openvla = None
-    if service.openvla_gateway is not None:
-        from safecontract.proxy.service.transports.openvla_rest import OpenvlaRestTransport
-
-        openvla = OpenvlaRestTransport(service.openvla_gateway, max_body_bytes=config.max_frame_bytes)
+    ws_doors = [door for door in service.doors if door.ws_protocol is not None]
+    if len(ws_doors) > 1:
+        raise ValueError("more than one front door wants uvicorn's WebSocket hook: "
+                         + ", ".join(type(door).__name__ for door in ws_doors))
 
     @asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         service.start()
+        started = []
+        try:
+            for door in service.doors:
+                await door.start()
+                started.append(door)
+        except BaseException:  # a door that cannot start: stop those that did, then the service
+            await _stop_doors(started)
+            await service.gateway.aclose()
+            await run_in_threadpool(service.stop)
+            raise
         stops = [stop for stop in (plugin(service) for plugin in plugins) if stop is not None]
         # Everything allocated so far (modules, the app, plugins) lives as long as the process: take it
         # out of the collector's generations, so that a full collection (triggered by a frame that
@@ -73,10 +84,7 @@ def create_app(config: ProxyConfig, *, plugins: Sequence[Plugin] = ()) -> FastAP
         try:
             yield
         finally:
-            openpi.close_connections()  # a late upgrade gets 503
-            if openvla is not None:
-                await openvla.aclose()
-                await service.openvla_gateway.aclose()
+            await _stop_doors(started)  # no new robots; a door's sessions end; its own connector closes
             await service.gateway.aclose()
             for stop in reversed(stops):
                 try:
@@ -98,13 +106,11 @@ def create_app(config: ProxyConfig, *, plugins: Sequence[Plugin] = ()) -> FastAP
     for router in ROUTERS:
         app.include_router(router)
 
-    if openvla is not None:  # the OpenVLA-style front door (transports/openvla_rest.py)
-        app.add_api_route("/act", openvla.act, methods=["POST"], tags=["robots"],
-                          summary="OpenVLA-style action request (json-numpy body), guarded")
-
-    # The robot side: every WebSocket upgrade, on any path, goes to the openpi transport, which
-    # serves it on websockets' own protocol (server.py passes this as uvicorn's ``ws=``).
-    app.state.robot_ws_protocol = openpi.uvicorn_protocol
+    for door in service.doors:
+        app.router.routes.extend(door.routes())
+    # Every WebSocket upgrade, on any path, goes to the door that took the hook, on its own protocol
+    # (server.py passes this as uvicorn's ``ws=``; None: uvicorn serves no WebSocket).
+    app.state.robot_ws_protocol = ws_doors[0].ws_protocol if ws_doors else None
 
     @app.exception_handler(Exception)
     async def internal_error(request: Request, exc: Exception) -> JSONResponse:
@@ -113,6 +119,14 @@ def create_app(config: ProxyConfig, *, plugins: Sequence[Plugin] = ()) -> FastAP
         return JSONResponse(status_code=500, content={"detail": "internal error (see the proxy log)"})
 
     return app
+
+
+async def _stop_doors(doors: Sequence[FrontDoor]) -> None:
+    for door in reversed(doors):
+        try:
+            await door.stop()
+        except Exception:  # one door's failure must not keep the others' sessions open
+            log.exception("front door %s: shutdown failed", type(door).__name__)
 
 
 __all__ = ["Plugin", "ProxyService", "create_app"]

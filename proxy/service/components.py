@@ -1,8 +1,9 @@
 """``ProxyService``: everything one proxy app instance owns, wired together.
 
 One EventBus, SQLite store, audit writer, Prometheus registry, session registry, contract source,
-upstream connector and session gateway per instance, so several apps can run in one process
-(tests). REST routers reach it as ``request.app.state.service`` (``routes/deps.py``).
+upstream connector, session gateway and front doors (one per section of ``config.doors``) per
+instance, so several apps can run in one process (tests). REST routers reach it as
+``request.app.state.service`` (``routes/deps.py``).
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ from safecontract.proxy.service.jobs import JobRunner
 from safecontract.proxy.service.metrics import ProxyMetrics
 from safecontract.proxy.service.session import SessionRegistry
 from safecontract.proxy.service.store import Store
+from safecontract.proxy.service.transports import FrontDoor, door_class
 from safecontract.proxy.service.upstream import OpenpiUpstreamConnector
 
 
@@ -45,15 +47,9 @@ class ProxyService:
             auth=self.auth,
             connector=OpenpiUpstreamConnector(config),
         )
-        #: the OpenVLA-style front door's gateway (same bus, registry, contracts, auth), when configured
-        self.openvla_gateway: SessionGateway | None = None
-        if config.openvla_upstream is not None:
-            from safecontract.proxy.service.upstream_openvla import OpenvlaUpstreamConnector
-
-            self.openvla_gateway = SessionGateway(
-                config, bus=self.bus, metrics=self.metrics, registry=self.registry, contracts=self.contracts,
-                auth=self.auth, connector=OpenvlaUpstreamConnector(config),
-            )
+        #: the enabled front doors, in ``config.doors`` order (the app starts them in it, stops them reversed)
+        self.doors: tuple[FrontDoor, ...] = tuple(door_class(section)(section, self.gateway)
+                                                  for section in config.doors)
         self.jobs = JobRunner()  # body parsing and CPU-heavy REST work, off the event loop (jobs.py)
         self._started = False
 

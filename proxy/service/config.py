@@ -8,13 +8,13 @@ from __future__ import annotations
 
 import ipaddress
 import os
-from dataclasses import MISSING, dataclass, fields, replace
+from dataclasses import MISSING, dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
 TOKEN_ENV = "SAFECONTRACT_TOKEN"
 DB_ENV = "SAFECONTRACT_DB"
-from safecontract.proxy.modes import MODES  # noqa: E402  (re-exported for the service)
+from safecontract.proxy.enforcement.modes import mode_names  # noqa: E402
 from safecontract.wire.msgpack_numpy import WireLimits  # noqa: E402
 
 
@@ -42,14 +42,21 @@ def is_loopback(host: str) -> bool:
         return False
 
 
+def _default_doors() -> tuple[Any, ...]:
+    """The openpi door alone (a function: the door modules import this one)."""
+    from safecontract.proxy.service.transports.openpi_ws import OpenpiWsConfig
+
+    return (OpenpiWsConfig(),)
+
+
 @dataclass(frozen=True)
 class ProxyConfig:
     """Everything the service needs. Times in seconds."""
 
-    upstream: str  # ws://HOST:PORT[/path] of the policy server
-    # http(s)://HOST:PORT of an OpenVLA-style server (deploy.py: POST /act, json-numpy): enables the
-    # proxy's POST /act front door (transports/openvla_rest.py). None: no front door.
-    openvla_upstream: str | None = None
+    upstream: str  # ws://HOST:PORT[/path] of the policy server (the service's upstream; /readyz probes it)
+    # The config sections of the enabled front doors (transports/: one per door of the DOORS table),
+    # e.g. (OpenpiWsConfig(), OpenvlaRestConfig(upstream="http://...")). Default: the openpi door.
+    doors: tuple[Any, ...] = field(default_factory=_default_doors)
     host: str = "127.0.0.1"
     port: int = 8765
     contract: str | None = None  # a contract name in the store, or a path to a contract JSON file
@@ -103,10 +110,11 @@ class ProxyConfig:
     def __post_init__(self) -> None:
         if not (self.upstream.startswith("ws://") or self.upstream.startswith("wss://")):
             raise ValueError(f"--upstream must be a ws:// or wss:// URL, got {self.upstream!r}")
-        if self.openvla_upstream is not None and not self.openvla_upstream.startswith(("http://", "https://")):
-            raise ValueError(f"--openvla-upstream must be an http:// or https:// URL, got {self.openvla_upstream!r}")
-        if self.mode not in MODES:
-            raise ValueError(f"--mode must be one of {MODES}, got {self.mode!r}")
+        from safecontract.proxy.service.transports import check_doors  # the doors import this module
+
+        check_doors(self.doors)
+        if self.mode not in mode_names():
+            raise ValueError(f"--mode must be one of {', '.join(mode_names())}, got {self.mode!r}")
         if self.exec_steps is not None and self.exec_steps < 1:
             raise ValueError(f"--exec-steps must be >= 1, got {self.exec_steps}")
         if not self.upstream_timeout > 0:
@@ -157,9 +165,6 @@ class ProxyConfig:
         # element count (a 256 MiB uint8 image stack is 2**28 elements).
         return WireLimits(max_frame_bytes=self.max_frame_bytes,
                           max_elements=max(WireLimits.max_elements, self.max_frame_bytes))
-
-    def with_(self, **changes: object) -> ProxyConfig:
-        return replace(self, **changes)  # type: ignore[arg-type]
 
 
 def config_default(name: str) -> Any:

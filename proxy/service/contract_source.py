@@ -14,7 +14,7 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-from safecontract.proxy.contract import Contract
+from safecontract.proxy.contract.model import Contract
 from safecontract.proxy.guard import SafetyGuard
 
 log = logging.getLogger("safecontract.proxy")

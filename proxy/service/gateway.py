@@ -1,14 +1,16 @@
 """Opening robot sessions: robot token, contract, upstream connection, guard, ``session_start``.
 
 ``SessionGateway`` is the half of the transport seam (see transports/__init__.py for the steps to add a
-transport) that exists before a session does. Per arriving robot, ``open``:
+front door) that exists before a session does; one per app, shared by every door. Per arriving
+robot, ``open``:
 
 1. checks the robot token when ``config.robot_token_required`` (``--require-robot-token``, or a
    listen address beyond loopback without ``--insecure-no-robot-token``): ``SessionRefused`` 401;
 2. resolves the contract (latest stored version of ``--contract NAME``, or the file) and builds the
    ``SafetyGuard`` with ``contract_source.load_guard``, off the event loop; 503 if the contract is
    missing or cannot be loaded (never a 500);
-3. opens **one** upstream connection and reads its metadata. Unreachable: with
+3. opens **one** upstream connection (through the door's connector, else the service's) and reads
+   its metadata. Unreachable: with
    ``config.upstream_wait`` > 0 and an ``accept`` callback (the transport accepts the robot's
    upgrade, as openpi's newest client waits for a server that is still loading), it retries every
    0.5 s for up to ``upstream_wait`` s; when that ends, or without a wait, ``SessionRefused`` 503
@@ -34,7 +36,7 @@ from collections.abc import Awaitable, Callable
 from typing import Any
 
 from safecontract._version import __version__
-from safecontract.proxy.contract import Contract
+from safecontract.proxy.contract.model import Contract
 from safecontract.proxy.guard import SafetyGuard
 from safecontract.proxy.service.auth import Authenticator, AuthResult
 from safecontract.proxy.service.config import ProxyConfig
@@ -68,7 +70,11 @@ class SessionRefused(Exception):
 
 
 class SessionGateway:
-    """Opens and tracks the live ``GuardedSession``s of one app."""
+    """Opens and tracks the live ``GuardedSession``s of one app, for every front door.
+
+    connector: the service's upstream (``--upstream``, openpi's protocol; ``/readyz`` probes it), used by
+    the doors that bring none of their own (``FrontDoor.connector``).
+    """
 
     def __init__(
         self,
@@ -95,13 +101,16 @@ class SessionGateway:
         return SessionRefused(status, message, reason, accepted=accepted)
 
     async def open(self, *, authorization: str | None, path: str, peer: str, surface: str = "ws",
-                   accept: Callable[[], Awaitable[None]] | None = None) -> GuardedSession:
+                   accept: Callable[[], Awaitable[None]] | None = None,
+                   connector: UpstreamConnector | None = None) -> GuardedSession:
         """A new session for a robot on ``path`` (``peer``: "host:port"). Raises SessionRefused.
 
         surface: the auth-failure metrics label of the transport (``ws`` for openpi). accept: called
-        once, before waiting for an upstream that is not up yet (None: never wait).
+        once, before waiting for an upstream that is not up yet (None: never wait). connector: the
+        door's own upstream (None: the service's, ``self.connector``); the session keeps it for resets.
         """
         cfg = self.config
+        connector = self.connector if connector is None else connector
         header = authorization
         if cfg.robot_token_required:
             result = self.auth.check_robot(header)
@@ -122,7 +131,8 @@ class SessionGateway:
             raise self._refuse(503, "proxy contract unusable: the configured contract cannot be loaded "
                                     "(see the proxy log); fix it with PUT or calibrate", "contract") from None
         mode = cfg.mode if contract is not None else "monitor"
-        upstream = await self._connect_upstream({"Authorization": header} if header else None, path, peer, accept)
+        upstream = await self._connect_upstream(connector, {"Authorization": header} if header else None, path,
+                                                peer, accept)
 
         state = Session(
             id=new_session_id(), peer=peer, path=path, upstream_url=upstream.url, mode=mode,
@@ -145,7 +155,7 @@ class SessionGateway:
             log.warning("session %s: %s", state.id, MONITOR_ONLY_WARNING)
         session = GuardedSession(
             state, hello={**upstream.metadata, "safety": safety_meta}, config=cfg, bus=self.bus,
-            metrics=self.metrics, connector=self.connector, on_close=self._closed,
+            metrics=self.metrics, connector=connector, on_close=self._closed,
         )
         self.registry.add(state)
         self._live[state.id] = session
@@ -168,15 +178,15 @@ class SessionGateway:
         })
         return session
 
-    async def _connect_upstream(self, headers: dict[str, str] | None, path: str, peer: str,
-                                accept: Callable[[], Awaitable[None]] | None) -> UpstreamClient:
+    async def _connect_upstream(self, connector: UpstreamConnector, headers: dict[str, str] | None, path: str,
+                                peer: str, accept: Callable[[], Awaitable[None]] | None) -> UpstreamClient:
         """One upstream connection, waiting up to ``config.upstream_wait`` s for it. Raises SessionRefused."""
         loop = asyncio.get_running_loop()
         deadline = loop.time() + self.config.upstream_wait
         accepted = False
         while True:
             try:
-                upstream = await self.connector.connect(headers=headers, path=path)
+                upstream = await connector.connect(headers=headers, path=path)
             except UpstreamError as exc:
                 remaining = deadline - loop.time()
                 if accept is None or remaining <= 0:
@@ -215,5 +225,5 @@ class SessionGateway:
         return await session.reset()
 
     async def aclose(self) -> None:
-        """Wait (briefly) for background upstream closes."""
+        """Wait (briefly) for the service connector's background closes (a door closes its own)."""
         await self.connector.aclose()

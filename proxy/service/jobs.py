@@ -156,7 +156,7 @@ def calibrate_job(body: JobInput, name: str, mode: str, exec_steps: int | None) 
 
 def select_job(body: JobInput) -> Any:
     """``POST /v1/monitors/select``: ``select_monitors(body)``; its ValueError is a 422."""
-    from safecontract.proxy.select import select_monitors
+    from safecontract.proxy.selection.ranking import select_monitors
 
     value = parse_object(body)
     try:
@@ -178,7 +178,7 @@ def _warm() -> int:
     with contextlib.suppress(OSError):
         os.nice(10)
     import safecontract.proxy.guard
-    import safecontract.proxy.select  # noqa: F401
+    import safecontract.proxy.selection.ranking  # noqa: F401
 
     return os.getpid()
 

@@ -25,7 +25,7 @@ when the contract names its key) is passed to the guard as ``current_state``. Wh
 been executed yet and no current state is known, the guard raises ``NoSafeActionError`` and the
 robot gets ``NoSafeHold`` -> its protocol's error, never an invented pose.
 
-openpi behaviours (issue 13): the first answer of each upstream connection has its own, generous
+openpi behaviours: the first answer of each upstream connection has its own, generous
 deadline (``first_upstream_timeout``: model warm-up); an upstream *error* (openpi's traceback text
 frame) is answered with a hold for the request in flight and then, on the robot's next request,
 ``UpstreamErrorRelayed`` carrying the upstream's text (the transport sends it as openpi does), unless
@@ -40,7 +40,6 @@ read together; splitting them would scatter one invariant (one-in/one-out) over 
 from __future__ import annotations
 
 import asyncio
-import inspect
 import logging
 import time
 from collections.abc import Callable, Mapping
@@ -49,10 +48,12 @@ from typing import Any
 
 import numpy as np
 
-from safecontract.proxy.guard import ChunkReport, NoSafeActionError
+from safecontract.proxy.guard import NoSafeActionError
+from safecontract.proxy.reports import ChunkReport
 from safecontract.proxy.service.config import ProxyConfig
 from safecontract.proxy.service.events import EventBus
 from safecontract.proxy.service.metrics import ProxyMetrics
+from safecontract.proxy.service.robot_body import RobotBody
 from safecontract.proxy.service.session import Session
 from safecontract.proxy.service.upstream import (
     UpstreamClosed,
@@ -82,19 +83,27 @@ class UpstreamErrorRelayed(NoSafeHold):
 _TIMING_KEYS = ("server_timing", "policy_timing")
 
 
-@dataclass
+@dataclass(frozen=True, slots=True)
 class Answer:
-    """One answered request. ``response`` goes to the robot; ``after_send`` completes the rest.
+    """One answered request. ``response`` goes to the robot; ``after_send`` monitors the chunk and
+    publishes its events.
 
     response: the upstream's map (or, for a hold, a new one) with ``actions`` (H, D) (the
     upstream's float dtype), ``safety`` (report + ``session_id`` [+ ``raw_actions`` (H, D)]) and
-    ``proxy_timing`` ``{upstream_ms, guard_ms, total_ms}`` (total: request received -> response
-    built, without the final encode and send).
+    ``proxy_timing`` ``{upstream_ms, guard_ms, total_ms, added_ms}`` (total: request received ->
+    response built, without the final encode and send).
     """
 
     response: dict[str, Any]
-    event: dict[str, Any]  # the chunk event, published by after_send
-    pending: ChunkReport | None = None  # a report whose monitoring runs in after_send
+    report: ChunkReport               # what the guard returned (enforcement + the monitoring carried)
+    enforcement_dict: dict[str, Any]  # report.enforcement.to_dict(), built once: in the response and the event
+    raw: np.ndarray | None            # the upstream's chunk (None for a watchdog hold)
+    enforced: np.ndarray
+    timing: dict[str, float]
+    fault: dict[str, Any] | None = None
+    hold_source: str | None = None    # "guard" | "fault" | "latched" when the robot got a hold
+    observed: bool = False            # the chunk is monitored in after_send (a hold is not)
+    observation: RobotBody | None = None  # the robot's observation body, sampled for the dashboard's camera
 
 
 class GuardedSession:
@@ -124,15 +133,18 @@ class GuardedSession:
         guard = state.guard
         #: the observation key holding the robot's own position (contract ``state_key``), or None
         self.state_key: str | None = getattr(guard, "state_key", None)
+        #: the observation keys the guard's monitor families read (their fitted parameters name them)
+        self.observation_keys: tuple[str, ...] = guard.observation_keys
+        #: the top-level observation values a door must hand ``answer`` (it reads nothing else)
+        self.wanted_keys: tuple[str, ...] = tuple(dict.fromkeys(
+            ("reset", *(() if self.state_key is None else (self.state_key,)), *self.observation_keys)))
         #: the last observation's ``obs[state_key]`` as (D,) float64, None when absent or unusable
         self.observed_state: np.ndarray | None = None
-        # The guard core gained ``current_state`` with issue 12; older guards do not take it.
-        self._hold_takes_state = _accepts(guard.hold, "current_state")
-        self._enforce_takes_state = _accepts(guard.enforce_chunk, "current_state")
         self._first_answer = True  # the next upstream answer is the connection's first (warm-up deadline)
         self._upstream_error: str | None = None  # an upstream error text to relay on the next request
         self._last_timing: dict[str, Any] = {}  # _TIMING_KEYS of the last real answer
         self._prev_timing: dict[str, float] = {}  # prev_total_ms / prev_added_ms of the last request
+        self._observation_published_at = float("-inf")  # when a chunk event last carried the observation
 
     @property
     def id(self) -> str:
@@ -149,12 +161,14 @@ class GuardedSession:
 
     # ------------------------------------------------------------------ one request
 
-    async def answer(self, observation: Mapping[str, Any], payload: bytes, *, received_at: float) -> Answer:
-        """The answer to one robot request (serialised against resets). Raises NoSafeHold."""
-        async with self.state.lock:
-            return await self._answer(observation, payload, received_at)
+    async def answer(self, observation: Mapping[str, Any], body: RobotBody, *, received_at: float) -> Answer:
+        """The answer to one robot request (serialised against resets). Raises NoSafeHold.
 
-    async def _answer(self, observation: Mapping[str, Any], payload: bytes, t0: float) -> Answer:
+        body: the robot's bytes and their codec; ``body.data`` goes upstream verbatim."""
+        async with self.state.lock:
+            return await self._answer(observation, body, received_at)
+
+    async def _answer(self, observation: Mapping[str, Any], body: RobotBody, t0: float) -> Answer:
         s = self.state
         if observation.get("reset") is True and s.episode_chunks > 0:
             s.new_episode()  # an in-band episode start; the fault latch is NOT cleared
@@ -172,7 +186,7 @@ class GuardedSession:
             # The deadline covers the answer's decode too (parse yields between bounded steps).
             deadline = self._deadline()
             async with asyncio.timeout(deadline):
-                raw_answer = await upstream.exchange(payload)
+                raw_answer = await upstream.exchange(body.data)
                 t_recv = self.clock()
                 response = await upstream.parse(raw_answer)
             problem = check_response(response)
@@ -196,7 +210,8 @@ class GuardedSession:
         t_guard = self.clock()
         try:
             # Enforcement only: monitors and change detection run after the send (after_send).
-            enforced, report = s.guard.enforce_chunk(raw, **self._state_kwargs(self._enforce_takes_state))
+            enforced, report = s.guard.enforce_chunk(raw, current_state=self.observed_state, received_at=t0,
+                                                     observation=self._monitored(observation))
         except NoSafeActionError as exc:
             raise NoSafeHold(f"no safe hold is possible: {exc}") from exc
         except Exception:
@@ -208,29 +223,27 @@ class GuardedSession:
         s.last_horizon = int(enforced.shape[0])
         s.last_dtype = raw.dtype
         self._last_timing = {k: response[k] for k in _TIMING_KEYS if k in response}
-        report_dict = report.to_dict()
+        enforcement_dict = report.enforcement.to_dict()
         timing = self._timing(t_recv - t_send, t_guarded - t_guard)
         out = dict(response)
         out["actions"] = enforced
-        safety = {**report_dict, "session_id": s.id}
+        safety = {**enforcement_dict, **report.monitoring.to_dict(), "session_id": s.id}
         if raw.shape[:1] == enforced.shape[:1]:
             safety["raw_actions"] = raw  # same leading dimension: ActionChunkBroker slices it per step
         out["safety"] = safety
         out["proxy_timing"] = timing
         self._finish_timing(timing, t0)
         held_source = "guard" if report.held else None
-        self._account(report_dict, report.violations, held_source=held_source)
-        event = self._chunk_event(report_dict, raw=raw, enforced=enforced, timing=timing, fault=None,
-                                  violations=report.violations, hold_source=held_source)
-        # --- dashboard camera hook (issue 17) -------------------------------------------------
-        # At most 2 per second per session, the chunk event also carries the robot's observation
-        # bytes exactly as received (a reference, no copy, never decoded here): the dashboard's
-        # child process decodes its camera frames and state (dashboard/translate.py).
-        if t0 - getattr(self, "_observation_published_at", float("-inf")) >= 0.5:
+        self._account(safety, report.violations, held_source=held_source)
+        # The dashboard camera hook: at most 2 per second per session, the chunk event also carries the
+        # robot's observation bytes exactly as received (a reference, no copy, never decoded here); the
+        # dashboard's child process decodes its camera frames and state (dashboard/translate.py).
+        observation = None
+        if t0 - self._observation_published_at >= 0.5:
             self._observation_published_at = t0
-            event["observation_msgpack"] = payload
-        # --- end of the dashboard camera hook -------------------------------------------------
-        return Answer(out, event, pending=report)
+            observation = body
+        return Answer(out, report, enforcement_dict, raw, enforced, timing, hold_source=held_source, observed=True,
+                      observation=observation)
 
     def after_send(self, answer: Answer, *, received_at: float | None = None) -> None:
         """Monitors, p-values and the detector for the chunk just sent, then its events.
@@ -238,18 +251,28 @@ class GuardedSession:
         received_at: the ``clock()`` when the request arrived (as given to ``answer``): the time from
         it to now (the send done) is the next response's ``proxy_timing.prev_total_ms``.
 
-        The events (audit, metrics, dashboard) carry the complete report; the robot's response
-        carried enforcement and the monitors observed through the previous chunk, and learns about
-        an alarm in the response after the chunk that raised it.
+        The events (audit, metrics, dashboard) carry the chunk's complete report (its enforcement and
+        its own monitoring); the robot's response carried enforcement and the monitors observed through
+        the previous chunk, and learns about an alarm in the response after the chunk that raised it.
         """
-        event = answer.event
         if received_at is not None:
             total_ms = (self.clock() - received_at) * 1e3
             self._prev_timing = {"prev_total_ms": total_ms,
                                  "prev_added_ms": total_ms - answer.response["proxy_timing"]["upstream_ms"]}
-        if answer.pending is not None:
-            self._observe(answer.pending, event)
-        self._publish_chunk(event)
+        report, timing, alarm = answer.report, answer.timing, False
+        if answer.observed:
+            t0 = self.clock()
+            try:
+                report = self.state.guard.observe(report)
+            except Exception:  # monitoring must never take the session down
+                log.exception("session %s: SafetyGuard.observe failed", self.id)
+            else:
+                timing = {**timing, "observe_ms": (self.clock() - t0) * 1e3}
+                alarm = report.alarm  # an alarm fired on this very chunk
+                self.state.alarms += alarm
+        report_dict = {**answer.enforcement_dict, **report.monitoring.to_dict()}
+        self.state.last_report = report_dict
+        self._publish_chunk(answer, report, report_dict, timing, alarm)
 
     # ------------------------------------------------------------------ faults and holds
 
@@ -287,21 +310,19 @@ class GuardedSession:
         reason = f"{'fault' if source == 'fault' else 'latched'}:{fault['kind']}"
         t_guard = self.clock()
         try:
-            chunk, report = s.guard.hold(horizon, reason, fault=fault, **self._state_kwargs(self._hold_takes_state))
+            chunk, report = s.guard.hold(horizon, reason, fault=fault, current_state=self.observed_state)
         except ValueError as exc:  # NoSafeActionError, or a guard that cannot hold at all
             raise NoSafeHold(self._no_hold_message(fault["kind"])) from exc
         t_guarded = self.clock()
         chunk = chunk.astype(s.hold_dtype(), copy=False)
-        report_dict = report.to_dict()
+        enforcement_dict = report.enforcement.to_dict()
         timing = self._timing(0.0, t_guarded - t_guard)
+        safety = {**enforcement_dict, **report.monitoring.to_dict(), "session_id": s.id}
         # The last real answer's timing keys: a robot that logs them (openpi examples do) keeps working.
-        out = {**self._last_timing, "actions": chunk, "safety": {**report_dict, "session_id": s.id},
-               "proxy_timing": timing}
+        out = {**self._last_timing, "actions": chunk, "safety": safety, "proxy_timing": timing}
         self._finish_timing(timing, t0)
-        self._account(report_dict, [], held_source=source)
-        event = self._chunk_event(report_dict, raw=None, enforced=chunk, timing=timing, fault=fault,
-                                  violations=[], hold_source=source)
-        return Answer(out, event)
+        self._account(safety, [], held_source=source)
+        return Answer(out, report, enforcement_dict, None, chunk, timing, fault=fault, hold_source=source)
 
     def _deadline(self) -> float:
         """Seconds the next upstream answer may take: the first of a connection gets the warm-up deadline."""
@@ -328,6 +349,24 @@ class GuardedSession:
             why = f"no action was executed yet and the observation has no usable {self.state_key!r}"
         return f"upstream fault ({kind}) and no safe hold is possible: {why}"
 
+    def _monitored(self, observation: Mapping[str, Any]) -> dict[str, np.ndarray] | None:
+        """The values of ``observation_keys`` the robot sent, as finite float64 arrays (others left out), or
+        None when the monitors read none. A monitor sees what the robot sent, never an invented value."""
+        if not self.observation_keys:
+            return None
+        out: dict[str, np.ndarray] = {}
+        for key in self.observation_keys:
+            value = observation.get(key)
+            if value is None:
+                continue
+            try:
+                arr = np.asarray(value, dtype=np.float64)
+            except (TypeError, ValueError):
+                continue
+            if arr.size and np.isfinite(arr).all():
+                out[key] = arr
+        return out
+
     def _read_state(self, observation: Mapping[str, Any]) -> np.ndarray | None:
         """``observation[state_key]`` as a finite (D,) float64 array, else None (nothing invented)."""
         if self.state_key is None:
@@ -344,67 +383,41 @@ class GuardedSession:
             return None
         return arr
 
-    def _state_kwargs(self, supported: bool) -> dict[str, Any]:
-        return {"current_state": self.observed_state} if supported else {}
-
     # ------------------------------------------------------------------ bookkeeping and events
 
-    def _account(self, report_dict: dict[str, Any], violations: list[Any], *, held_source: str | None) -> None:
+    def _account(self, safety: dict[str, Any], violations: Any, *, held_source: str | None) -> None:
         s = self.state
         s.chunks += 1
         s.episode_chunks += 1
-        s.last_report = report_dict
+        s.last_report = safety
         if held_source is not None:
             s.holds += 1
         if violations:
-            s.violations.update(report_dict["violation_counts"])
+            s.violations.update(safety["violation_counts"])
 
-    def _chunk_event(self, report_dict: dict[str, Any], *, raw: np.ndarray | None, enforced: np.ndarray,
-                     timing: dict[str, float], fault: dict[str, Any] | None, violations: list[Any],
-                     hold_source: str | None) -> dict[str, Any]:
-        # "violations", "alarm" and "hold_source" are popped by _publish_chunk (not part of the payload).
-        return {"chunk": report_dict["chunk"], "raw": raw, "enforced": enforced, "report": report_dict,
-                "proxy_timing": timing, "fault": fault, "mode": self.state.mode, "violations": violations,
-                "alarm": False, "hold_source": hold_source}
-
-    def _observe(self, report: ChunkReport, event: dict[str, Any]) -> None:
-        s = self.state
-        t0 = self.clock()
-        try:
-            s.guard.observe(report)
-        except Exception:  # monitoring must never take the session down
-            log.exception("session %s: SafetyGuard.observe failed", s.id)
-            return
-        # The enforcement half of the dict is the one built before the send (its violation records
-        # are the costly part): only what observe filled in is converted again.
-        report_dict = {**event["report"], **report.observed_dict()}
-        event["report"] = report_dict
-        event["proxy_timing"] = {**event["proxy_timing"], "observe_ms": (self.clock() - t0) * 1e3}
-        event["alarm"] = report.alarm
-        s.last_report = report_dict
-        if report.alarm:
-            s.alarms += 1
-
-    def _publish_chunk(self, event: dict[str, Any]) -> None:
-        """Events after the response went out: the robot never waits for them."""
-        violations = event.pop("violations")
-        alarm = event.pop("alarm")
-        hold_source = event.pop("hold_source")
-        report = event["report"]
+    def _publish_chunk(self, answer: Answer, report: ChunkReport, report_dict: dict[str, Any],
+                       timing: dict[str, float], alarm: bool) -> None:
+        """The chunk's events, after the response went out: the robot never waits for them."""
         sid = self.id
+        chunk = report_dict["chunk"]
+        event: dict[str, Any] = {"chunk": chunk, "raw": answer.raw, "enforced": answer.enforced, "report": report_dict,
+                                 "proxy_timing": timing, "fault": answer.fault, "mode": self.state.mode}
+        if answer.observation is not None:
+            event["observation"] = answer.observation.event_value()  # {"codec", "bytes"}
         self.bus.publish("chunk", sid, event)
+        violations = report.violations
         if violations:
             self.bus.publish("violation", sid, {
-                "chunk": report["chunk"], "step_start": report["step_start"], "counts": report["violation_counts"],
+                "chunk": chunk, "step_start": report_dict["step_start"], "counts": report_dict["violation_counts"],
                 "total": len(violations), "violations": [v.to_dict() for v in violations[:_EVENT_VIOLATION_LIMIT]],
                 "truncated": len(violations) > _EVENT_VIOLATION_LIMIT,
             })
-        if hold_source is not None:
-            self.bus.publish("hold", sid, {"chunk": report["chunk"], "reason": report["hold_reason"],
-                                           "source": hold_source})
+        if answer.hold_source is not None:
+            self.bus.publish("hold", sid, {"chunk": chunk, "reason": report_dict["hold_reason"],
+                                           "source": answer.hold_source})
         if alarm:
-            self.bus.publish("alarm", sid, {"chunk": report["chunk"], "source": "detector",
-                                            "detector": report["detector"], "message": "change detector alarm"})
+            self.bus.publish("alarm", sid, {"chunk": chunk, "source": "detector",
+                                            "detector": report_dict["detector"], "message": "change detector alarm"})
 
     # ------------------------------------------------------------------ reset and end
 
@@ -458,10 +471,3 @@ class GuardedSession:
             "alarms": s.alarms, "faulted": s.fault is not None,
             "duration_s": (s.ended_at or time.time()) - s.started_at, "summary": s.guard.summary(),
         })
-
-
-def _accepts(method: Callable[..., Any], name: str) -> bool:
-    try:
-        return name in inspect.signature(method).parameters
-    except (TypeError, ValueError):
-        return False

@@ -6,9 +6,10 @@
 - ``ProxyProcess.spawn(args)``: ``python -m safecontract proxy ... --port 0`` as a child process;
   waits for its ready line and returns the bound port (tests that SIGKILL the proxy).
 
-All use uvicorn for HTTP, with the robot WebSocket upgrades handed to the openpi transport
-(``ws=app.state.robot_ws_protocol``: websockets' asyncio protocol, not ASGI), and a socket bound
-*before* uvicorn starts, so port 0 works and the port is known without parsing logs.
+All use uvicorn for HTTP, with the robot WebSocket upgrades handed to the front door that declares
+the hook (``ws=app.state.robot_ws_protocol``: the openpi door's websockets asyncio protocol, not
+ASGI; app.py), and a socket bound *before* uvicorn starts, so port 0 works and the port is known
+without parsing logs. A door with a server of its own starts and stops in the app's lifespan.
 """
 
 from __future__ import annotations
@@ -52,9 +53,9 @@ def _uvicorn_config(app: Any, config: ProxyConfig, *, log_config: Any, access_lo
         app,
         host=config.host,
         port=config.port,
-        # Robots: at an upgrade uvicorn hands the socket to the openpi transport, which serves it on
-        # the websockets asyncio protocol (transports/openpi_ws.py), on the REST port.
-        ws=app.state.robot_ws_protocol,
+        # Robots: at an upgrade uvicorn hands the socket to the door that took the hook (the openpi
+        # door serves it on the websockets asyncio protocol), on the REST port; no such door: none.
+        ws=app.state.robot_ws_protocol or "none",
         # Twice our own frame limit, so a frame over --max-frame-bytes gets openpi's error shape from
         # the validator (text + 1011); only one over twice the limit is closed 1009 by websockets
         # (it will not buffer it).

@@ -27,7 +27,7 @@ from websockets.protocol import State
 
 from safecontract.proxy.service import cooperative
 from safecontract.proxy.service.config import ProxyConfig
-from safecontract.proxy.service.transports.ws_large_frames import fragments
+from safecontract.proxy.service.ws_large_frames import fragments
 from safecontract.wire import msgpack_numpy as wire
 
 log = logging.getLogger("safecontract.proxy")

@@ -66,13 +66,12 @@ class OpenvlaUpstream:
 
 
 class OpenvlaUpstreamConnector:
-    """``UpstreamConnector`` for ``config.openvla_upstream`` (one pooled HTTP client for all sessions)."""
+    """``UpstreamConnector`` for the server at ``base`` (http(s)://HOST:PORT; one pooled HTTP client for
+    all sessions). ``config``: the service's timeouts and upstream frame limit."""
 
-    def __init__(self, config: ProxyConfig) -> None:
-        if config.openvla_upstream is None:
-            raise ValueError("no --openvla-upstream configured")
+    def __init__(self, config: ProxyConfig, base: str) -> None:
         self.config = config
-        self._base = config.openvla_upstream.rstrip("/")
+        self._base = base.rstrip("/")
         self._client: httpx.AsyncClient | None = None
 
     def url_for(self, path: str | None) -> str:

@@ -10,6 +10,7 @@ from typing import Any
 
 from fastapi import APIRouter, Request
 
+from safecontract.proxy.selection.schema import BODY_SCHEMA
 from safecontract.proxy.service.jobs import JobError, select_job
 from safecontract.proxy.service.routes.bodies import as_http, read_body
 from safecontract.proxy.service.routes.deps import Service, Write
@@ -18,8 +19,10 @@ router = APIRouter(tags=["monitors"])
 
 SELECT_BODY: dict[str, Any] = {
     "required": True,
-    "description": "labelled episodes (architecture.md)",
-    "content": {"application/json": {"schema": {"type": "object"}}},
+    "description": ("labelled episodes: executed `actions`, the proxy's chunk records (`chunks` with `executed`, "
+                    "`states`, `received_at`) or precomputed `metrics` (architecture.md); at most "
+                    "`max_select_bytes`"),
+    "content": {"application/json": {"schema": BODY_SCHEMA}},
 }
 
 

@@ -2,8 +2,8 @@
 
 The robot side runs on the ``websockets`` asyncio implementation, the library openpi itself serves
 with, on the same port as the REST API: uvicorn parses the HTTP request and, at a WebSocket upgrade,
-hands the socket to ``OpenpiWebsocketTransport.uvicorn_protocol`` (uvicorn's ``ws=`` protocol
-class, see server.py), which returns a websockets ``ServerConnection``. From there on the
+hands the socket to ``OpenpiWebsocketDoor.uvicorn_protocol`` (the door's ``ws_protocol``, uvicorn's
+``ws=`` protocol class, see server.py), which returns a websockets ``ServerConnection``. From there on the
 handshake, framing (C-accelerated masking), pings and the close handshake are websockets' own: no
 ASGI message dicts, no Starlette per message.
 
@@ -16,14 +16,15 @@ Per robot connection:
    ``recv()``) while the gateway retries, up to ``upstream_wait`` s; then openpi's error.
 2. Send ``session.hello()`` as the metadata frame.
 3. Strict one-in/one-out. Each robot frame is validated by ``wire.scan_steps`` (the bounded
-   decoder's rules, without building the observation: bin payloads are skipped by their length)
-   in steps that yield to the event loop, so one robot's frame, however large or hostile, holds up
-   the other robots for a few ms at most; a text frame or malformed one gets openpi's error shape,
-   one short text frame then close 1011 (only that connection). The valid frame's bytes are
-   forwarded verbatim via ``session.answer`` with the few top-level values the session reads
-   (``reset``, the contract's ``state_key``); its ``Answer.response`` is msgpack-encoded once and
-   sent, then ``session.after_send`` runs monitoring and events. An upstream error is relayed as
-   openpi's error shape on the robot's next request (``UpstreamErrorRelayed``, a ``NoSafeHold``).
+   decoder's rules, without building the observation: bin payloads are skipped by their length) in
+   steps that yield to the event loop, so one robot's frame, however large or hostile, holds up the
+   other robots for a few ms at most; a text frame or malformed one gets openpi's error shape, one
+   short text frame then close 1011 (only that connection). The valid frame's bytes are forwarded
+   verbatim via ``session.answer`` (a ``RobotBody`` of codec ``msgpack-numpy``) with the few
+   top-level values the session reads (``reset``, the contract's ``state_key``); its ``Answer.response``
+   is msgpack-encoded once and sent, then ``session.after_send`` runs monitoring and events. An
+   upstream error is relayed as openpi's error shape on the robot's next request
+   (``UpstreamErrorRelayed``, a ``NoSafeHold``).
 
 Frames up to twice ``max_frame_bytes`` are received, so one over the limit gets openpi's error
 shape from the validator ("frame too large"); one over twice the limit is closed 1009 by websockets
@@ -38,6 +39,7 @@ import logging
 import time
 import urllib.parse
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any
 
 from websockets.asyncio.server import Server, ServerConnection
@@ -47,21 +49,32 @@ from websockets.protocol import State
 
 from safecontract.proxy.service import cooperative
 from safecontract.proxy.service.gateway import SessionGateway, SessionRefused
+from safecontract.proxy.service.robot_body import MSGPACK_NUMPY, RobotBody
 from safecontract.proxy.service.robot_session import GuardedSession, NoSafeHold
-from safecontract.proxy.service.transports.ws_large_frames import LargeFrameServerProtocol, NoCopyAssembler
+from safecontract.proxy.service.transports.door import FrontDoor
+from safecontract.proxy.service.ws_large_frames import LargeFrameServerProtocol, NoCopyAssembler
 from safecontract.wire import msgpack_numpy as wire
 
 log = logging.getLogger("safecontract.proxy")
 
 
-class OpenpiWebsocketTransport:
-    """One instance per app; one websockets connection (and ``_handle`` task) per robot."""
+@dataclass(frozen=True)
+class OpenpiWsConfig:
+    """The openpi WebSocket door: robots upgrade on any path of the app's port and are relayed to the
+    service's upstream (``ProxyConfig.upstream``); frames are bounded by ``ProxyConfig.max_frame_bytes``."""
 
-    def __init__(self, gateway: SessionGateway, *, limits: wire.WireLimits,
+
+class OpenpiWebsocketDoor(FrontDoor):
+    """Served by uvicorn's ``ws=`` hook; one websockets connection (and ``_handle`` task) per robot."""
+
+    section = OpenpiWsConfig
+
+    def __init__(self, section: OpenpiWsConfig, gateway: SessionGateway, *,
                  clock: Callable[[], float] = time.perf_counter) -> None:
-        self.gateway = gateway
-        self.limits = limits
+        super().__init__(section, gateway)
+        self.limits = gateway.config.wire_limits()
         self.clock = clock
+        self.ws_protocol = self.uvicorn_protocol
         self._server: _EmbeddedServer | None = None  # created in the serving loop, at the first upgrade
 
     # ------------------------------------------------------------------ uvicorn integration
@@ -79,10 +92,11 @@ class OpenpiWebsocketTransport:
                                 ping_interval=config.ws_ping_interval, ping_timeout=config.ws_ping_timeout,
                                 close_timeout=2.0)
 
-    def close_connections(self) -> None:
-        """Refuse new upgrades (503) from now on (the app's shutdown)."""
+    async def stop(self) -> None:
+        """Refuse new upgrades (503) from now on; uvicorn's shutdown closes the open ones (1012)."""
         if self._server is not None:
             self._server.closing = True
+        await super().stop()
 
     # ------------------------------------------------------------------ one robot
 
@@ -97,8 +111,8 @@ class OpenpiWebsocketTransport:
         remote = connection.remote_address
         peer = f"{remote[0]}:{remote[1]}" if remote else "unknown"
         path = urllib.parse.unquote(request.path.partition("?")[0])  # decoded, as Starlette gave it
-        opening = asyncio.ensure_future(self.gateway.open(
-            authorization=request.headers.get("Authorization"), path=path, peer=peer, accept=accept))
+        opening = asyncio.ensure_future(self.open_session(
+            authorization=request.headers.get("Authorization"), path=path, peer=peer, surface="ws", accept=accept))
         connection.opening = opening
         waiter = asyncio.ensure_future(accepted.wait())
         try:
@@ -160,7 +174,7 @@ class OpenpiWebsocketTransport:
 
     async def _serve(self, connection: ServerConnection, session: GuardedSession) -> str:
         """The request loop; returns why it ended."""
-        wanted = ("reset",) if session.state_key is None else ("reset", session.state_key)
+        wanted = session.wanted_keys
         while True:
             try:
                 data = await connection.recv()
@@ -173,7 +187,7 @@ class OpenpiWebsocketTransport:
                 await _error_close(connection, session, problem, logged=True)
                 return "malformed robot frame"
             try:
-                answer = await session.answer(obs, data, received_at=t0)  # type: ignore[arg-type]
+                answer = await session.answer(obs, RobotBody(MSGPACK_NUMPY, data), received_at=t0)  # type: ignore[arg-type]
             except NoSafeHold as exc:
                 await _error_close(connection, session, str(exc))
                 return "no safe hold available"

@@ -1,18 +1,19 @@
 """The OpenVLA-style front door: ``POST /act`` with a json-numpy body, as OpenVLA's ``deploy.py`` serves.
 
-A robot posts ``{"image": <json-numpy array>, "instruction": str[, "unnorm_key": str]}`` (or deploy.py's
-``{"encoded": <that, as a JSON string>}``) exactly as to deploy.py; the body is forwarded verbatim to
-``--openvla-upstream`` (``upstream_openvla.py``) and the answer's action is validated and enforced by
-the same ``GuardedSession`` as an openpi robot's chunk: sessions, events, audit and dashboard are the
-same. The robot gets what deploy.py answers, a json-numpy array (the enforced action, (D,) like the
-upstream's), and the safety verdict in headers: ``X-SafeContract-Session``, ``-Held`` (``true`` /
-``false``), ``-Fault`` (a fault kind, when one). When no safe action exists the robot gets
-deploy.py's own failure answer, ``"error"``.
+A robot posts ``{"image": <json-numpy array>, "instruction": str[, "unnorm_key": str]}`` (or
+deploy.py's ``{"encoded": <that, as a JSON string>}``) exactly as to deploy.py; the body is
+forwarded verbatim to its section's ``upstream`` (``--openvla-upstream``; ``upstream_openvla.py``)
+and the answer's action is validated and enforced by the same ``GuardedSession`` as an openpi
+robot's chunk: sessions, events, audit and dashboard are the same. The robot gets what deploy.py
+answers, a json-numpy array (the enforced action, (D,) like the upstream's), and the safety verdict
+in headers: ``X-SafeContract-Session``, ``-Held`` (``true`` / ``false``), ``-Fault`` (a fault kind,
+when one). When no safe action exists the robot gets deploy.py's own failure answer, ``"error"``.
 
 Sessions: HTTP has no connection, so a session is one robot, keyed by its ``X-Robot-Id`` header (else
-its IP address); it ends after ``IDLE_S`` without requests (checked on each request) or at shutdown.
+its IP address); it ends after ``idle_s`` without requests (checked on each request) or at shutdown.
 The robot's body is not decoded (OpenVLA observations carry no robot state): a first-request fault has
-no safe hold and answers ``"error"``. Bodies over ``--max-frame-bytes`` get 413.
+no safe hold and answers ``"error"``. Bodies over ``--max-frame-bytes`` get 413. The body goes to the
+session as a ``RobotBody`` of codec ``json-numpy`` (what the dashboard decodes its camera frame from).
 """
 
 from __future__ import annotations
@@ -20,33 +21,62 @@ from __future__ import annotations
 import asyncio
 import logging
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 
 import numpy as np
+from fastapi.routing import APIRoute
 from starlette.background import BackgroundTask
 from starlette.requests import Request
 from starlette.responses import JSONResponse, Response
+from starlette.routing import BaseRoute
 
 from safecontract.proxy.service.auth import AuthResult
 from safecontract.proxy.service.gateway import SessionGateway, SessionRefused
+from safecontract.proxy.service.robot_body import JSON_NUMPY, RobotBody
 from safecontract.proxy.service.robot_session import GuardedSession, NoSafeHold
+from safecontract.proxy.service.transports.door import FrontDoor
+from safecontract.proxy.service.upstream_openvla import OpenvlaUpstreamConnector
 from safecontract.wire import json_numpy
 
 log = logging.getLogger("safecontract.proxy")
 
-IDLE_S = 60.0  # an OpenVLA robot that sent nothing for this long has left: its session ends
+
+@dataclass(frozen=True)
+class OpenvlaRestConfig:
+    """The OpenVLA-style door (``--openvla-upstream URL`` enables it).
+
+    upstream: http(s)://HOST:PORT of the deploy.py-style server (its ``POST /act``).
+    idle_s: a robot that sent nothing for this long has left: its session ends.
+    """
+
+    upstream: str
+    idle_s: float = 60.0
+
+    def __post_init__(self) -> None:
+        if not self.upstream.startswith(("http://", "https://")):
+            raise ValueError(f"--openvla-upstream must be an http:// or https:// URL, got {self.upstream!r}")
+        if not self.idle_s > 0:
+            raise ValueError(f"the OpenVLA door's idle_s must be > 0 s, got {self.idle_s}")
 
 
-class OpenvlaRestTransport:
-    """One instance per app; ``act`` is the ``POST /act`` endpoint."""
+class OpenvlaRestDoor(FrontDoor):
+    """Served as the ASGI route ``POST /act`` (``act``); its own upstream connector (HTTP)."""
 
-    def __init__(self, gateway: SessionGateway, *, max_body_bytes: int,
+    section = OpenvlaRestConfig
+
+    def __init__(self, section: OpenvlaRestConfig, gateway: SessionGateway, *,
                  clock: Callable[[], float] = time.perf_counter) -> None:
-        self.gateway = gateway
-        self.max_body_bytes = max_body_bytes
+        super().__init__(section, gateway)
+        self.connector = OpenvlaUpstreamConnector(gateway.config, section.upstream)
+        self.max_body_bytes = gateway.config.max_frame_bytes
         self.clock = clock
         self._sessions: dict[str, tuple[GuardedSession, float]] = {}
         self._opening: dict[str, asyncio.Lock] = {}
+
+    def routes(self) -> Sequence[BaseRoute]:
+        return [APIRoute("/act", self.act, methods=["POST"], tags=["robots"],
+                         summary="OpenVLA-style action request (json-numpy body), guarded")]
 
     async def act(self, request: Request) -> Response:
         """One robot request: relay, enforce, answer the enforced action (json-numpy)."""
@@ -70,7 +100,7 @@ class OpenvlaRestTransport:
         except SessionRefused as refused:
             return JSONResponse({"detail": refused.message}, status_code=refused.status)
         try:
-            answer = await session.answer({}, body, received_at=t0)
+            answer = await session.answer({}, RobotBody(JSON_NUMPY, body), received_at=t0)
         except NoSafeHold as exc:
             log.warning("session %s: no safe action: %.300s", session.id, exc)
             return JSONResponse("error", headers={"X-SafeContract-Session": session.id, "X-SafeContract-Held": "true"})
@@ -95,7 +125,7 @@ class OpenvlaRestTransport:
             if entry is not None and entry[0].state.state == "active":
                 return entry[0]
             client = request.client
-            session = await self.gateway.open(authorization=request.headers.get("authorization"), path="/act",
+            session = await self.open_session(authorization=request.headers.get("authorization"), path="/act",
                                               peer=f"{client.host}:{client.port}" if client else "unknown",
                                               surface="rest_act")
             self._sessions[key] = (session, time.monotonic())
@@ -104,12 +134,13 @@ class OpenvlaRestTransport:
     async def _end_idle(self) -> None:
         now = time.monotonic()
         for key, (session, last) in list(self._sessions.items()):
-            if now - last > IDLE_S:
+            if now - last > self.config.idle_s:
                 del self._sessions[key]
                 await session.close("robot idle")
 
-    async def aclose(self) -> None:
-        """End every session (shutdown)."""
+    async def stop(self) -> None:
+        """End every session, then close the HTTP client (shutdown)."""
         sessions, self._sessions = self._sessions, {}
         for session, _ in sessions.values():
             await session.close("proxy shutdown")
+        await super().stop()

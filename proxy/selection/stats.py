@@ -14,7 +14,8 @@ from typing import Any
 import numpy as np
 from scipy import stats as sst
 
-BOOTSTRAP_SCHEMES = ("stratified", "pooled")
+from safecontract.proxy.selection.schema import BOOTSTRAP_SCHEMES
+
 _BATCH_ELEMENTS = 2_000_000
 
 
@@ -47,7 +48,7 @@ def mann_whitney_p(scores_fail: Sequence[float] | np.ndarray, scores_succ: Seque
     return float(sst.mannwhitneyu(f, s, alternative="greater", method=method).pvalue)
 
 
-def _auroc_rows(fail: np.ndarray, succ: np.ndarray, axis: int = -1) -> np.ndarray:
+def auroc_rows(fail: np.ndarray, succ: np.ndarray, axis: int = -1) -> np.ndarray:
     """Vectorised AUROC along ``axis`` of (..., n_f) and (..., n_s) arrays via mid-ranks of the pooled sample."""
     f = np.moveaxis(fail, axis, -1)
     s = np.moveaxis(succ, axis, -1)
@@ -80,7 +81,7 @@ def bootstrap_auroc_ci(scores_fail: Sequence[float] | np.ndarray, scores_succ: S
     if np.ptp(np.concatenate((f, s))) == 0:
         return 0.5, 0.5  # every resample of a constant metric has AUROC 0.5
     if scheme == "stratified":
-        res = sst.bootstrap((f, s), _auroc_rows, n_resamples=int(resamples), vectorized=True, paired=False,
+        res = sst.bootstrap((f, s), auroc_rows, n_resamples=int(resamples), vectorized=True, paired=False,
                             confidence_level=level, method="percentile", rng=rng, batch=batch)
         lo, hi = res.confidence_interval
         return float(lo), float(hi)

@@ -1,4 +1,4 @@
-"""The guard's observe step through the compiled kernel (``alarm_jit.observe_kernel``).
+"""The guard's observe step through the compiled kernel (``alarm.numba_kernels.observe_kernel``).
 
 ``CompiledObserver`` packs the parameters of the guard's conformal scorer, soft tier and alarm
 statistics into the kernel's arrays once, and per chunk moves the statistics' state (kept on the
@@ -21,8 +21,8 @@ from typing import Any
 import numpy as np
 
 from safecontract.proxy import jit
-from safecontract.proxy.conformal import ConformalScorer
-from safecontract.proxy.guard_alarms import GuardDetectors
+from safecontract.proxy.alarm.detectors import GuardDetectors
+from safecontract.proxy.contract.conformal import ConformalScorer
 
 __all__ = ["CompiledObserver", "ObserverTables", "compiled_observer", "shared_tables"]
 
@@ -53,7 +53,7 @@ def compiled_observer(guard: Any) -> CompiledObserver | None:
 
 
 class ObserverTables:
-    """The read-only kernel arguments of one contract (see ``alarm_jit`` for the layout): ``vecs``
+    """The read-only kernel arguments of one contract (see ``alarm.numba_kernels`` for the layout): ``vecs``
     (12, D) float64, ``pf`` float64, ``pi`` int64, ``cal`` float64, ``tab`` float64, ``buckets`` int64."""
 
     __slots__ = ("__weakref__", "buckets", "cal", "pf", "pi", "tab", "vecs")
@@ -93,7 +93,7 @@ def shared_tables(tables: ObserverTables) -> ObserverTables:
 
 
 def _buckets(cal: np.ndarray) -> tuple[int, float, np.ndarray]:
-    """(count B, step, table) with table[b] = #{cal < b·step} for b = 0..B (``alarm_jit._rank``)."""
+    """(count B, step, table) with table[b] = #{cal < b·step} for b = 0..B (``alarm.numba_kernels._rank``)."""
     n_b = max(16, cal.size // 4)  # ~4 scores per bucket: a short search, and a table that stays in cache
     step = float(cal[-1]) / n_b if cal[-1] > 0 else 1.0
     edges = np.arange(n_b + 1, dtype=np.float64) * step

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from safecontract.proxy.monitor_config import MonitorConfig
+from safecontract.proxy.monitors.config import MonitorConfig
 
 __all__ = ["SpectralKernel", "spectral_window_scores"]
 

@@ -15,11 +15,11 @@ from typing import Any
 
 import numpy as np
 
-from safecontract.proxy.conformal import ConformalScorer
+from safecontract.proxy.contract.conformal import ConformalScorer
 
 __all__ = ["ALARM_KINDS", "AlarmCalibration", "SoftTier", "as_vector", "limit_to_json"]
 
-#: Alarm statistics a contract may name (see ``safecontract.proxy.alarm``):
+#: Alarm statistics a contract may name (see ``safecontract.proxy.alarm.episode_alarm``):
 #: ``episode_cusum`` = soft-tier evidence CUSUM, threshold calibrated on held-out episodes (default);
 #: ``bernoulli_llr_cusum`` = LLR CUSUM on p-value exceedances, threshold from a computed ARL (per frame);
 #: ``paper_cusum`` = the founding paper's CUSUM. The last two are kept for comparison.
@@ -178,7 +178,7 @@ class AlarmCalibration:
     rests on. ``holdout_rate``: measured fraction of them that alarmed (cross-fitted), None if none.
     ``guarantee``: the bound actually achieved, 1 − k/(n+1) for the k-th of n maxima (<= beta when
     n >= 1/beta − 1; larger when there were too few episodes). ``params``: the statistic's
-    parameters (JSON-safe), read by ``safecontract.proxy.alarm``.
+    parameters (JSON-safe), read by ``safecontract.proxy.alarm.episode_alarm``.
     """
 
     kind: str = "episode_cusum"

@@ -42,7 +42,7 @@ from typing import Any
 
 import numpy as np
 
-from safecontract.proxy.conformal import ConformalScorer, conformal_quantile_index
+from safecontract.proxy.contract.conformal import ConformalScorer, conformal_quantile_index
 
 __all__ = [
     "DEFAULT_WEIGHTS",

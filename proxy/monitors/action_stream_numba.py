@@ -1,11 +1,16 @@
 """Compiled streaming monitors (numba): every metric of ``StreamingMonitors.update`` in one call.
 
 Imported only through ``safecontract.proxy.jit`` (this module imports numba). Same per-step
-definitions as the numpy streaming path (``monitors.py``) and the offline reference: counts and
-comparisons are exact; float sums add in another order (equal to rounding).
+definitions as the numpy streaming path (``action_stream.py``) and the offline reference: counts and
+comparisons are exact; float sums add in another order (equal to rounding). It computes the
+``action_stream`` family only (``COMPUTES``): every other family runs its numpy reference.
 
 One module on purpose: numba's on-disk cache is keyed by the file of the function compiled, so a
 kernel must call only kernels of its own file (an edit elsewhere would leave a stale machine code).
+For the same reason the accumulator layout (``action_stream.Acc``) never reaches a kernel as a
+global (numba would freeze its indices into the cached code, and a layout change in action_stream.py
+would not invalidate it): the accumulators arrive as one record (``action_stream.ACC_RECORD``) and are
+read by field name, and the record's fields are part of the kernel's signature, which the cache keys on.
 
 Spectral metrics, incrementally (``spectral_stream``): for every new length-W window, the two scores
 of ``spectral.spectral_window_scores`` (the literal FFT reference). Sliding DFT: for a window
@@ -35,18 +40,17 @@ import math
 import numpy as np
 from numba import njit
 
-__all__ = ["ACC_INDEX", "RESTART", "monitors_kernel", "spectral_stream", "spectral_tables"]
+__all__ = ["RESTART", "monitors_kernel", "spectral_stream", "spectral_tables"]
 
+#: What this module's kernels compute (``safecontract.proxy.jit.computes``).
+COMPUTES = {"monitor": ("action_stream",)}
 _OPTS = dict(cache=True, nogil=True, error_model="numpy")
-#: Accumulator slots (monitors._ACC_NAMES order).
-ACC_INDEX = {name: i for i, name in enumerate(("rev", "jerk_sum", "jerk_sq", "jerk_viol", "coh_min", "coh_n",
-                                                "ser_sum", "hf_sum", "ser_n", "tv", "vel", "stall", "revf",
-                                                "revf_n"))}
 _COHERENCE_EPS = 1e-8
 _SER_EPS = 1e-10
 _STILL_REL = 1e-9
 _ENERGY_REL = 1e-18
-_RESTART = 64
+#: Windows between two restarts of the sliding DFT from the window itself (bounds its rounding drift).
+RESTART = 64
 
 
 @njit(**_OPTS)
@@ -56,14 +60,16 @@ def _sign(x: float) -> float:
 
 @njit(**_OPTS)
 def monitors_kernel(ext: np.ndarray, m: int, n0: int, cfg_f: np.ndarray, cfg_i: np.ndarray, max_delta: np.ndarray,
-                    jerk_lim: np.ndarray, acc: np.ndarray, st: np.ndarray, last_sign: np.ndarray, hann: np.ndarray,
+                    jerk_lim: np.ndarray, accs: np.ndarray, st: np.ndarray, last_sign: np.ndarray, hann: np.ndarray,
                     fre: np.ndarray, fim: np.ndarray, bins: np.ndarray, dft_h: np.ndarray, sums: np.ndarray,
                     ref: np.ndarray, sstate: np.ndarray) -> None:
     """Add the steps ``ext[m:]`` (K new rows after m remembered ones) to the accumulators in place.
 
-    cfg_f = (stall_threshold, reversal_deadband, scalar jerk limit); cfg_i = (stall_window,
-    momentum_window, spectral_window, jerk_per_joint); st = (stall run,); n0: steps seen before.
+    accs: (1,) ``ACC_RECORD`` array, the accumulators by name; cfg_f = (stall_threshold, reversal_deadband,
+    scalar jerk limit); cfg_i = (stall_window, momentum_window, spectral_window, jerk_per_joint);
+    st = (stall run,); n0: steps seen before.
     """
+    acc = accs[0]
     tau, deadband, jerk_scalar = cfg_f[0], cfg_f[1], cfg_f[2]
     stall_w, w, sw, per_joint = cfg_i[0], cfg_i[1], cfg_i[2], cfg_i[3] != 0
     rows, d = ext.shape
@@ -97,14 +103,14 @@ def monitors_kernel(ext: np.ndarray, m: int, n0: int, cfg_f: np.ndarray, cfg_i: 
             last_sign[j] = s if s != 0.0 else ls
             if g >= 2:
                 n_flip += sd != _sign(ext[e - 1, j] - ext[e - 2, j])
-        acc[13] += n_opp
-        acc[12] += n_rev
-        acc[0] += n_flip
-        acc[9] += tv
-        acc[10] += 1.0 if vel else 0.0
+        acc.revf_n += n_opp
+        acc.revf += n_rev
+        acc.rev += n_flip
+        acc.tv += tv
+        acc.vel += 1.0 if vel else 0.0
         run = run + 1 if math.sqrt(sq) < tau else 0
         if run >= stall_w:
-            acc[11] += 1.0
+            acc.stall += 1.0
         if g >= 3:
             jm = 0.0
             jv = False
@@ -116,9 +122,9 @@ def monitors_kernel(ext: np.ndarray, m: int, n0: int, cfg_f: np.ndarray, cfg_i: 
                 aj = abs(j3)
                 jm = aj if aj > jm else jm
                 jv = jv or (per_joint and aj > jerk_lim[j])
-            acc[1] += jm
-            acc[2] += jm * jm
-            acc[3] += 1.0 if (jv if per_joint else jm > jerk_scalar) else 0.0
+            acc.jerk_sum += jm
+            acc.jerk_sq += jm * jm
+            acc.jerk_viol += 1.0 if (jv if per_joint else jm > jerk_scalar) else 0.0
         if g >= w:
             nm2 = 0.0
             nc2 = 0.0
@@ -131,16 +137,13 @@ def monitors_kernel(ext: np.ndarray, m: int, n0: int, cfg_f: np.ndarray, cfg_i: 
                 dot += mo * cu
             nm, nc = math.sqrt(nm2), math.sqrt(nc2)
             cos = 1.0 if (nm < _COHERENCE_EPS or nc < _COHERENCE_EPS) else dot / (nm * nc)
-            if cos < acc[4]:
-                acc[4] = cos
-            acc[5] += 1.0
+            if cos < acc.coh_min:
+                acc.coh_min = cos
+            acc.coh_n += 1.0
     st[0] = run
     cs = k if n0 >= sw - 1 else k - (sw - 1 - n0)   # new windows (the window ending at step g needs g >= W-1)
     if cs > 0:
-        spectral_stream(ext, rows - cs - sw + 1, cs, acc, hann, fre, fim, bins, dft_h, sums, ref, sstate)
-
-
-RESTART = 64
+        spectral_stream(ext, rows - cs - sw + 1, cs, accs, hann, fre, fim, bins, dft_h, sums, ref, sstate)
 
 
 def spectral_tables(w: int, c: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -173,17 +176,18 @@ def spectral_tables(w: int, c: int) -> tuple[np.ndarray, np.ndarray, np.ndarray,
 
 
 @njit(cache=True, nogil=True, error_model="numpy", fastmath={"contract"})
-def spectral_stream(ext: np.ndarray, s0: int, cs: int, acc: np.ndarray, hann: np.ndarray, fre: np.ndarray,
+def spectral_stream(ext: np.ndarray, s0: int, cs: int, accs: np.ndarray, hann: np.ndarray, fre: np.ndarray,
                     fim: np.ndarray, bins: np.ndarray, dft_h: np.ndarray, sums: np.ndarray, ref: np.ndarray,
                     state: np.ndarray) -> None:
-    """Scores of the ``cs`` windows starting at ext rows s0 .. s0+cs-1, summed into acc[6:9]
-    (``monitors_jit`` slots ser_sum, hf_sum, ser_n); ``ext`` holds the row s0 - 1 too when s0 >= 1.
+    """Scores of the ``cs`` windows starting at ext rows s0 .. s0+cs-1, summed into the accumulators
+    ``ser_sum``, ``hf_sum`` and ``ser_n`` of ``accs[0]``; ``ext`` holds the row s0 - 1 too when s0 >= 1.
 
     State, updated in place: ``sums`` (2, F, dp) re/im sliding sums (dp = D padded to a multiple
     of 8: the inner loops run over it, contiguous and branch-free, so the compiler vectorises them);
     ``ref`` (2, dp) = the reference r and the window's total variation; ``state`` int64 = (slides
     since the last restart, 1 if the sums describe the window starting at row s0 - 1 else 0).
     """
+    acc = accs[0]
     w = hann.shape[0]
     d = ext.shape[1]
     dp = sums.shape[2]
@@ -333,17 +337,18 @@ def spectral_stream(ext: np.ndarray, s0: int, cs: int, acc: np.ndarray, hann: np
             if tvj > _STILL_REL * max(1.0, abs(ma)) and total_c > _ENERGY_REL * tvj * tvj:
                 frac += (total_c - lc[t, j]) / total_c
                 n_mov += 1
-        acc[6] += low_p / (tot_p + _SER_EPS)
-        acc[7] += frac / n_mov if n_mov > 0 else 0.0
-        acc[8] += 1.0
+        acc.ser_sum += low_p / (tot_p + _SER_EPS)
+        acc.hf_sum += frac / n_mov if n_mov > 0 else 0.0
+        acc.ser_n += 1.0
 
 
 def warm() -> None:
     """Compile (or load from numba's cache) and run the kernel once on the production signature."""
+    from safecontract.proxy.monitors.action_stream import ACC_RECORD, _new_accumulators
+
     tables = spectral_tables(8, 2)
     ext = np.cumsum(np.ones((12, 2)), axis=0)
-    acc = np.zeros(14)
-    acc[4] = np.inf
+    acc = _new_accumulators().view(ACC_RECORD)
     sums, ref, sstate = np.zeros((2, tables[1].shape[0], 8)), np.zeros((2, 8)), np.zeros(2, dtype=np.int64)
     for lo, hi, m, n0 in ((0, 9, 0, 0), (1, 12, 8, 9)):  # a first chunk, then one that slides on from it
         monitors_kernel(ext[lo:hi].copy(), m, n0, np.array([1.0, 0.0, 100.0]),

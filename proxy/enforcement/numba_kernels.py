@@ -4,23 +4,27 @@ Imported only through ``safecontract.proxy.jit`` (this module imports numba). Ov
 purpose: numba's on-disk cache is keyed by the file of the function compiled, so a kernel must call
 only kernels of its own file (an edit elsewhere would leave stale machine code in the cache). ``enforce_kernel`` is a
 line-by-line port of the numpy reference (``violations.detect_violations`` and
-``enforce_kernels.clip_chunk`` / ``scale_chunk`` with their per-step functions): the same float
+``numpy_kernels.clip_chunk`` / ``scale_chunk`` with their per-step functions): the same float
 operations in the same order, so its results are bit-identical (``tests/test_kernels.py``).
 Python's ``min``/``max`` and numpy's ``clip`` are spelled out (``_mn``/``_mx``/``_clip``) so that
 ties resolve exactly as in the reference.
 
 Arguments (all C-contiguous float64 unless said): ``raw`` (H, D); ``hist`` (k <= 3, D) the carried
 executed actions; ``lim`` (11, D) rows = lo, hi, v, a, jerk (true limits; inf where none), lo_l,
-hi_l, v_l, a_l (internal limits, see ``enforce_kernels.Limits``), and two rooms to the bounds
-beyond which the braking limit cannot bind (``enforce_kernels.pack_limits``; they only skip square
-roots whose outcome is certain); ``io`` float64 (10,): in 0-3 the flags (has_accel, has_jerk, mode
-0 monitor / 1 clip / 2 scale / 3 reject, round_to_float32), 4-9 ``stats`` (below); outputs ``out``
+hi_l, v_l, a_l (internal limits, see ``numpy_kernels.Limits``), and two rooms to the bounds
+beyond which the braking limit cannot bind (``numpy_kernels.pack_limits``; they only skip square
+roots whose outcome is certain); ``io`` float64 (10,): in 0-3 the flags (has_accel, has_jerk, the
+mode's code in ``MODE_CODES``, round_to_float32), 4-9 ``stats`` (below); outputs ``out``
 (H, D), ``rec`` int64 (4·H·D, 8): a row per record (one cache line), columns 0-4 = step (``step0`` +
 index), chunk, index, joint, kind, columns 5-7 the float64 bits of value, limit, magnitude;
 ``modified`` (H,) bool and ``stats`` = (steps changed, max |out - raw|, then the number of records
 of each kind: bounds, velocity, acceleration, jerk). Returns the number of records (sorted by index,
 joint, kind), or -1 when ``raw`` has a NaN/Inf (nothing written; the caller's
 non-finite path handles it).
+
+The modes it computes are ``COMPUTES["mode"]`` (read by ``safecontract.proxy.jit.computes``); the
+enforcer runs any other mode on the numpy reference. Adding one here: its code in ``MODE_CODES``, its
+branch in ``enforce_kernel``, a run in ``warm``; the equivalence tests cover every declared mode.
 """
 
 from __future__ import annotations
@@ -30,7 +34,13 @@ import math
 import numpy as np
 from numba import njit
 
-__all__ = ["enforce_kernel"]
+__all__ = ["MODE_CODES", "enforce_kernel"]
+
+_RECORD, _CLIP, _SCALE = 0, 1, 2
+#: mode name -> what the kernel does with a violating chunk: records only (``_RECORD``: the actions stay raw;
+#: monitor mode, and reject mode, which the enforcer then holds), or the clip / scale recurrence.
+MODE_CODES: dict[str, int] = {"monitor": _RECORD, "clip": _CLIP, "scale": _SCALE, "reject": _RECORD}
+COMPUTES: dict[str, tuple[str, ...]] = {"mode": tuple(MODE_CODES)}
 
 _OPTS = dict(cache=True, nogil=True, error_model="numpy")
 # Per-step helpers that take arrays are inlined: a call would pay two atomic reference-count updates per array.
@@ -67,7 +77,7 @@ def _brake_limit(room: float, a: float) -> float:
 
 
 @njit(**_OPTS)
-def _brake_limit_vec(room: float, a: float) -> float:  # enforce_kernels._brake_limit_vec, one element
+def _brake_limit_vec(room: float, a: float) -> float:  # numpy_kernels._brake_limit_vec, one element
     room = room if room >= 0.0 else 0.0
     if a == _INF:
         return room
@@ -196,7 +206,7 @@ def _detect(ext: np.ndarray, k: int, lim: np.ndarray, has_a: bool, has_j: bool, 
 
 @njit(**_OPTS)
 def _needs_work(ext: np.ndarray, k: int, lim: np.ndarray, has_a: bool, marks: np.ndarray, bad: np.ndarray) -> None:
-    """enforce_kernels.needs_work, element by element (same arithmetic). Its bounds, velocity and
+    """numpy_kernels.needs_work, element by element (same arithmetic). Its bounds, velocity and
     acceleration tests are _detect's marks (bits 0-2, the same comparisons); what is left is the
     braking test, needed only where none of those flagged the step."""
     d = ext.shape[1]
@@ -241,7 +251,7 @@ def _bad_at(ext: np.ndarray, k: int, lim: np.ndarray, has_a: bool, marks: np.nda
 @njit(**_OPTS)
 def _clip_chunk(raw: np.ndarray, hist: np.ndarray, ext: np.ndarray, lim: np.ndarray, has_a: bool, round32: bool,
                 out: np.ndarray, marks: np.ndarray, modified: np.ndarray) -> float:
-    """enforce_kernels.clip_chunk: per joint, computed only from its flagged steps on (the jumps of the
+    """numpy_kernels.clip_chunk: per joint, computed only from its flagged steps on (the jumps of the
     reference skip only steps where the recurrence is the identity, so per joint equals per step).
     Marks ``modified[t]`` (all False on entry) for the steps it changes; returns max |out - raw|
     (only written elements can differ, and a max is exact in any order)."""
@@ -291,7 +301,7 @@ def _clip_chunk(raw: np.ndarray, hist: np.ndarray, ext: np.ndarray, lim: np.ndar
 @njit(**_OPTS)
 def _scale_chunk(raw: np.ndarray, hist: np.ndarray, ext: np.ndarray, lim: np.ndarray, has_a: bool, round32: bool,
                  out: np.ndarray, bad: np.ndarray, marks: np.ndarray, modified: np.ndarray) -> float:
-    """enforce_kernels.scale_chunk with _scale_step (one factor per step, vector over joints); marks
+    """numpy_kernels.scale_chunk with _scale_step (one factor per step, vector over joints); marks
     ``modified`` and returns max |out - raw| as _clip_chunk does."""
     h, d = raw.shape
     k = hist.shape[0]
@@ -352,7 +362,7 @@ def _rows_equal(a: np.ndarray, b: np.ndarray, t: int) -> bool:
 @njit(**_INLINE)
 def _scale_step(r: np.ndarray, has_p: bool, p: np.ndarray, has_pp: bool, pp: np.ndarray, lim: np.ndarray,
                 has_a: bool, sl: np.ndarray, sh: np.ndarray, dv: np.ndarray, x: np.ndarray) -> None:
-    """enforce_kernels._scale_step; writes the step into ``x`` (sl, sh, dv: scratch)."""
+    """numpy_kernels._scale_step; writes the step into ``x`` (sl, sh, dv: scratch)."""
     n = r.shape[0]
     for j in range(n):
         x[j] = _clip(r[j], lim[5, j], lim[6, j])  # b
@@ -457,9 +467,9 @@ def enforce_kernel(raw: np.ndarray, hist: np.ndarray, lim: np.ndarray, step0: in
     modified[:] = False
     worst = 0.0
     if n > 0:
-        if mode == 1:
+        if mode == _CLIP:
             worst = _clip_chunk(raw, hist, ext, lim, has_a, round32, out, marks, modified)
-        elif mode == 2:
+        elif mode == _SCALE:
             bad = np.empty((h, d), dtype=np.bool_)
             worst = _scale_chunk(raw, hist, ext, lim, has_a, round32, out, bad, marks, modified)
     for kind in range(4):  # records per kind (bounds, velocity, acceleration, jerk)
@@ -478,7 +488,7 @@ def warm() -> None:
     raw = np.array([[0.0, 2.0], [0.5, 0.5], [3.0, -1.0]])
     lim = np.array([[-1.0, -1.0], [1.0, 1.0], [0.6, 0.6], [0.5, 0.5], [_INF, _INF],
                     [-1.0, -1.0], [1.0, 1.0], [0.6, 0.6], [0.5, 0.5], [1.0, 1.0], [1.5, 1.5]])
-    for mode in (1, 2):
+    for mode in sorted(set(MODE_CODES.values())):
         for hist in (np.zeros((0, 2)), np.zeros((3, 2))):
             out = np.empty_like(raw)
             io = np.zeros(10)

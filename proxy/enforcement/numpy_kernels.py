@@ -1,7 +1,7 @@
 """Clip and scale kernels of the enforcer, and the dtype-exact limits they use (the hard tier only).
 
-`safecontract.proxy.enforce.Enforcer` dispatches to :func:`clip_chunk` / :func:`scale_chunk` through
-its mode table; this module holds the per-step arithmetic, which is where correctness is subtle:
+The clip and scale modes (``modes.py``) correct a chunk with :func:`clip_chunk` / :func:`scale_chunk`;
+this module holds the per-step arithmetic, which is where correctness is subtle:
 
 Acceleration limits (``max_accel``) are detected in every mode and enforced in clip/scale: each
 joint's delta is also kept within ``[u - A, u + A]`` (u = previous delta) and within the *braking
@@ -33,7 +33,7 @@ import math
 
 import numpy as np
 
-from safecontract.proxy.contract import Contract
+from safecontract.proxy.contract.model import Contract
 
 __all__ = ["KernelBuffers", "Limits", "brake_limit", "clip_chunk", "kind_counts", "needs_work", "pack_limits",
            "room_for", "scale_chunk"]
@@ -85,18 +85,15 @@ class Limits:
         self.v_finite = bool(np.isfinite(v).any())
 
 
-_MODE_CODES = {"monitor": 0, "clip": 1, "scale": 2, "reject": 3}
-
-
-def pack_limits(lim: Limits, max_jerk: np.ndarray | None, mode: str) -> tuple[np.ndarray, np.ndarray]:
+def pack_limits(lim: Limits, max_jerk: np.ndarray | None, mode_code: int) -> tuple[np.ndarray, np.ndarray]:
     """The (11, D) limit rows (inf = no limit) and the (10,) ``io`` array (four flags, then room for six
-    stats) of ``enforce_jit.enforce_kernel``; ``mode`` one of ``safecontract.proxy.modes.MODES``."""
+    stats) of ``numba_kernels.enforce_kernel``; ``mode_code``: the mode's ``numba_kernels.MODE_CODES`` entry."""
     inf = np.full(lim.lo.shape, np.inf)
     a_l = inf if lim.a_l is None else lim.a_l
     rows = (lim.lo, lim.hi, lim.v, inf if lim.a is None else lim.a, inf if max_jerk is None else max_jerk,
             lim.lo_l, lim.hi_l, lim.v_l, a_l,
             room_for(lim.v * (1.0 + 2e-8), a_l), room_for((lim.v + a_l) * (1.0 + 1e-9), a_l))
-    flags = (lim.a is not None, max_jerk is not None, _MODE_CODES[mode], lim.out_type is np.float32)
+    flags = (lim.a is not None, max_jerk is not None, mode_code, lim.out_type is np.float32)
     io = np.zeros(10)
     io[:4] = flags
     return np.ascontiguousarray(np.vstack(rows), dtype=np.float64), io

@@ -34,7 +34,7 @@ class CalibrationReport:
     ``"n_frames"``, ``"n_episodes"``. Demonstrations should essentially never touch the hard tier;
     they touch the soft tier by construction (about α of the frames).
 
-    ``alarm``: the episode-calibrated alarm (see ``safecontract.proxy.alarm``): kind, beta,
+    ``alarm``: the episode-calibrated alarm (see ``safecontract.proxy.alarm.episode_alarm``): kind, beta,
     threshold, rank, n_episodes, guarantee, enough, loo_rate, folds, maxima. Joints are 0-based.
     """
 

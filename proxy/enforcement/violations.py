@@ -14,7 +14,7 @@ from typing import Any, overload
 
 import numpy as np
 
-from safecontract.proxy.enforce_kernels import Limits
+from safecontract.proxy.enforcement.numpy_kernels import Limits
 
 __all__ = ["KINDS", "KIND_ORDER", "Violation", "ViolationTable", "detect_violations", "make_violation", "quick_ok"]
 
@@ -271,7 +271,7 @@ def quick_ok(raw: np.ndarray, hist: np.ndarray, lim: Limits, max_jerk: np.ndarra
 def detect_violations(raw: np.ndarray, hist: np.ndarray, lim: Limits, max_jerk: np.ndarray | None,
                       chunk_index: int, step_start: int) -> ViolationTable:
     """All violations of the raw chunk against the TRUE contract (with carried predecessors),
-    sorted by (index, joint, kind). The numpy reference of the compiled kernel (enforce_jit.py)."""
+    sorted by (index, joint, kind). The numpy reference of the compiled kernel (enforcement/numba_kernels.py)."""
     lo, hi = lim.lo, lim.hi
     k = hist.shape[0]
     ext = np.concatenate([hist, raw]) if k else raw

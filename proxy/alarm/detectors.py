@@ -5,7 +5,7 @@ contract's calibrated alarm, else the computed-ARL LLR CUSUM, as schema v1 contr
 one whose alarms the guard raises. The others' state is reported next to it.
 
 ``episode_cusum``        soft-tier evidence CUSUM, threshold from held-out demonstration episodes
-                         (``safecontract.proxy.alarm``): P(nominal episode alarms) <= β.
+                         (``safecontract.proxy.alarm.episode_alarm``): P(nominal episode alarms) <= β.
 ``bernoulli_llr_cusum``  LLR CUSUM on x_t = 1[p_t < α], threshold from a computed in-control ARL
                          (``detect.BernoulliCUSUM``): exact for i.i.d. frames, not for episodes.
 ``paper_cusum``          the founding paper's CUSUM on the same exceedances (``detect.PaperCUSUM``).
@@ -19,11 +19,11 @@ from typing import Any
 
 import numpy as np
 
-from safecontract.proxy.alarm import EpisodeAlarm, EvidenceModel
-from safecontract.proxy.chunk_report import json_float
-from safecontract.proxy.contract import Contract
-from safecontract.proxy.contract_tiers import ALARM_KINDS
-from safecontract.proxy.detect import BernoulliCUSUM, PaperCUSUM
+from safecontract.proxy.alarm.cusum import BernoulliCUSUM, PaperCUSUM
+from safecontract.proxy.alarm.episode_alarm import EpisodeAlarm, EvidenceModel
+from safecontract.proxy.contract.model import Contract
+from safecontract.proxy.contract.tiers import ALARM_KINDS
+from safecontract.proxy.reports import json_float
 
 __all__ = ["DetectorConfig", "GuardDetectors"]
 

@@ -1,15 +1,15 @@
-"""Per-episode health metrics of an action stream: the founding paper's definitions and corrected ones.
+"""The action-stream family: the founding paper's per-episode metrics of the executed steps, and corrected ones.
 
-Adding a monitor (this module plus its test):
+A new monitor is a family of its own (``base.py`` says how). A new metric of *this* family, which
+shares its accumulators and its compiled kernel:
   1. its name in ``CORRECTED_METRICS`` (or ``PAPER_METRICS``) below, its definition in this docstring;
-  2. its additive accumulators in ``_new_accumulators()`` and its value from them in ``_finish()``;
-  3. its per-step contribution twice: offline in ``episode_metrics`` (the literal reference) and
-     incrementally in ``StreamingMonitors.update`` (only the new steps, from the remembered tail;
-     raise ``MonitorConfig.history`` if it looks further back); any threshold goes in
-     ``monitor_config.py`` (``MonitorConfig`` field + ``from_dict``/``to_dict``);
-  4. a hand-computed test in ``tests/test_monitors.py``; the streaming == offline property tests
-     there run over ``ALL_METRICS`` and cover it automatically. The guard, the REST reports and
-     monitor selection pick every metric up by name.
+  2. any new additive accumulator in ``Acc`` (the one slot layout) and its value in ``_finish()``;
+  3. its per-step contribution offline in ``episode_metrics`` (the literal reference), incrementally in
+     ``StreamingMonitors.update_valid`` (only the new steps, from the remembered tail; raise
+     ``MonitorConfig.history`` if it looks further back) and in ``action_stream_numba.monitors_kernel``;
+     any threshold goes in ``config.py`` (``MonitorConfig`` field + ``from_dict``/``to_dict``);
+  4. a hand-computed test in ``tests/test_monitors.py``; the streaming == offline and compiled == numpy
+     property tests run over ``ALL_METRICS`` and cover it.
 
 Every metric is a function of an episode's action stream ``A`` of shape ``(T, D)`` in env units
 (PushT pixels, ALOHA radians / normalised gripper), with ``Δa_t = a_t − a_{t−1}``. All metrics are
@@ -56,19 +56,25 @@ failure-like value it can take (0 for all, −1 for ``momentum_coherence``), so 
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping, Sequence
+from enum import IntEnum
 from typing import Any
 
 import numpy as np
 
 from safecontract.proxy import jit
-from safecontract.proxy.monitor_config import MonitorConfig
-from safecontract.proxy.spectral import SpectralKernel, spectral_window_scores
+from safecontract.proxy.monitors.base import ChunkView, MonitorFamily, register
+from safecontract.proxy.monitors.config import MonitorConfig
+from safecontract.proxy.monitors.spectral import SpectralKernel, spectral_window_scores
 
 __all__ = [
+    "ACC_RECORD",
     "ALL_METRICS",
     "BASELINE_METRICS",
     "CORRECTED_METRICS",
     "PAPER_METRICS",
+    "Acc",
+    "ActionStream",
     "MonitorConfig",
     "StreamingMonitors",
     "episode_metrics",
@@ -94,6 +100,8 @@ CORRECTED_METRICS: tuple[str, ...] = (
 )
 BASELINE_METRICS: tuple[str, ...] = ("episode_length",)
 ALL_METRICS: tuple[str, ...] = PAPER_METRICS + CORRECTED_METRICS + BASELINE_METRICS
+#: The family's registry name (what ``action_stream_numba.COMPUTES`` declares).
+FAMILY = "action_stream"
 
 # Thresholds of the paper's code (algorithms.md §3–4) that are not task parameters.
 _COHERENCE_EPS = 1e-8
@@ -123,26 +131,30 @@ def _jerk_exceeds(j: np.ndarray, jmax: np.ndarray, limit: float | tuple[float, .
     return jmax > limit  # the paper's test on the L∞ jerk
 
 
-
-#: The additive per-episode state every metric is finished from, one float64 slot each (counts are
-#: whole numbers): an array, so the compiled kernel (monitors_jit.py) updates the same state in place.
-_ACC_NAMES: tuple[str, ...] = ("rev", "jerk_sum", "jerk_sq", "jerk_viol", "coh_min", "coh_n", "ser_sum", "hf_sum",
-                               "ser_n", "tv", "vel", "stall", "revf", "revf_n")
-(_REV, _JERK_SUM, _JERK_SQ, _JERK_VIOL, _COH_MIN, _COH_N, _SER_SUM, _HF_SUM, _SER_N, _TV, _VEL, _STALL, _REVF,
- _REVF_N) = range(len(_ACC_NAMES))
+#: The additive per-episode state every metric is finished from: one float64 slot per member, in this order
+#: (counts are whole numbers). The only definition of the layout: the numpy paths index the (len(Acc),)
+#: array by member, and the compiled kernel reads the same memory as one ``ACC_RECORD`` by field name.
+Acc = IntEnum("Acc", ["rev", "jerk_sum", "jerk_sq", "jerk_viol", "coh_min", "coh_n", "ser_sum", "hf_sum", "ser_n",
+                      "tv", "vel", "stall", "revf", "revf_n"], start=0)
+#: ``Acc`` as a numpy record (one float64 field per slot, same offsets): ``acc.view(ACC_RECORD)`` is the
+#: (1,) record array the compiled kernel takes. Its fields are part of the kernel's numba signature, so
+#: numba's on-disk cache (keyed on the kernel's own file) never serves code compiled for another layout.
+ACC_RECORD = np.dtype([(slot.name, np.float64) for slot in Acc])
 
 
 def _new_accumulators() -> np.ndarray:
-    """(len(_ACC_NAMES),) zeros, except the running minimum of the coherence (+inf)."""
-    acc = np.zeros(len(_ACC_NAMES))
-    acc[_COH_MIN] = math.inf
+    """(len(Acc),) zeros, except the running minimum of the coherence (+inf)."""
+    acc = np.zeros(len(Acc))
+    acc[Acc.coh_min] = math.inf
     return acc
 
 
 def _finish(n: int, accumulators: np.ndarray) -> dict[str, float]:
     """Metric values from step count ``n`` and the additive accumulators (shared by offline and streaming)."""
-    (rev, jerk_sum, jerk_sq, jerk_viol, coh_min, coh_n, ser_sum, hf_sum, ser_n, tv, vel, stall, revf,
-     revf_n) = accumulators.tolist()   # _ACC_NAMES order; Python floats
+    a = accumulators.tolist()   # Python floats
+    rev, jerk_sum, jerk_sq, jerk_viol = a[Acc.rev], a[Acc.jerk_sum], a[Acc.jerk_sq], a[Acc.jerk_viol]
+    coh_min, coh_n, ser_sum, hf_sum, ser_n = a[Acc.coh_min], a[Acc.coh_n], a[Acc.ser_sum], a[Acc.hf_sum], a[Acc.ser_n]
+    tv, vel, stall, revf, revf_n = a[Acc.tv], a[Acc.vel], a[Acc.stall], a[Acc.revf], a[Acc.revf_n]
     n_jerk = max(n - 3, 0)
     n_delta = max(n - 1, 0)
     return {
@@ -180,30 +192,30 @@ def episode_metrics(actions: Any, config: MonitorConfig | None = None) -> dict[s
 
     d = np.diff(a, axis=0)                                                      # (T−1, D)
     if t_len >= 2:
-        acc[_TV] = float(np.abs(d).sum())
-        acc[_VEL] = int((np.abs(d) > np.asarray(cfg.max_delta)).any(axis=1).sum())
+        acc[Acc.tv] = float(np.abs(d).sum())
+        acc[Acc.vel] = int((np.abs(d) > np.asarray(cfg.max_delta)).any(axis=1).sum())
         # Stall: the paper's run counter, literally (one pass over T−1 movements).
         move = np.sqrt(np.einsum("ij,ij->i", d, d))      # ‖Δa_t‖₂, the same rounding as the streaming path
         r = stalled = 0
         for m in move:
             r = r + 1 if m < cfg.stall_threshold else 0
             stalled += r >= cfg.stall_window
-        acc[_STALL] = int(stalled)
+        acc[Acc.stall] = int(stalled)
         # Corrected reversal: per joint, compare each non-zero delta sign with the previous non-zero one.
         s = np.where(np.abs(d) > cfg.reversal_deadband, np.sign(d), 0.0)
         for j in range(dim):
             nz = s[:, j][s[:, j] != 0]
-            acc[_REVF] += int((nz[1:] != nz[:-1]).sum())
-            acc[_REVF_N] += max(nz.size - 1, 0)
+            acc[Acc.revf] += int((nz[1:] != nz[:-1]).sum())
+            acc[Acc.revf_n] += max(nz.size - 1, 0)
     if t_len >= 3:
         sg = np.sign(d)
-        acc[_REV] = float((sg[1:] != sg[:-1]).sum())
+        acc[Acc.rev] = float((sg[1:] != sg[:-1]).sum())
     if t_len >= 4:
         j3 = np.diff(a, n=3, axis=0)                      # a_t − 3a_{t−1} + 3a_{t−2} − a_{t−3}
         jm = np.abs(j3).max(axis=1)
-        acc[_JERK_SUM] = float(jm.sum())
-        acc[_JERK_SQ] = float((jm * jm).sum())
-        acc[_JERK_VIOL] = int(_jerk_exceeds(j3, jm, cfg.jerk_limit).sum())
+        acc[Acc.jerk_sum] = float(jm.sum())
+        acc[Acc.jerk_sq] = float((jm * jm).sum())
+        acc[Acc.jerk_viol] = int(_jerk_exceeds(j3, jm, cfg.jerk_limit).sum())
     w = cfg.momentum_window
     if t_len > w:
         mom = (a[w - 1:-1] - a[:-w]) / (w - 1)
@@ -211,12 +223,12 @@ def episode_metrics(actions: Any, config: MonitorConfig | None = None) -> dict[s
         nm, nc = np.linalg.norm(mom, axis=1), np.linalg.norm(cur, axis=1)
         small = (nm < _COHERENCE_EPS) | (nc < _COHERENCE_EPS)
         cos = np.where(small, 1.0, (mom * cur).sum(axis=1) / np.where(small, 1.0, nm * nc))
-        acc[_COH_MIN], acc[_COH_N] = float(cos.min()), int(cos.size)
+        acc[Acc.coh_min], acc[Acc.coh_n] = float(cos.min()), int(cos.size)
     sw = cfg.spectral_window
     if t_len >= sw:
         windows = np.lib.stride_tricks.sliding_window_view(a, sw, axis=0)     # (T−W+1, D, W)
         ser, hf = spectral_window_scores(windows, cfg)
-        acc[_SER_SUM], acc[_HF_SUM], acc[_SER_N] = float(ser.sum()), float(hf.sum()), int(ser.size)
+        acc[Acc.ser_sum], acc[Acc.hf_sum], acc[Acc.ser_n] = float(ser.sum()), float(hf.sum()), int(ser.size)
     return _finish(t_len, acc)
 
 
@@ -252,6 +264,7 @@ class StreamingMonitors:
         self._run = 0                                   # stall run counter r
         self._last_sign = np.zeros(self.dim)            # last non-zero delta sign per joint (0 = none yet)
         self._acc = _new_accumulators()
+        self._acc_record = self._acc.view(ACC_RECORD)       # the same memory, as the compiled kernel reads it
         self._spectral_state = np.zeros(2, dtype=np.int64)  # compiled path: (slides, valid); 0 = restart
 
     @property
@@ -279,7 +292,7 @@ class StreamingMonitors:
         n0 = self._n
         n1 = n0 + k
         m = self._tail.shape[0]                          # remembered rows = min(n0, history)
-        kernels = jit.kernels() if self.backend != "numpy" else None
+        kernels = jit.kernels() if self.backend != "numpy" and jit.computes("monitor", FAMILY) else None
         if kernels is not None:
             return self._update_compiled(kernels, new, n0, m)
         ext = np.ascontiguousarray(np.concatenate((self._tail, new))) if m else new
@@ -292,22 +305,22 @@ class StreamingMonitors:
         if c1 > 0:
             d = dd[-c1:]
             ad = np.abs(d)
-            acc[_TV] += float(ad.sum())
-            acc[_VEL] += int((ad > self._max_delta).any(axis=1).sum())
+            acc[Acc.tv] += float(ad.sum())
+            acc[Acc.vel] += int((ad > self._max_delta).any(axis=1).sum())
             self._update_stall(np.sqrt(np.einsum("ij,ij->i", d, d)) < cfg.stall_threshold)
             sg = np.sign(d) if cfg.reversal_deadband == 0 else np.where(ad > cfg.reversal_deadband, np.sign(d), 0.0)
             self._update_reversal_fraction(sg)
         c2 = n1 - max(n0, 2)
         if c2 > 0:   # paper reversal: sign changes between consecutive deltas, zeros included
             sg2 = np.sign(dd[-(c2 + 1):])
-            acc[_REV] += float((sg2[1:] != sg2[:-1]).sum())
+            acc[Acc.rev] += float((sg2[1:] != sg2[:-1]).sum())
         c3 = n1 - max(n0, 3)
         if c3 > 0:   # third differences, iterated exactly as np.diff(a, n=3) does offline
             j3 = np.diff(dd[-(c3 + 2):], n=2, axis=0)
             jm = np.abs(j3).max(axis=1)
-            acc[_JERK_SUM] += float(jm.sum())
-            acc[_JERK_SQ] += float(np.dot(jm, jm))
-            acc[_JERK_VIOL] += int(_jerk_exceeds(j3, jm, cfg.jerk_limit).sum())
+            acc[Acc.jerk_sum] += float(jm.sum())
+            acc[Acc.jerk_sq] += float(np.dot(jm, jm))
+            acc[Acc.jerk_viol] += int(_jerk_exceeds(j3, jm, cfg.jerk_limit).sum())
         cw = n1 - max(n0, w)
         if cw > 0:   # momentum coherence
             e = ext.shape[0]
@@ -317,15 +330,15 @@ class StreamingMonitors:
             nc = np.sqrt(np.einsum("ij,ij->i", cur, cur))
             small = (nm < _COHERENCE_EPS) | (nc < _COHERENCE_EPS)
             cos = np.where(small, 1.0, np.einsum("ij,ij->i", mom, cur) / np.where(small, 1.0, nm * nc))
-            acc[_COH_MIN] = min(acc[_COH_MIN], float(cos.min()))
-            acc[_COH_N] += int(cos.size)
+            acc[Acc.coh_min] = min(acc[Acc.coh_min], float(cos.min()))
+            acc[Acc.coh_n] += int(cos.size)
         sw = cfg.spectral_window
         cs = n1 - max(n0, sw - 1)
         if cs > 0:   # spectral: all new windows through one batched kernel call
             ser, hf = self._spectral(ext[ext.shape[0] - cs - sw + 1:])
-            acc[_SER_SUM] += float(ser.sum())
-            acc[_HF_SUM] += float(hf.sum())
-            acc[_SER_N] += int(ser.size)
+            acc[Acc.ser_sum] += float(ser.sum())
+            acc[Acc.hf_sum] += float(hf.sum())
+            acc[Acc.ser_n] += int(ser.size)
         self._n = n1
         self._spectral_state[1] = 0  # the compiled path's sliding DFT does not describe this stream any more
         keep = cfg.history
@@ -333,7 +346,7 @@ class StreamingMonitors:
         return self.values()
 
     def _update_compiled(self, kernels: Any, new: np.ndarray, n0: int, m: int) -> dict[str, float]:
-        """``update`` through ``monitors_jit.monitors_kernel`` (same state, same definitions; its
+        """``update`` through ``action_stream_numba.monitors_kernel`` (same state, same definitions; its
         sliding-DFT state is extra, and any numpy update or reset invalidates it)."""
         ext = np.concatenate((self._tail, new)) if m else np.array(new, dtype=np.float64, order="C")
         if self._compiled_args is None:
@@ -350,8 +363,8 @@ class StreamingMonitors:
         st = self._run_buf
         st[0] = self._run
         a = self._compiled_args
-        kernels.monitors_kernel(ext, m, n0, a[0], a[1], a[2], a[3], self._acc, st, self._last_sign, a[4], a[5], a[6],
-                                a[7], a[8], a[9], a[10], self._spectral_state)
+        kernels.monitors_kernel(ext, m, n0, a[0], a[1], a[2], a[3], self._acc_record, st, self._last_sign, a[4], a[5],
+                                a[6], a[7], a[8], a[9], a[10], self._spectral_state)
         self._run = int(st[0])
         self._n = n0 + new.shape[0]
         keep = self.config.history
@@ -368,14 +381,14 @@ class StreamingMonitors:
         if still.all():
             # r = r0 + 1 .. r0 + n; stalled where r >= W.
             r0 = self._run
-            self._acc[_STALL] += max(0, n - max(0, wn - r0 - 1))
+            self._acc[Acc.stall] += max(0, n - max(0, wn - r0 - 1))
             self._run = r0 + n
             return
         idx = np.arange(n)
         # r_i = i − (last moving index <= i), or carried r0 + i + 1 when no step has moved yet in the chunk.
         last_move = np.maximum.accumulate(np.where(still, -1, idx))
         run = np.where(last_move >= 0, idx - last_move, self._run + idx + 1)
-        self._acc[_STALL] += int((run >= wn).sum())
+        self._acc[Acc.stall] += int((run >= wn).sum())
         self._run = int(run[-1])
 
     def _update_reversal_fraction(self, s: np.ndarray) -> None:
@@ -385,8 +398,8 @@ class StreamingMonitors:
             # Common case (continuous actions): the previous non-zero sign is simply the previous row.
             prev = np.vstack((self._last_sign, s[:-1]))
             opp = prev != 0
-            acc[_REVF] += int((opp & (s != prev)).sum())
-            acc[_REVF_N] += int(opp.sum())
+            acc[Acc.revf] += int((opp & (s != prev)).sum())
+            acc[Acc.revf_n] += int(opp.sum())
             self._last_sign = s[-1].copy()
             return
         stack = np.vstack((self._last_sign, s))                                  # (n + 1, D)
@@ -395,6 +408,39 @@ class StreamingMonitors:
         filled = np.take_along_axis(stack, fill, axis=0)
         prev = filled[:-1]
         opp = (s != 0) & (prev != 0)
-        acc[_REVF] += int((opp & (s != prev)).sum())
-        acc[_REVF_N] += int(opp.sum())
+        acc[Acc.revf] += int((opp & (s != prev)).sum())
+        acc[Acc.revf_n] += int(opp.sum())
         self._last_sign = filled[-1].copy()
+
+
+@register
+class ActionStream(MonitorFamily):
+    """The founding paper's metrics and the corrected ones (``ALL_METRICS``) of the executed action stream:
+    ``StreamingMonitors`` as a family. It runs the compiled kernel (``action_stream_numba.monitors_kernel``)
+    once the kernels are loaded and declare it (``jit.computes("monitor", "action_stream")``), else numpy.
+    Executed steps only: its values do not depend on how the steps were chunked (``needs`` is empty)."""
+
+    name = FAMILY
+    metrics = ALL_METRICS
+
+    def __init__(self, config: MonitorConfig, dim: int, *, backend: str = "auto",
+                 params: Mapping[str, Any] | None = None) -> None:
+        self._stream = StreamingMonitors(config, dim, backend=backend)
+        super().__init__(config, dim, backend=backend, params=params)
+
+    def reset(self) -> None:
+        self._stream.reset()
+        self._values = self._stream.values()
+
+    def update(self, view: ChunkView) -> None:
+        self._values = self._stream.update_valid(view.executed)
+
+    def values(self) -> dict[str, float]:
+        return self._values
+
+    @classmethod
+    def episode(cls, chunks: Sequence[ChunkView], config: MonitorConfig, dim: int, *,
+                backend: str = "numpy", params: Mapping[str, Any] | None = None) -> dict[str, float]:
+        """``episode_metrics`` (the literal reference) of the concatenated executed steps."""
+        executed = [v.executed for v in chunks]
+        return episode_metrics(np.concatenate(executed) if executed else np.empty((0, dim)), config)

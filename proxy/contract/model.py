@@ -8,11 +8,11 @@ Hard tier (the dataclass's top-level limits, enforced by clip / scale / reject),
 * ``|a_t - 2 a_{t-1} + a_{t-2}|[j] <= max_accel[j]``      (optional, units per step²)
 * ``|a_t - 3 a_{t-1} + 3 a_{t-2} - a_{t-3}|[j] <= max_jerk[j]``  (optional, units per step³)
 
-Soft tier (``soft``, a :class:`~safecontract.proxy.contract_tiers.SoftTier`): the α-conformal box, a
+Soft tier (``soft``, a :class:`~safecontract.proxy.contract.tiers.SoftTier`): the α-conformal box, a
 soft velocity (and acceleration) limit and the conformal scorer. It drives p-values, the monitors
 and the alarm and never changes an action; it must lie inside the hard tier. ``state_key`` names the
 observation key holding the robot's current position in action units (the hold target before any
-action was executed). ``alarm`` (:class:`~safecontract.proxy.contract_tiers.AlarmCalibration`)
+action was executed). ``alarm`` (:class:`~safecontract.proxy.contract.tiers.AlarmCalibration`)
 holds the episode-calibrated alarm threshold and its β.
 
 Arrays are stored as read-only float64 copies, so a ``Contract`` is immutable and safe to share
@@ -47,7 +47,7 @@ from typing import Any
 
 import numpy as np
 
-from safecontract.proxy.contract_tiers import AlarmCalibration, SoftTier, as_vector, check_positive, limit_to_json
+from safecontract.proxy.contract.tiers import AlarmCalibration, SoftTier, as_vector, check_positive, limit_to_json
 
 __all__ = ["SCHEMA_VERSION", "AlarmCalibration", "Contract", "ContractUpgradeWarning", "SoftTier", "upgrade_v1"]
 
@@ -387,7 +387,9 @@ def _check_alarm(alarm: AlarmCalibration, soft: SoftTier | None, dim: int) -> No
     """An episode-calibrated alarm must carry parameters the guard can rebuild its statistic from."""
     if alarm.kind != "episode_cusum":
         return
-    from safecontract.proxy.alarm import EvidenceModel  # numpy-only; imported late to keep contract.py light
+    from safecontract.proxy.alarm.episode_alarm import (
+        EvidenceModel,  # numpy-only; imported late to keep contract.py light
+    )
 
     model = EvidenceModel.from_params(alarm.params or {}, soft.scorer if soft is not None else None)
     if model.dim != dim:

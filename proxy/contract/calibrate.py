@@ -24,7 +24,7 @@ Procedure (``calibrate``):
    how often held-out demos touch it (cross-fitted), which should be ~0.
 4. The soft tier is clipped into the hard one (it must lie inside).
 5. ``state_key``: the observation key of the robot's position, stored for the guard's holds.
-6. **Alarm** (``safecontract.proxy.alarm``): K folds (``alarm_folds``, default 1/(1-cal_fraction) = 5)
+6. **Alarm** (``safecontract.proxy.alarm.episode_alarm``): K folds (``alarm_folds``, default 1/(1-cal_fraction) = 5)
    whose first is the holdout; for each fold, steps 2-4 and the evidence model are refitted on the
    other folds and every held-out episode is replayed step by step exactly as the guard sees it;
    the threshold is the ``ceil((n+1)(1-β))``-th smallest of the n episode maxima. The deployed
@@ -43,8 +43,8 @@ from typing import Any
 
 import numpy as np
 
-from safecontract.proxy.alarm import EvidenceModel, calibrate_threshold, episode_maximum
-from safecontract.proxy.calibrate_tiers import (
+from safecontract.proxy.alarm.episode_alarm import EvidenceModel, calibrate_threshold, episode_maximum
+from safecontract.proxy.contract.calibrate_tiers import (
     HardFit,
     SoftFit,
     fit_hard,
@@ -53,9 +53,9 @@ from safecontract.proxy.calibrate_tiers import (
     summarise_touches,
     tier_touches,
 )
-from safecontract.proxy.calibration_report import CalibrationReport
-from safecontract.proxy.conformal import MAX_STORED_SCORES, ConformalScorer, conformal_quantile_index
-from safecontract.proxy.contract import AlarmCalibration, Contract, SoftTier
+from safecontract.proxy.contract.calibration_report import CalibrationReport
+from safecontract.proxy.contract.conformal import MAX_STORED_SCORES, ConformalScorer, conformal_quantile_index
+from safecontract.proxy.contract.model import AlarmCalibration, Contract, SoftTier
 
 __all__ = ["MAX_STORED_SCORES", "CalibrationReport", "ConformalScorer", "calibrate", "conformal_quantile_index"]
 

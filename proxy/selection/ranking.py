@@ -1,14 +1,30 @@
 """Monitor selection: rank per-episode metrics by how well they separate failed from successful episodes.
 
-``select_monitors(body)`` implements POST /v1/monitors/select (architecture.md). Body::
+``select_monitors(body)`` implements POST /v1/monitors/select (architecture.md; JSON schema: schema.py). Body::
 
-    {"episodes": [{"success": bool, "actions": [[...], ...]} | {"success": bool, "metrics": {name: number}}, ...],
-     "config": {...MonitorConfig fields, or "task": "pusht" | "aloha"},      # optional, for "actions"
+    {"episodes": [{"success": bool, "actions": [[...], ...]}                        # executed steps (T, D)
+                  | {"success": bool, "chunks": [[[...], ...], ...],                # raw chunks (H_i, D)
+                     "executed": [K_i, ...], "states": [[...] | null, ...], "received_at": [s, ...]}
+                  | {"success": bool, "metrics": {name: number}}, ...],
+     "config": {...MonitorConfig fields, or "task": "pusht" | "aloha"},      # optional, for recorded actions
      "bootstrap": {"resamples": 2000, "seed": 0, "scheme": "stratified"},     # optional
      "alpha": 0.05}                                                           # optional, family-wise level
 
-An episode may carry ``actions`` (metrics are then computed with ``episode_metrics``), ``metrics`` (precomputed,
-higher = more failure-like), or both (extra metrics beside the computed ones; a name in both is an error).
+An episode may carry recorded actions, ``metrics`` (precomputed, higher = more failure-like), or both (extra
+metrics beside the computed ones; a name in both is an error). Recorded actions come in one of two forms, and
+every registered monitor family (``safecontract.proxy.monitors.base``) whose ``needs`` the record covers is
+computed from them by ``offline_metrics``:
+
+- ``actions``: the executed steps only (the paper's data, data/paper_table1/). They become one chunk whose
+  raw rows are those steps, all executed (K = H = T): no chunk boundaries, tails, states or times.
+- ``chunks``: what the proxy saw, chunk by chunk (record ``chunks``). With ``executed`` (K_i per chunk,
+  1 <= K_i <= H_i) each chunk is the whole raw chunk the policy sent, its unexecuted tail ``raw[K_i:]``
+  included (record ``tail``); without it each chunk holds only its executed steps (K_i = H_i, tails not
+  recorded: a robot's run folder). ``states`` (the observed state per chunk, null where the observation had
+  none; record ``state``) and ``received_at`` (arrival per chunk, seconds; record ``timing``) are optional.
+
+A family whose ``needs`` an episode's record does not cover is not computed from invented data: its metrics
+are missing for that episode, and ``excluded`` says which records they need when too few episodes have them.
 
 Response: ``n_success``, ``n_failure``, ``monitors`` {name: {auroc, ci95, p_value, p_holm, n, n_failure,
 n_success, constant}}, ``ranking`` (monitor names, best first), ``baselines`` (``episode_length``, same fields,
@@ -37,23 +53,108 @@ from typing import Any
 
 import numpy as np
 
-from safecontract.proxy.monitors import BASELINE_METRICS, MonitorConfig, episode_metrics
-from safecontract.proxy.stats import BOOTSTRAP_SCHEMES, auroc, bootstrap_auroc_ci, holm, mann_whitney_p
+from safecontract.proxy.monitors.action_stream import BASELINE_METRICS
+from safecontract.proxy.monitors.base import ChunkView, families, families_for, offline_metrics
+from safecontract.proxy.monitors.config import MonitorConfig
+from safecontract.proxy.selection.schema import BOOTSTRAP_SCHEMES, MAX_RESAMPLES
+from safecontract.proxy.selection.stats import auroc, bootstrap_auroc_ci, holm, mann_whitney_p
 
 MIN_PER_CLASS = 5
 TOP_GROUP_MARGIN = 0.05
 LENGTH_CONFOUND_MARGIN = 0.05
-MAX_RESAMPLES = 20_000   # bounds the work one request can ask for
 _BODY_KEYS = {"episodes", "config", "bootstrap", "alpha"}
-_EPISODE_KEYS = {"success", "actions", "metrics", "id", "seed", "steps"}
+_RECORD_KEYS = {"actions", "chunks", "executed", "states", "received_at"}
+_EPISODE_KEYS = {"success", "metrics", "id", "seed", "steps"} | _RECORD_KEYS
 
 
 def _is_number(v: Any) -> bool:
     return isinstance(v, (int, float)) and not isinstance(v, bool)
 
 
-def _parse_episode(i: int, ep: Any, config: MonitorConfig) -> tuple[bool, dict[str, float | None]]:
-    """Validate one episode → (success, {metric: value or None when missing/non-finite})."""
+def _is_count(v: Any) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _rows(where: str, rows: Any, what: str) -> np.ndarray:
+    """A JSON list of equal-width number rows → finite float64 (N, D), or ValueError naming ``where``."""
+    if not isinstance(rows, list) or not rows or not all(isinstance(r, list) for r in rows):
+        raise ValueError(f"{where} must be a non-empty list of rows ({what})")
+    if not all(_is_number(v) for r in rows for v in r):
+        raise ValueError(f"{where} must contain only numbers")
+    width = {len(r) for r in rows}
+    if len(width) != 1:
+        raise ValueError(f"{where} rows have different lengths {sorted(width)}")
+    if 0 in width:
+        raise ValueError(f"{where} rows must have at least one joint (D >= 1)")
+    try:
+        a = np.asarray(rows, dtype=np.float64)
+    except OverflowError:   # an integer beyond float64
+        raise ValueError(f"{where} contains a number too large for float64") from None
+    if not np.isfinite(a).all():
+        raise ValueError(f"{where} contains NaN or Inf")
+    return a
+
+
+def _per_chunk(i: int, ep: Mapping[str, Any], key: str, n: int) -> list[Any] | None:
+    v = ep.get(key)
+    if v is None:
+        return None
+    if not isinstance(v, list) or len(v) != n:
+        raise ValueError(f"episodes[{i}].{key} must be a list with one entry per chunk ({n})")
+    return v
+
+
+def _recorded_chunks(i: int, ep: Mapping[str, Any]) -> tuple[list[ChunkView], frozenset[str]]:
+    """An episode's recorded actions → (its ChunkViews, the records they carry: a subset of base.RECORDS)."""
+    if "actions" in ep:
+        if any(k in ep for k in _RECORD_KEYS - {"actions"}):
+            raise ValueError(f"episodes[{i}]: 'actions' (executed steps) cannot come with chunk records; "
+                             f"send 'chunks' (+ 'executed', 'states', 'received_at') instead")
+        a = _rows(f"episodes[{i}].actions", ep["actions"], "T x D")
+        return [ChunkView(a, a)], frozenset()
+    chunks = ep["chunks"]
+    if not isinstance(chunks, list) or not chunks:
+        raise ValueError(f"episodes[{i}].chunks must be a non-empty list of chunks (H_i x D)")
+    raws = [_rows(f"episodes[{i}].chunks[{c}]", rows, "H x D") for c, rows in enumerate(chunks)]
+    if len({r.shape[1] for r in raws}) != 1:
+        raise ValueError(f"episodes[{i}].chunks have different joint counts {sorted({r.shape[1] for r in raws})}")
+    n = len(raws)
+    records = {"chunks"}
+    executed = _per_chunk(i, ep, "executed", n)
+    if executed is None:
+        ks = [r.shape[0] for r in raws]
+    else:
+        bad = [c for c, (k, r) in enumerate(zip(executed, raws, strict=True))
+               if not _is_count(k) or not 1 <= k <= r.shape[0]]
+        if bad:
+            raise ValueError(f"episodes[{i}].executed[{bad[0]}] must be an integer in [1, H] = "
+                             f"[1, {raws[bad[0]].shape[0]}], got {executed[bad[0]]!r}")
+        ks = list(executed)
+        records.add("tail")
+    states: list[np.ndarray | None] = [None] * n
+    given = _per_chunk(i, ep, "states", n)
+    if given is not None:
+        for c, v in enumerate(given):
+            if v is not None:
+                states[c] = _rows(f"episodes[{i}].states[{c}]", [v], "S")[0]
+        if len({s.shape for s in states if s is not None}) > 1:
+            raise ValueError(f"episodes[{i}].states have different lengths")
+        records.add("state")
+    times: list[float | None] = [None] * n
+    arrivals = _per_chunk(i, ep, "received_at", n)
+    if arrivals is not None:
+        times = _rows(f"episodes[{i}].received_at", [arrivals], "seconds")[0].tolist() if n else []
+        records.add("timing")
+    views, step = [], 0
+    for c, (raw, k) in enumerate(zip(raws, ks, strict=True)):
+        views.append(ChunkView(raw[:k], raw, state=states[c], step_start=step, chunk_index=c, received_at=times[c]))
+        step += k
+    return views, frozenset(records)
+
+
+def _parse_episode(i: int, ep: Any, config: MonitorConfig) -> tuple[bool, dict[str, float | None], dict[str, str]]:
+    """Validate one episode → (success, {metric: value or None when missing/non-finite},
+    {metric: the records it needs that this episode does not carry})."""
     if not isinstance(ep, Mapping):
         raise ValueError(f"episodes[{i}] must be an object, got {type(ep).__name__}")
     unknown = set(ep) - _EPISODE_KEYS
@@ -61,22 +162,23 @@ def _parse_episode(i: int, ep: Any, config: MonitorConfig) -> tuple[bool, dict[s
         raise ValueError(f"episodes[{i}] has unknown keys {sorted(unknown)}; allowed: {sorted(_EPISODE_KEYS)}")
     if "success" not in ep or not isinstance(ep["success"], bool):
         raise ValueError(f"episodes[{i}].success must be true or false")
-    if "actions" not in ep and "metrics" not in ep:
-        raise ValueError(f"episodes[{i}] needs 'actions' or 'metrics'")
+    if "chunks" not in ep and any(k in ep for k in ("executed", "states", "received_at")):
+        raise ValueError(f"episodes[{i}]: 'executed', 'states' and 'received_at' describe 'chunks', which it lacks")
+    if "actions" not in ep and "chunks" not in ep and "metrics" not in ep:
+        raise ValueError(f"episodes[{i}] needs 'actions' or 'metrics' (or the chunk records 'chunks')")
     values: dict[str, float | None] = {}
-    if "actions" in ep:
-        acts = ep["actions"]
-        if not isinstance(acts, list) or not acts or not all(isinstance(r, list) for r in acts):
-            raise ValueError(f"episodes[{i}].actions must be a non-empty list of rows (T x D)")
-        if not all(_is_number(v) for r in acts for v in r):
-            raise ValueError(f"episodes[{i}].actions must contain only numbers")
-        width = {len(r) for r in acts}
-        if len(width) != 1:
-            raise ValueError(f"episodes[{i}].actions rows have different lengths {sorted(width)}")
+    lacking: dict[str, str] = {}
+    if "actions" in ep or "chunks" in ep:
+        views, records = _recorded_chunks(i, ep)
+        names = families_for(records)
         try:
-            values.update(episode_metrics(np.asarray(acts, dtype=np.float64), config))
+            values.update(offline_metrics(views, config, families=names))
         except ValueError as e:
-            raise ValueError(f"episodes[{i}].actions: {e}") from None
+            raise ValueError(f"episodes[{i}]: {e}") from None
+        for cls in families():
+            if cls.name not in names:
+                missing = ", ".join(sorted(cls.needs - records))
+                lacking.update(dict.fromkeys(cls.metrics, missing))
     if "metrics" in ep:
         mets = ep["metrics"]
         if not isinstance(mets, Mapping) or not mets:
@@ -86,13 +188,14 @@ def _parse_episode(i: int, ep: Any, config: MonitorConfig) -> tuple[bool, dict[s
                 raise ValueError(f"episodes[{i}].metrics keys must be non-empty strings")
             if name in values:
                 raise ValueError(f"episodes[{i}]: metric {name!r} is both computed from actions and given")
+            lacking.pop(name, None)
             if v is None:
                 values[name] = None
             elif _is_number(v):
                 values[name] = float(v) if math.isfinite(float(v)) else None
             else:
                 raise ValueError(f"episodes[{i}].metrics[{name!r}] must be a number or null, got {v!r}")
-    return ep["success"], values
+    return ep["success"], values, lacking
 
 
 def _parse_options(body: Mapping[str, Any]) -> tuple[MonitorConfig, int, int, str, float]:
@@ -144,12 +247,18 @@ def select_monitors(body: dict) -> dict:
     labels: list[bool] = []
     rows: list[dict[str, float | None]] = []
     dims: set[int] = set()
+    lacking: dict[str, dict[str, int]] = {}   # metric -> {records it needs: episodes without them}
     for i, ep in enumerate(episodes):
-        ok, vals = _parse_episode(i, ep, config)
+        ok, vals, missing = _parse_episode(i, ep, config)
         labels.append(ok)
         rows.append(vals)
-        if isinstance(ep, Mapping) and "actions" in ep:
+        for name, records in missing.items():
+            per = lacking.setdefault(name, {})
+            per[records] = per.get(records, 0) + 1
+        if "actions" in ep:
             dims.add(len(ep["actions"][0]))
+        elif "chunks" in ep:
+            dims.add(len(ep["chunks"][0][0]))
     if len(dims) > 1:
         raise ValueError(f"episodes' actions have different joint counts {sorted(dims)}")
     y = np.array(labels)
@@ -158,7 +267,7 @@ def select_monitors(body: dict) -> dict:
         raise ValueError(f"need at least {MIN_PER_CLASS} successful and {MIN_PER_CLASS} failed episodes, "
                          f"got {n_succ} successes and {n_fail} failures")
 
-    names = sorted({k for r in rows for k in r})
+    names = sorted({k for r in rows for k in r} | set(lacking))
     warnings: list[str] = []
     excluded: dict[str, str] = {}
     results: dict[str, dict[str, Any]] = {}
@@ -167,14 +276,16 @@ def select_monitors(body: dict) -> dict:
         usable = np.isfinite(col)
         n_missing = int((~usable).sum())
         fail, succ = col[usable & ~y], col[usable & y]
+        why = "; ".join(f"it needs the records ({records}) that {n} of {len(rows)} episodes do not carry"
+                        for records, n in sorted(lacking.get(name, {}).items()))
         if fail.size < MIN_PER_CLASS or succ.size < MIN_PER_CLASS:
             excluded[name] = (f"only {fail.size} failed / {succ.size} successful episodes have a value "
-                              f"(need {MIN_PER_CLASS} each)")
+                              f"(need {MIN_PER_CLASS} each)" + (f": unavailable, {why}" if why else ""))
             warnings.append(f"metric {name!r} excluded: {excluded[name]}")
             continue
         if n_missing:
             warnings.append(f"metric {name!r} is missing or non-finite in {n_missing} of {len(rows)} episodes; "
-                            f"its AUROC uses the other {int(usable.sum())}")
+                            f"its AUROC uses the other {int(usable.sum())}" + (f" ({why})" if why else ""))
         results[name] = _evaluate(fail, succ, resamples, seed, scheme)
         if results[name]["constant"]:
             warnings.append(f"metric {name!r} is constant over all episodes (AUROC 0.5, no information)")

@@ -1,37 +1,16 @@
 """Enforcement of a contract's HARD tier over action chunks (the soft tier is never enforced).
 
-Adding an enforcement mode (one module plus its test):
-  1. add its name to ``MODES`` in ``safecontract/proxy/modes.py`` (the one home of mode names;
-     the CLI, the service and the experiment read it from there);
-  2. add one entry ``"name": handler`` to ``_MODE_HANDLERS`` at the bottom of this module; a
-     handler ``(enforcer, ctx) -> EnforceResult`` is called only for a finite, well-shaped chunk
-     with at least one hard violation (see ``_ChunkContext``); the import-time check below fails
-     if the table and ``MODES`` disagree, so a mode can never fall through to another one;
-  3. a test in ``tests/test_enforce.py`` (the hypothesis properties there run over ``MODES``).
+The modes are classes registered in ``modes.py`` (adding one: see there); the enforcer asks the mode
+what to do with a violating chunk (``changes_actions``, ``holds_on_violation``, ``correct``) and never
+compares mode names. The compiled kernel (``numba_kernels.py``) runs only the modes it declares
+(``jit.computes("mode", name)``); every other mode runs on the numpy reference here.
 
 An :class:`Enforcer` receives chunks ``(H, D)`` (H steps, D joints, env units) one after another and
 carries state between them: the last executed actions (at most three, for velocity/acceleration/jerk
 checks across chunk boundaries). With ``executed_steps = K`` the robot executes only the first K steps
 of each chunk, so the carried predecessor of the next chunk is the enforced action at index ``K-1``.
 Only the contract's hard limits (``lower``, ``upper``, ``max_delta``, ``max_accel``, ``max_jerk``)
-are checked here; the per-step arithmetic lives in ``enforce_kernels.py``.
-
-Modes (``MODES``):
-
-``monitor``
-    Never changes a valid chunk (bit-identical copy); only records violations.
-``clip``
-    The paper's rule, applied step by step: clip to bounds, clamp each joint's delta against the
-    **enforced** predecessor to ``±max_delta``, re-clip (the re-clip only matters when the predecessor
-    itself is out of bounds, e.g. after :meth:`Enforcer.reset` with an out-of-bounds robot state).
-``scale``
-    Clip the target to bounds, then shrink the whole delta vector by one factor
-    ``min(1, min_j max_delta_j / |δ_j|)`` so the direction of motion is kept (MoveIt Servo style).
-    With an acceleration limit the factor is also limited to keep every joint within it; when no
-    common factor can (a joint must keep moving while another must stop) the step falls back to the
-    per-joint clamp of clip mode and the direction is not kept.
-``reject``
-    Any violation (of any kind) replaces the whole chunk by a hold at the last safe action.
+are checked here; the per-step arithmetic lives in ``numpy_kernels.py``.
 
 Validity: NaN/±Inf anywhere, a shape other than ``(H, contract.dim)`` with ``H >= 1``, or a dtype that
 is not real-numeric (bool, complex, object, str, datetime, ...) is never passed on, in any mode: the
@@ -39,30 +18,32 @@ chunk is replaced by a hold and recorded (kind ``non_finite`` / ``shape`` / ``dt
 
 Holds repeat :attr:`Enforcer.last_action`. When there is no predecessor yet (first chunk of a
 session, no :meth:`Enforcer.reset` with a robot state) the hold target is ``hold_target`` when the
-caller passes one (the robot's measured position), else, with ``invent_first_hold=False`` (what
-:class:`~safecontract.proxy.guard.SafetyGuard` uses), :class:`NoSafeActionError` is raised before
-any state changes; the standalone default (``invent_first_hold=True``) keeps the historical rule:
-the first all-finite row of the chunk clipped to bounds, or the contract's midpoint. A hold is a
-stop: it always satisfies bounds and velocity, but stopping a moving arm can itself exceed an
-acceleration/jerk limit; holds are exempt from those two.
+caller passes one (the robot's measured position, clipped to the hard bounds), else
+:class:`NoSafeActionError` is raised before any state changes: an invented pose would be a jump. A
+hold is a stop: it always satisfies bounds and velocity, but stopping a moving arm can itself exceed
+an acceleration/jerk limit; holds are exempt from those two.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
 from safecontract.proxy import jit
-from safecontract.proxy.contract import Contract
-from safecontract.proxy.enforce_kernels import KernelBuffers, Limits, clip_chunk, kind_counts, pack_limits, scale_chunk
-from safecontract.proxy.modes import MODES, check_mode
-from safecontract.proxy.violations import KINDS, Violation, ViolationTable, detect_violations, quick_ok
+from safecontract.proxy.contract.model import Contract
+from safecontract.proxy.enforcement.modes import get_mode
+from safecontract.proxy.enforcement.numpy_kernels import (
+    KernelBuffers,
+    Limits,
+    kind_counts,
+    pack_limits,
+)
+from safecontract.proxy.enforcement.violations import KINDS, Violation, ViolationTable, detect_violations, quick_ok
 
-__all__ = ["KINDS", "MODES", "EnforceResult", "Enforcer", "NoSafeActionError", "Violation"]
+__all__ = ["KINDS", "EnforceResult", "Enforcer", "NoSafeActionError", "Violation"]
 
 
 class NoSafeActionError(ValueError):
@@ -95,49 +76,39 @@ class EnforceResult:
     n_modified: int | None = None
 
 
-@dataclass
-class _ChunkContext:
-    """What a mode handler gets: a finite (H, D) chunk with at least one hard violation."""
-
-    arr: np.ndarray                 # the chunk as given (its dtype decides the output dtype)
-    raw: np.ndarray                 # (H, D) float64 view/copy of it
-    hist: np.ndarray                # (<= 3, D) carried executed actions, oldest first
-    lim: Limits                     # limits for the output dtype
-    violations: ViolationTable      # of the raw chunk, sorted
-    out_dtype: np.dtype
-    hold_target: np.ndarray | None  # robot position for a first-chunk hold, if known
-
-
 class Enforcer:
     """Stateful hard-tier enforcement over successive (H, D) chunks of one session (not thread-safe:
     one instance per session).
 
     ``executed_steps`` K: how many leading steps of each chunk the robot executes (None = all). The
     carried state after a chunk is the enforced (or, in monitor mode, raw) action at index K-1 and
-    the two before it (for acceleration/jerk across chunk boundaries). ``invent_first_hold``: see
-    the module docstring (False = raise :class:`NoSafeActionError` rather than invent a hold pose).
-    ``backend``: "auto" | "numpy" | "numba" (``safecontract.proxy.jit``): records and the clip / scale
-    recurrences of float64 / float32 chunks through the compiled kernel (bit-identical results).
+    the two before it (for acceleration/jerk across chunk boundaries). ``mode``: a name registered in
+    ``modes.py`` (ValueError naming the choices for any other). ``backend``: "auto" | "numpy" | "numba"
+    (``safecontract.proxy.jit``): records and the mode's recurrence of float64 / float32 chunks through the
+    compiled kernel (bit-identical results) when the kernel computes the mode, the numpy reference otherwise.
     """
 
     def __init__(self, contract: Contract, mode: str = "clip", executed_steps: int | None = None, *,
-                 invent_first_hold: bool = True, backend: str = "auto") -> None:
+                 backend: str = "auto") -> None:
         if not isinstance(contract, Contract):
             raise ValueError(f"Enforcer needs a Contract, got {type(contract).__name__}")
-        self._handler = _MODE_HANDLERS[check_mode(mode)]  # check_mode raises on an unknown name
+        self._mode = get_mode(mode)  # raises on an unknown name, naming the registered ones
         if executed_steps is not None and (isinstance(executed_steps, bool) or int(executed_steps) != executed_steps
                                            or executed_steps < 1):
             raise ValueError(f"executed_steps must be a positive integer or None, got {executed_steps!r}")
         self.contract = contract
         self.mode = mode
         self.executed_steps = None if executed_steps is None else int(executed_steps)
-        self.invent_first_hold = bool(invent_first_hold)
         self._dim = contract.dim
         self._limits: dict[np.dtype, Limits] = {}
         self._hist = np.empty((0, self._dim))  # last <= 3 executed actions, oldest first, float64
         self._last_horizon: int | None = None
         self._scratch = [np.empty((64, self._dim))]  # carried history + chunk, for the quick test
         self.backend = jit.select(backend)  # see safecontract.proxy.jit; "numba" waits for the kernels here
+        # True: the loaded kernels compute this mode; False: numpy for good (numpy backend, or kernels that
+        # do not declare the mode); None: not loaded yet (a bool, not the kernels: an Enforcer deep-copies)
+        self._compiled: bool | None = False if self.backend == "numpy" else None
+        self._mode_code = 0  # the mode's numba_kernels.MODE_CODES entry, once _compiled
         self._packed: dict[np.dtype, tuple[np.ndarray, np.ndarray]] = {}
         self._kbuf: KernelBuffers | None = None
         # enforce_fast's (kernel, packed limits, io) for float64 / float32 chunks, made on its first call
@@ -178,23 +149,32 @@ class Enforcer:
         return lim
 
     # ------------------------------------------------------------------ holds
-    def _hold_value(self, lim: Limits, raw: np.ndarray | None, hold_target: np.ndarray | None) -> np.ndarray:
+    def _hold_value(self, lim: Limits, hold_target: np.ndarray | None) -> np.ndarray:
         if len(self._hist):
             target = self._hist[-1]
-            if self.mode == "monitor":
+            if not self._mode.changes_actions:
                 return target  # the robot is there already; moving it "into bounds" is not a hold
         elif hold_target is not None:
             target = _check_target(hold_target, self._dim)
-        elif not self.invent_first_hold:
+        else:
             raise NoSafeActionError(
                 "a hold is needed before any action was executed and the robot's current position is unknown "
                 "(declare the contract's state_key so the robot's observation provides it)")
-        elif raw is not None and raw.ndim == 2 and raw.shape[1] == self._dim:
-            rows = np.flatnonzero(np.isfinite(raw).all(axis=1))
-            target = raw[rows[0]] if rows.size else self.contract.midpoint
-        else:
-            target = self.contract.midpoint
         return np.clip(target, lim.lo_l, lim.hi_l)
+
+    def _kernels(self) -> Any:
+        """The loaded kernels when they compute this mode (``jit.computes("mode", name)``), else None (the
+        numpy reference). Decided once the kernels are loaded: a mode no kernel declares stays on numpy."""
+        compiled = self._compiled
+        if compiled is None:
+            loaded = jit.kernels()
+            if loaded is None:
+                return None
+            compiled = self._compiled = jit.computes("mode", self.mode)
+            if compiled:
+                self._mode_code = loaded.MODE_CODES[self.mode]
+            return loaded if compiled else None
+        return jit.kernels() if compiled else None
 
     def hold_chunk(self, horizon: int, dim: int, dtype: Any, *, hold_target: np.ndarray | None = None) -> np.ndarray:
         """(horizon, dim) chunk repeating the last safe action (see module docstring when none).
@@ -208,7 +188,7 @@ class Enforcer:
             raise ValueError(f"hold_chunk horizon must be >= 1, got {horizon}")
         dt = np.dtype(dtype) if np.dtype(dtype).kind == "f" else np.dtype(np.float64)
         lim = self._limits_for(dt)
-        value = self._hold_value(lim, None, hold_target)
+        value = self._hold_value(lim, hold_target)
         return np.tile(value.astype(lim.out_dtype), (int(horizon), 1))
 
     # ------------------------------------------------------------------ main entry
@@ -224,8 +204,9 @@ class Enforcer:
         if type(chunk_index) is not int or type(step_start) is not int:  # (int() of an int still costs a call)
             chunk_index, step_start = int(chunk_index), int(step_start)
         if (type(chunk) is np.ndarray and chunk.dtype == _F64 and chunk.ndim == 2 and chunk.shape[1] == self._dim
-                and chunk.shape[0] >= 1 and self.backend != "numpy"):
-            kernels = jit.kernels()  # the common case, in short: a float64 (H, D) array, kernels loaded
+                and chunk.shape[0] >= 1 and self._compiled is not False):
+            # the common case, in short: a float64 (H, D) array, kernels loaded
+            kernels = jit.kernels() if self._compiled else self._kernels()
             if kernels is not None:
                 lim = self._limits.get(_F64) or self._limits_for(_F64)
                 return self._enforce_compiled(kernels, chunk, chunk, lim, _F64, chunk_index, step_start, hold_target)
@@ -249,7 +230,7 @@ class Enforcer:
         lim = self._limits_for(out_dtype)
         raw = arr.astype(np.float64, copy=False)
         hist = self._hist
-        kernels = jit.kernels() if self.backend != "numpy" else None
+        kernels = self._kernels()
         if kernels is not None and lim.out_type in (None, np.float32):
             return self._enforce_compiled(kernels, arr, raw, lim, out_dtype, chunk_index, step_start, hold_target)
         if quick_ok(raw, hist, lim, self.contract.max_jerk, self._scratch):  # False for NaN/Inf too
@@ -265,18 +246,19 @@ class Enforcer:
             # Unchanged values keep the input dtype even when lim.out_dtype fell back to float64.
             return self._finish(np.array(arr, dtype=out_dtype, copy=True, order="C"), raw, violations, False, None,
                                 unchanged=True)
-        return self._handler(self, _ChunkContext(arr, raw, hist, lim, violations, out_dtype, hold_target))
+        return self._on_violation(arr, raw, hist, lim, violations, out_dtype, hold_target)
 
     def enforce_fast(self, chunk: np.ndarray, chunk_index: int, step_start: int
                      ) -> tuple[np.ndarray, np.ndarray, ViolationTable, dict[str, int], int, float] | None:
         """`enforce` for the hot case, with no result object: a finite float64 or float32 (H, D)
-        ndarray (what policies send), the compiled kernels loaded, mode clip / scale / monitor.
+        ndarray (what policies send), the compiled kernels loaded and computing the mode, a mode that never
+        holds a valid chunk.
 
         Returns (actions (H, D) in the chunk's dtype, the chunk as float64 (H, D), violations, counts
         per kind, steps modified, max |actions - raw|): the same values and state update as `enforce`.
-        None, with nothing changed, for anything else (other dtypes, NaN/Inf, reject mode, kernels
-        not loaded yet, a float32 contract that needs float64 output): the caller then calls
-        `enforce`, which handles every case.
+        None, with nothing changed, for anything else (other dtypes, NaN/Inf, a mode that holds on a
+        violation or that no kernel computes, kernels not loaded yet, a float32 contract that needs
+        float64 output): the caller then calls `enforce`, which handles every case.
         """
         if type(chunk) is not np.ndarray:
             return None
@@ -288,13 +270,13 @@ class Enforcer:
         else:
             return None
         if fast is None:
-            kernels = None if self.backend == "numpy" or self.mode == "reject" else jit.kernels()
+            kernels = None if self._mode.holds_on_violation else self._kernels()
             if kernels is None:
                 return None
             lim = self._limits_for(dtype)
             if lim.out_type not in (None, np.float32):  # float32 with a joint pinned off its grid: float64 output
                 return None
-            fast = (kernels.enforce_kernel, *pack_limits(lim, self.contract.max_jerk, self.mode))
+            fast = (kernels.enforce_kernel, *pack_limits(lim, self.contract.max_jerk, self._mode_code))
             if dtype == _F64:
                 self._fast_packed = fast
             else:
@@ -320,7 +302,8 @@ class Enforcer:
         k = h if self.executed_steps is None else min(self.executed_steps, h)
         # float64 ``out`` holds the actions exactly (float32 corrections were rounded in the kernel)
         self._hist = out[k - 3:k].copy() if k >= 3 else np.concatenate([self._hist, out[:k]])[-3:]
-        if n == 0 or self.mode == "monitor":  # unchanged: a bit-identical copy of the chunk
+        changes = self._mode.changes_actions
+        if n == 0 or not changes:  # unchanged: a bit-identical copy of the chunk
             actions = out if dtype == _F64 else np.array(chunk, order="C")
             if n == 0:
                 return actions, raw, _EMPTY_TABLE, {}, 0, 0.0
@@ -329,14 +312,14 @@ class Enforcer:
         _, _, _, _, n_mod, worst, bounds, velocity, acceleration, jerk = io.tolist()
         counts = kind_counts(bounds, velocity, acceleration, jerk)
         viol = ViolationTable.from_block(buf.rec[:n].copy(), counts)
-        if self.mode == "monitor":
+        if not changes:
             return actions, raw, viol, dict(counts), 0, 0.0
         return actions, raw, viol, dict(counts), int(n_mod), worst
 
     def _enforce_compiled(self, kernels: Any, arr: np.ndarray, raw: np.ndarray, lim: Limits, out_dtype: np.dtype,
                           chunk_index: int, step_start: int, hold_target: np.ndarray | None) -> EnforceResult:
         """The same as the numpy path above, with records and the clip / scale recurrence compiled
-        (``enforce_jit.enforce_kernel``, bit-identical to detect_violations + clip_chunk / scale_chunk).
+        (``numba_kernels.enforce_kernel``, bit-identical to detect_violations and the mode's ``correct``).
         Every chunk, so few Python objects: reused buffers; the records, one (n, 8) block for the table."""
         h = raw.shape[0]
         flags = raw.flags
@@ -344,7 +327,7 @@ class Enforcer:
             raw = np.array(raw, dtype=np.float64, order="C")  # one signature: C-contiguous, writable
         packed = self._packed.get(lim.out_dtype)
         if packed is None:
-            packed = self._packed[lim.out_dtype] = pack_limits(lim, self.contract.max_jerk, self.mode)
+            packed = self._packed[lim.out_dtype] = pack_limits(lim, self.contract.max_jerk, self._mode_code)
         buf = self._kbuf
         if buf is None or buf.shape != raw.shape:
             buf = self._kbuf = KernelBuffers(raw.shape)
@@ -358,12 +341,12 @@ class Enforcer:
         stats = io.tolist()  # io[4:]: the kernel's stats (steps changed, max correction, records per kind)
         viol = _EMPTY_TABLE if n == 0 else ViolationTable.from_block(buf.rec[:n].copy(), kind_counts(*stats[6:]))
         n_mod, worst = stats[4], stats[5]
-        mode = self.mode
-        if n == 0 or mode == "monitor":  # unchanged: out is a bit-identical copy of raw (float64)
+        mode = self._mode
+        if n == 0 or not mode.changes_actions:  # unchanged: out is a bit-identical copy of raw (float64)
             actions = out if arr.dtype == _F64 else np.array(arr, dtype=out_dtype, copy=True, order="C")
             n_mod, worst = 0, 0.0
-        elif mode == "reject":
-            return self._handler(self, _ChunkContext(arr, raw, self._hist, lim, viol, out_dtype, hold_target))
+        elif mode.holds_on_violation:
+            return self._on_violation(arr, raw, self._hist, lim, viol, out_dtype, hold_target)
         else:
             actions = out if lim.out_type is None else out.astype(lim.out_dtype)
         # _finish's state update, inlined: float64 ``out`` holds ``actions`` exactly (float32 ones are rounded)
@@ -372,6 +355,26 @@ class Enforcer:
         return EnforceResult(actions, viol, modified, False, None, worst, int(n_mod))
 
     # ------------------------------------------------------------------ internals
+    def _on_violation(self, arr: np.ndarray, raw: np.ndarray, hist: np.ndarray, lim: Limits,
+                      violations: ViolationTable, out_dtype: np.dtype, hold_target: np.ndarray | None
+                      ) -> EnforceResult:
+        """What the mode does with a finite (H, D) chunk with at least one hard violation (the numpy
+        reference). ``arr``: the chunk as given (its dtype decides the output dtype); ``raw``: (H, D)
+        float64 of it; ``hist``: the carried executed actions; ``violations``: of ``raw``, sorted."""
+        mode = self._mode
+        if not mode.changes_actions:  # record only: the chunk passes bit-identical
+            out = np.array(arr, dtype=out_dtype, copy=True, order="C")
+            return self._finish(out, raw, violations, False, None, unchanged=True)
+        if mode.holds_on_violation:
+            kinds = [KINDS[k] for k in sorted(set(violations.kind.tolist()))]
+            return self._hold(raw.shape[0], lim, raw, violations, f"{mode.name}: {', '.join(kinds)} violation",
+                              hold_target)
+        enforced = mode.correct(raw, hist, lim)
+        out = enforced.astype(lim.out_dtype, copy=False)
+        if out is enforced or out is raw:  # the state and the caller's chunk never alias the output
+            out = out.copy()
+        return self._finish(out, raw, violations, False, None)
+
     def _finish(self, out: np.ndarray, raw: np.ndarray | None, violations: ViolationTable, held: bool,
                 reason: str | None, unchanged: bool = False) -> EnforceResult:
         H = len(out)
@@ -390,7 +393,7 @@ class Enforcer:
 
     def _hold(self, horizon: int, lim: Limits, raw: np.ndarray | None, violations: ViolationTable,
               reason: str, hold_target: np.ndarray | None) -> EnforceResult:
-        value = self._hold_value(lim, raw, hold_target)  # may raise NoSafeActionError: state untouched
+        value = self._hold_value(lim, hold_target)  # may raise NoSafeActionError: state untouched
         out = np.tile(value.astype(lim.out_dtype), (horizon, 1))
         return self._finish(out, raw, violations, True, reason)
 
@@ -405,7 +408,6 @@ class Enforcer:
             [Violation(int(step_start), int(chunk_index), 0, -1, kind, value, limit, magnitude)])
         dt = arr.dtype if arr is not None and arr.dtype.kind == "f" and arr.dtype.itemsize <= 8 else np.float64
         lim = self._limits_for(np.dtype(dt))
-        # raw=None: an unusable array gives no hold target; the last action (or hold_target) is used.
         return self._hold(horizon, lim, None, viol, f"{kind}: {reason}", hold_target)
 
     def _non_finite(self, raw: np.ndarray, lim: Limits, chunk_index: int, step_start: int,
@@ -427,42 +429,3 @@ def _check_target(target: Any, dim: int) -> np.ndarray:
     if a.dtype.kind not in "iuf" or a.shape != (dim,) or not np.isfinite(a).all():
         raise ValueError(f"hold_target must be a finite real ({dim},) vector, got {a.dtype} {a.shape}")
     return a.astype(np.float64)
-
-
-# ---------------------------------------------------------------------- the mode table
-def _monitor(enf: Enforcer, c: _ChunkContext) -> EnforceResult:
-    """Record only: the chunk passes bit-identical."""
-    out = np.array(c.arr, dtype=c.out_dtype, copy=True, order="C")
-    return enf._finish(out, c.raw, c.violations, False, None, unchanged=True)
-
-
-def _reject(enf: Enforcer, c: _ChunkContext) -> EnforceResult:
-    """Any violation: the whole chunk becomes a hold at the last safe action."""
-    kinds = [KINDS[k] for k in sorted(set(c.violations.kind.tolist()))]
-    return enf._hold(c.raw.shape[0], c.lim, c.raw, c.violations, f"reject: {', '.join(kinds)} violation",
-                     c.hold_target)
-
-
-def _kernel_mode(kernel: Callable[[np.ndarray, np.ndarray, Limits], np.ndarray]
-                 ) -> Callable[[Enforcer, _ChunkContext], EnforceResult]:
-    """A mode that corrects the chunk step by step with a kernel of enforce_kernels.py."""
-
-    def handler(enf: Enforcer, c: _ChunkContext) -> EnforceResult:
-        enforced = kernel(c.raw, c.hist, c.lim)
-        out = enforced.astype(c.lim.out_dtype, copy=False)
-        if out is enforced:
-            out = out.copy()
-        return enf._finish(out, c.raw, c.violations, False, None)
-
-    handler.__name__ = f"_{kernel.__name__}"
-    return handler
-
-
-_MODE_HANDLERS: dict[str, Callable[[Enforcer, _ChunkContext], EnforceResult]] = {
-    "monitor": _monitor,
-    "clip": _kernel_mode(clip_chunk),
-    "scale": _kernel_mode(scale_chunk),
-    "reject": _reject,
-}
-if set(_MODE_HANDLERS) != set(MODES):  # a mode name without a handler (or vice versa) must not import
-    raise ImportError(f"enforce._MODE_HANDLERS {sorted(_MODE_HANDLERS)} != proxy.modes.MODES {sorted(MODES)}")

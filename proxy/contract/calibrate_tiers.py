@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from safecontract.proxy.conformal import ConformalScorer, conformal_quantile_index
+from safecontract.proxy.contract.conformal import ConformalScorer, conformal_quantile_index
 
 __all__ = ["HardFit", "SoftFit", "fit_hard", "fit_soft", "split_count", "summarise_touches", "tier_touches"]
 
