@@ -112,7 +112,8 @@ class Shift:
                 raise ValueError(f"shift cog needs two finite numbers DX,DY, got {v!r}")
             object.__setattr__(self, "value", (float(v[0]), float(v[1])))
             if self.value == TEE_COG:
-                raise ValueError("shift cog=0,45 is the T's own centre of gravity: not a shift")
+                raise ValueError("shift cog=0,45 is the T's own centre of gravity (gym-pusht puts it at (0, 45) in the "
+                                 "block frame), so that world is the in-distribution one; move it, e.g. cog=0,60")
             return
         if k == "obs_delay":
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or int(v) < 1:

@@ -8,7 +8,7 @@ this order:
 2. learned policies: every LeRobot checkpoint folder (``save_pretrained`` output: ``config.json``
    plus ``model.safetensors``) under ``checkpoint_root() / TASK``, when there are at least two;
    ``checkpoint_root()`` is ``$SAFECONTRACT_CHECKPOINTS``, else ``checkpoints/`` at the repository
-   root (where issue 16's trained checkpoints go);
+   root (where trained checkpoints go);
 3. otherwise the task's **synthetic fault profiles** (``TASK_PROFILES``): seeded transformations of
    the scripted expert's chunks (``sim_server/policies/faults.py``), chosen so that each source has
    both successes and failures and its own signature. None of them models a real policy architecture,

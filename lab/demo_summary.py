@@ -11,7 +11,7 @@
    *length-normalised* monitor, and the ranking on the first ``prefix`` steps of every episode (which
    cannot see the length) is shown beside it;
 4. the finding: whether the sources' signatures differ (the paper's claim);
-5. the trust numbers (issue 12): executed steps the proxy modified, alarms on successful episodes and
+5. the trust numbers: executed steps the proxy modified, alarms on successful episodes and
    on failed ones, with Wilson CIs, and the contract's alarm guarantee; the first row is the nominal
    reference, the task's expert alone (``results["nominal"]``), when the demo ran it.
 """
@@ -22,7 +22,7 @@ import json
 from collections.abc import Mapping
 from typing import Any
 
-#: Sum/count monitors that grow with the episode's length (proxy/monitors.py: "a sum", "a count").
+#: Sum/count monitors that grow with the episode's length (proxy/monitors/action_stream.py: "a sum", "a count").
 LENGTH_DRIVEN: frozenset[str] = frozenset({"total_variation", "velocity_violations", "jerk_violations"})
 
 #: What a high value of each monitor means in a failed episode (one line per signature).
@@ -171,7 +171,7 @@ def _rate(r: Mapping[str, Any] | None) -> str:
 
 
 def trust_lines(results: Mapping[str, Any]) -> list[str]:
-    """Issue 12's numbers per source: steps modified, alarms on successes, detection on failures."""
+    """The trust numbers per source: steps modified, alarms on successes, detection on failures."""
     alarm = results.get("alarm") or {}
     lines = ["", "== trust: what the proxy changed, and what its alarm said =="]
     if alarm:

@@ -161,11 +161,11 @@ class SafetyGuard:
         `enforce_chunk` followed by `observe`: the report carries this chunk's monitors, p-values and
         alarm (an alarm it reports is not reported again). Raises NoSafeActionError as `enforce_chunk` does.
         """
-        enforced, report = self.enforce_chunk(chunk, current_state=current_state, received_at=received_at,
-                                              observation=observation)
-        observed = self.observe(report)
+        enforced, enforcement = self._enforce(chunk, current_state, received_at, observation)
+        self._alarms_unreported = 0  # the report below is this chunk's, observed: nothing earlier is pending
+        monitoring = self._observe(enforcement)
         self._alarms_unreported = 0  # delivered in this very report
-        return enforced, observed
+        return enforced, ChunkReport(enforcement, monitoring)
 
     def enforce_chunk(self, chunk: Any, *, current_state: Any = None, received_at: float | None = None,
                       observation: Mapping[str, np.ndarray] | None = None) -> tuple[np.ndarray, ChunkReport]:
@@ -181,13 +181,19 @@ class SafetyGuard:
         raised while observing an earlier chunk has not been reported yet. Pass the report to `observe`
         after the send.
         """
+        enforced, enforcement = self._enforce(chunk, current_state, received_at, observation)
+        return enforced, self._issue(enforcement)
+
+    def _enforce(self, chunk: Any, current_state: Any, received_at: float | None,
+                 observation: Mapping[str, np.ndarray] | None) -> tuple[np.ndarray, EnforcementReport]:
+        """`enforce_chunk` up to its report: the enforced chunk and this chunk's EnforcementReport (state updated)."""
         t0 = time.perf_counter()
         if self._unobserved is not None:
             self._observe(self._unobserved)  # the caller skipped observe(): never lose a chunk's monitoring
         enforcer = self._enforcer
         if enforcer is not None and type(chunk) is np.ndarray and (
                 fast := enforcer.enforce_fast(chunk, self._chunk_index + 1, self._step)) is not None:
-            return self._fast_report(fast, t0, current_state, received_at, observation)
+            return self._fast_enforcement(fast, t0, current_state, received_at, observation)
         arr = chunk if type(chunk) is np.ndarray else as_array(chunk)
         if enforcer is None:  # the first chunk of a guard (a monitor-only one learns D from it)
             if self._dim is None and arr is not None and arr.ndim == 2 and arr.shape[1] >= 1:
@@ -238,11 +244,11 @@ class SafetyGuard:
             chunk_index, step_start, horizon, k, self.mode, self._contract_name, result.held, result.hold_reason,
             n_modified, max_correction, executed, counts, n_table - len(executed),
             (time.perf_counter() - t0) * 1e6, None, raw, state, received_at, observation)
-        return enforced, self._issue(enforcement)
+        return enforced, enforcement
 
-    def _fast_report(self, fast: tuple[np.ndarray, np.ndarray, ViolationTable, dict[str, int], int, float],
-                     t0: float, current_state: Any, received_at: float | None,
-                     observation: Mapping[str, np.ndarray] | None) -> tuple[np.ndarray, ChunkReport]:
+    def _fast_enforcement(self, fast: tuple[np.ndarray, np.ndarray, ViolationTable, dict[str, int], int, float],
+                          t0: float, current_state: Any, received_at: float | None,
+                          observation: Mapping[str, np.ndarray] | None) -> tuple[np.ndarray, EnforcementReport]:
         """The rest of `enforce_chunk` after `Enforcer.enforce_fast` (a valid float chunk, never held):
         the same report and state updates as the general path, without its checks."""
         enforced, raw, table, counts, n_modified, max_correction = fast
@@ -265,7 +271,7 @@ class SafetyGuard:
             chunk_index, step_start, horizon, k, self.mode, self._contract_name, False, None, n_modified,
             max_correction, table, counts, unexecuted, (time.perf_counter() - t0) * 1e6, None, raw, state,
             received_at, observation)
-        return enforced, self._issue(enforcement)
+        return enforced, enforcement
 
     def observe(self, report: ChunkReport) -> ChunkReport:
         """The monitoring half of `step`: every monitor family, p-values, soft-tier exceedances and the

@@ -1,6 +1,6 @@
 """Trust numbers of a (policy, condition) run, and the exact replay of its alarms.
 
-``trust_summary`` is what issue 12 asks the experiment to show, computed from the episode RECORDS
+``trust_summary`` is what the experiment shows of trust, computed from the episode RECORDS
 (``episodes.jsonl``, what the runner and the proxy said), per (policy, condition):
 
 * steps modified: executed steps whose action differs from the policy's raw action (enforcement or

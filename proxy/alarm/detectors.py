@@ -70,6 +70,7 @@ class GuardDetectors:
         self.llr = _llr_cusum(config.alpha, config.p1, config.target_arl0)
         k = config.paper_k
         self.paper = PaperCUSUM(k=config.alpha if k is None else k, h=config.paper_h)
+        self._arl0 = json_float(_llr_arl0(config.alpha, config.p1, config.target_arl0))  # of the llr built here
         self._state: dict[str, Any] | None = None
 
     def reset(self) -> None:
@@ -117,10 +118,8 @@ class GuardDetectors:
             per_kind["episode_cusum"] = {"statistic": json_float(e.statistic), "threshold": json_float(e.threshold),
                                          "n_alarms": int(e.n_alarms), "maximum": json_float(e.maximum)}
         sel = per_kind[self.kind]
-        cfg = self.config
         return {"kind": self.kind, "statistic": sel["statistic"], "threshold": sel["threshold"],
-                "n_alarms": sel["n_alarms"], "statistics": per_kind,
-                "arl0": json_float(_llr_arl0(cfg.alpha, cfg.p1, cfg.target_arl0)),
+                "n_alarms": sel["n_alarms"], "statistics": per_kind, "arl0": self._arl0,
                 "paper_cusum": paper["statistic"], "paper_alarms": paper["n_alarms"]}
 
 

@@ -151,10 +151,10 @@ def _new_accumulators() -> np.ndarray:
 
 def _finish(n: int, accumulators: np.ndarray) -> dict[str, float]:
     """Metric values from step count ``n`` and the additive accumulators (shared by offline and streaming)."""
-    a = accumulators.tolist()   # Python floats
-    rev, jerk_sum, jerk_sq, jerk_viol = a[Acc.rev], a[Acc.jerk_sum], a[Acc.jerk_sq], a[Acc.jerk_viol]
-    coh_min, coh_n, ser_sum, hf_sum, ser_n = a[Acc.coh_min], a[Acc.coh_n], a[Acc.ser_sum], a[Acc.hf_sum], a[Acc.ser_n]
-    tv, vel, stall, revf, revf_n = a[Acc.tv], a[Acc.vel], a[Acc.stall], a[Acc.revf], a[Acc.revf_n]
+    # One unpack, named as the ``Acc`` slots in their order (checked at import, below): per-member enum
+    # lookups cost a microsecond per chunk on the guard's hot path.
+    rev, jerk_sum, jerk_sq, jerk_viol, coh_min, coh_n, ser_sum, hf_sum, ser_n, tv, vel, stall, revf, revf_n = (
+        accumulators.tolist())
     n_jerk = max(n - 3, 0)
     n_delta = max(n - 1, 0)
     return {
@@ -174,6 +174,12 @@ def _finish(n: int, accumulators: np.ndarray) -> dict[str, float]:
         "jerk_rms": math.sqrt(jerk_sq / n_jerk) if n_jerk else 0.0,
         "episode_length": float(n),
     }
+
+
+# _finish's unpack must name the slots in Acc's order: its first locals after (n, accumulators) are that unpack.
+if _finish.__code__.co_varnames[2:2 + len(Acc)] != tuple(slot.name for slot in Acc):
+    raise ImportError(f"_finish unpacks {_finish.__code__.co_varnames[2:2 + len(Acc)]}, "
+                      f"Acc is {tuple(slot.name for slot in Acc)}: keep them in one order")
 
 
 def episode_metrics(actions: Any, config: MonitorConfig | None = None) -> dict[str, float]:

@@ -118,6 +118,9 @@ class MonitorFamily(ABC):
     #: The records (``RECORDS``) its metrics read beyond the executed stream; empty = ``executed`` only,
     #: whatever the chunking. Selection reports a family whose needs a body does not carry as unavailable.
     needs: ClassVar[frozenset[str]] = frozenset()
+    #: False for an instance with nothing to compute (a family that needs fitted params and has none): a
+    #: MonitorSet then never calls its ``update`` and reports its no-evidence ``values()`` as they are.
+    live: bool = True
 
     def __init__(self, config: MonitorConfig, dim: int, *, backend: str = "auto",
                  params: Mapping[str, Any] | None = None) -> None:
@@ -258,6 +261,7 @@ class MonitorSet:
             keys.update(dict.fromkeys(m.observation_keys()))
         #: the observation keys the members read, in order (what the proxy extracts from each request)
         self.observation_keys: tuple[str, ...] = tuple(keys)
+        self._live = tuple(m for m in self.members if m.live)
         self._values: dict[str, float] = {}
         self._n = 0
         self.reset()
@@ -266,7 +270,7 @@ class MonitorSet:
         for m in self.members:
             m.reset()
         self._n = 0
-        self._values = self._collect()
+        self._values = self._template = self._collect(self.members)  # idle members' values never change
 
     @property
     def n_steps(self) -> int:
@@ -276,19 +280,21 @@ class MonitorSet:
     def update(self, view: ChunkView) -> dict[str, float]:
         """Feed one chunk to every family; returns the current values of all their metrics (a dict the
         set never changes again: treat it as read-only)."""
-        for m in self.members:
+        live = self._live
+        for m in live:
             m.update(view)
         self._n += view.executed.shape[0]
-        values = self._values = self._collect()
+        values = dict(self._template)   # every metric in registry order; then the live members' new values
+        for m in live:
+            values.update(m.values())
+        self._values = values
         return values
 
     def values(self) -> dict[str, float]:
         return dict(self._values)
 
-    def _collect(self) -> dict[str, float]:
-        members = self.members
-        if len(members) == 1:
-            return dict(members[0].values())
+    @staticmethod
+    def _collect(members: Sequence[MonitorFamily]) -> dict[str, float]:
         out: dict[str, float] = {}
         for m in members:
             out.update(m.values())

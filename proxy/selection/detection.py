@@ -1,6 +1,6 @@
 """Failure detection scored as the literature scores it: calibrated alarms, in distribution and under shifts.
 
-Protocol (issue 25, part 4; ``shared/design/failure_prediction.md``): a policy's rollouts come in three sets of
+Protocol (``docs/design/failure_prediction.md`` and the literature it reads): a policy's rollouts come in three sets of
 :class:`~safecontract.proxy.alarm.policy_calibration.EpisodeTrace`, on seeds of their own:
 
 ``calibration``      in-distribution rollouts whose successes (or all of them, when successes are too few and
