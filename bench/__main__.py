@@ -1,7 +1,8 @@
 """`python -m safecontract.bench NAME [ARGS...]` (or `./dev bench NAME [ARGS...]`): run a benchmark.
 
 NAME: guard (the guard core), proxy (relay overhead), dashboard (Rerun sink on/off),
-pusht_expert, pusht_shifts (the expert in shifted worlds), aloha_expert, or all (guard + proxy +
+pusht_expert, pusht_shifts (the expert in shifted worlds), aloha_expert, failure_probe (the fitted
+monitor families on the shipped Diffusion, in and out of distribution), or all (guard + proxy +
 dashboard with their defaults).
 ARGS go to the benchmark (try `NAME --help`). Every benchmark prints a table of medians.
 """
@@ -11,7 +12,7 @@ from __future__ import annotations
 import importlib
 import sys
 
-SUITES = ("guard", "proxy", "dashboard", "pusht_expert", "pusht_shifts", "aloha_expert")
+SUITES = ("guard", "proxy", "dashboard", "pusht_expert", "pusht_shifts", "aloha_expert", "failure_probe")
 
 
 def main(argv: list[str]) -> int:

@@ -319,9 +319,12 @@ def test_offline_metrics_are_the_literal_reference_and_the_stream_agrees() -> No
     chunks = [100 + np.cumsum(rng.normal(size=(8, 2)), axis=0) for _ in range(12)]
     views = [ChunkView(c[:5], c, step_start=5 * i, chunk_index=i) for i, c in enumerate(chunks)]
     executed = np.vstack([c[:5] for c in chunks])
-    assert offline_metrics(views, cfg) == episode_metrics(executed, cfg)    # the reference itself, exactly
-    assert offline_metrics([], cfg, dim=2) == episode_metrics(np.empty((0, 2)), cfg)
-    streamed = MonitorSet(cfg, 2, backend="numpy")
+    stream = ["action_stream"]   # (the other built-in families read more than the executed stream)
+    assert offline_metrics(views, cfg, families=stream) == episode_metrics(executed, cfg)   # the reference, exactly
+    assert offline_metrics([], cfg, dim=2, families=stream) == episode_metrics(np.empty((0, 2)), cfg)
+    every = offline_metrics(views, cfg)
+    assert {k: every[k] for k in ALL_METRICS} == episode_metrics(executed, cfg)
+    streamed = MonitorSet(cfg, 2, backend="numpy", families=stream)
     for v in views:
         values = streamed.update(v)
     _assert_same(episode_metrics(executed, cfg), values)

@@ -176,8 +176,12 @@ def _selection_body(rng: np.random.Generator, *, records: bool) -> dict:
 def test_selection_ranks_a_new_family_from_chunk_records(tail_family) -> None:
     body = _selection_body(np.random.default_rng(1), records=True)
     res = select_monitors(body)
-    assert res["ranking"][0] == "tail_disagreement"
-    assert res["monitors"]["tail_disagreement"]["auroc"] == 1.0
+    # Only monitors of the chunk overlap separate the classes (the executed steps are drawn alike): the new
+    # family and the built-in chunk_consistency share the top, every other monitor ranks below them.
+    perfect = [m for m in res["ranking"] if res["monitors"][m]["auroc"] == 1.0]
+    assert res["ranking"][:len(perfect)] == perfect
+    assert "tail_disagreement" in perfect
+    assert set(perfect) <= {"tail_disagreement", *FAMILIES["chunk_consistency"].metrics}
     assert "tail_disagreement" in res["recommended"]["primary"]
     assert set(ALL_METRICS) - {"episode_length"} <= set(res["monitors"])  # the executed stream is in the record
     assert not set(res["excluded"]) & {"tail_disagreement", *ALL_METRICS}

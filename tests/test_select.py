@@ -11,6 +11,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from safecontract.proxy.monitors.base import FAMILIES, families
 from safecontract.proxy.selection.ranking import format_ranking_table, select_monitors
 
 DATA = Path(__file__).resolve().parents[1] / "data" / "paper_table1"
@@ -232,7 +233,19 @@ def test_chunk_records_give_the_executed_stream_the_same_metrics(tails: bool) ->
                "config": {"task": "pusht"}, "bootstrap": {"resamples": 200, "seed": 0}}
     chunked = copy.deepcopy(actions)
     chunked["episodes"] = [_as_chunks(ep, 8, tails) for ep in actions["episodes"]]
-    assert select_monitors(chunked) == select_monitors(actions)   # the tails never reach the executed stream
+    by_actions, by_chunks = select_monitors(actions), select_monitors(chunked)
+    families()   # (the registry loads the built-in families on first use)
+    # the tails never reach the executed stream: its metrics, their statistics and their order are the same;
+    # the chunk records add only the families that read chunks (with tails: chunk consistency)
+    def own(entry: dict) -> dict:   # Holm's adjusted p-value depends on how many monitors are tested
+        return {k: v for k, v in entry.items() if k != "p_holm"}
+
+    assert {m: own(by_chunks["monitors"][m]) for m in by_actions["monitors"]} == {
+        m: own(e) for m, e in by_actions["monitors"].items()}
+    assert all(by_chunks["monitors"][m]["p_holm"] >= e["p_holm"] for m, e in by_actions["monitors"].items())
+    assert [m for m in by_chunks["ranking"] if m in by_actions["monitors"]] == by_actions["ranking"]
+    added = set(by_chunks["monitors"]) - set(by_actions["monitors"])
+    assert added == (set(FAMILIES["chunk_consistency"].metrics) if tails else set())
 
 
 def _chunk_body() -> dict:
