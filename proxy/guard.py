@@ -159,11 +159,15 @@ class SafetyGuard:
         """Validate, enforce and monitor one chunk. chunk: (H, D) numeric, env units.
 
         `enforce_chunk` followed by `observe`: the report carries this chunk's monitors, p-values and
-        alarm (an alarm it reports is not reported again). Raises NoSafeActionError as `enforce_chunk` does.
+        alarm (also an earlier chunk's alarm no report carried yet; an alarm it reports is not reported again).
+        Raises NoSafeActionError as `enforce_chunk` does.
         """
         enforced, enforcement = self._enforce(chunk, current_state, received_at, observation)
-        self._alarms_unreported = 0  # the report below is this chunk's, observed: nothing earlier is pending
         monitoring = self._observe(enforcement)
+        if self._alarms_unreported > monitoring.alarm:
+            # an earlier chunk whose observe() was skipped alarmed when _enforce caught it up: say so now
+            monitoring = monitoring._replace(alarm=True)
+            self._last_observed = (enforcement, monitoring)
         self._alarms_unreported = 0  # delivered in this very report
         return enforced, ChunkReport(enforcement, monitoring)
 
@@ -307,6 +311,7 @@ class SafetyGuard:
         self._unobserved = None
         raw = enforcement.raw
         if raw is None:  # NaN, a wrong shape or dtype: nothing the policy asked for can be monitored
+            self._prev_raw, self._prev_executed = None, 0  # the next chunk has no usable predecessor to compare
             monitoring = MonitoringReport(enforcement.chunk, self._monitoring.monitors, [], self._detectors.state(),
                                           False, {}, (time.perf_counter() - t0) * 1e6)
         else:
@@ -359,6 +364,7 @@ class SafetyGuard:
         step_start = self._step
         self._step += k
         self._n_holds += 1
+        self._prev_raw, self._prev_executed = None, 0  # held steps ran between: the last plan no longer lines up
         enforcement = EnforcementReport(
             self._chunk_index, step_start, h, k, self.mode, self._contract_name, True, reason, h, float("nan"),
             ViolationTable.empty(), {}, 0, (time.perf_counter() - t0) * 1e6, fault)

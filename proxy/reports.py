@@ -87,7 +87,8 @@ class MonitoringReport(NamedTuple):
     """Monitors, p-values, soft-tier counts and the alarm after observing one chunk (``SafetyGuard.observe``).
 
     ``alarm``: an alarm fired while observing that chunk (in a report ``enforce_chunk`` returns: an alarm
-    fired on an earlier chunk that no report returned by ``enforce_chunk`` / ``hold`` has carried yet).
+    fired on an earlier chunk that no report returned by ``enforce_chunk`` / ``hold`` has carried yet; in a
+    report ``step`` returns: either, so an alarm of a chunk whose ``observe`` was skipped is never lost).
     """
 
     observed_through_chunk: int     # monitors / detector / p-values reflect chunks up to this one (-1: none)

@@ -172,7 +172,9 @@ def test_length_only_alarm_is_calibrated_and_separates_only_by_length() -> None:
     shifted = [_tr(False, int(t), [0.0]) for t in same]
     out = score_detection(calibration, test, {"cog=0,45": shifted}, pairs=())
     lo = out["in_distribution"]["length_only"]
-    assert lo["fpr_calibration"] == pytest.approx(0.1, abs=1e-6)
+    # the monitors' own budget on their 40 basis episodes: at most n − k exceed the k-th maximum
+    assert out["calibration"]["rank"] == 37
+    assert lo["fpr_calibration"] == pytest.approx((40 - 37) / 40, abs=1e-6)
     assert out["shifts"]["cog=0,45"]["length_only_balanced_accuracy"] == pytest.approx(0.5, abs=1e-12)
     # ... and ~0.5 on another draw of the same lengths.
     other = [_tr(False, int(t), [0.0]) for t in rng.integers(60, 300, size=200)]
@@ -183,11 +185,12 @@ def test_length_only_alarm_is_calibrated_and_separates_only_by_length() -> None:
     test = [_tr(True, 100, [0.0]) for _ in range(10)]
     out = score_detection(short, test, {"block_scale=1.4": [_tr(False, 300, [0.0]) for _ in range(10)]}, pairs=())
     h = out["in_distribution"]["length_only"]["hazard"]
-    assert (1 - h) ** 100 == pytest.approx(0.9)
-    expected = 0.5 * ((1 - 0.9**3) + 0.9)  # TPR 1 − (1 − h)^300 = 1 − 0.9³; 1 − FPR = 0.9
+    assert out["calibration"]["rank"] == 19                    # n = 20 at beta 0.1: budget (20 − 19) / 20
+    assert (1 - h) ** 100 == pytest.approx(0.95)
+    expected = 0.5 * ((1 - 0.95**3) + 0.95)  # TPR 1 − (1 − h)^300 = 1 − 0.95³; 1 − FPR = 0.95
     w = out["shifts"]["block_scale=1.4"]
-    assert w["length_only_balanced_accuracy"] == pytest.approx(expected) and expected > 0.58
-    assert w["length_only"]["fpr_id"] == pytest.approx(0.1)
+    assert w["length_only_balanced_accuracy"] == pytest.approx(expected) and expected > 0.54
+    assert w["length_only"]["fpr_id"] == pytest.approx(0.05)
 
 
 def test_too_few_successes_fall_back_to_all_in_distribution_rollouts() -> None:
@@ -198,8 +201,8 @@ def test_too_few_successes_fall_back_to_all_in_distribution_rollouts() -> None:
     assert any("all 30 in-distribution rollouts" in w for w in out["warnings"])
     assert out["calibration"]["thresholds"]["a"] == 122.0  # rank 28 of 1..5, 100..124
     assert out["in_distribution"]["monitors"]["a"]["tpr_id"] == 1.0
-    # The length-only alarm rests on the same 30 episodes.
-    assert out["in_distribution"]["length_only"]["fpr_calibration"] == pytest.approx(0.1, abs=1e-6)
+    # The length-only alarm rests on the same 30 episodes, with the thresholds' budget (30 − 28) / 30.
+    assert out["in_distribution"]["length_only"]["fpr_calibration"] == pytest.approx(2 / 30, abs=1e-6)
     # Without the fallback the alarm cannot fire, and says so.
     strict = score_detection(calibration, test, {}, pairs=(), fallback="none")
     assert strict["calibrated_on"] == "successes" and strict["calibration"]["thresholds"]["a"] is None

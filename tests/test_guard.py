@@ -323,3 +323,24 @@ def test_report_dicts_are_json_builtins_whatever_the_values() -> None:
         assert d["violations"][1]["magnitude"] is None and d["violations"][0]["magnitude"] == 0.5
     d = report({"a": float("nan"), "b": 1e308}, [1e308, 1e308], 0.1).to_dict()
     assert d["monitors"] == {"a": None, "b": 1e308} and d["p_values"] == [1e308, 1e308]
+
+
+def test_step_reports_the_alarm_of_a_chunk_whose_observe_was_skipped():
+    # A caller that mixes enforce_chunk (observe skipped) and step: the skipped chunk is observed when the next
+    # call comes, and an alarm it raises must reach the caller in step's report, not vanish.
+    rng = np.random.default_rng(0)
+    demos = [np.cumsum(rng.normal(0, 0.05, (80, 3)), axis=0) for _ in range(30)]
+
+    def run(skip_every_other: bool) -> tuple[int, int]:
+        guard = SafetyGuard.from_demos(demos, mode="monitor", executed_steps=4)
+        walk, x, reported = np.random.default_rng(5), np.zeros(3), 0
+        for c in range(60):
+            chunk = x + np.cumsum(walk.normal(0, 0.05 if c < 10 else 0.6, (8, 3)), axis=0)
+            enforced, report = guard.enforce_chunk(chunk) if skip_every_other and c % 2 == 0 else guard.step(chunk)
+            reported += int(report.monitoring.alarm)
+            x = enforced[3]
+        return guard.summary()["alarms"], reported
+
+    raised, reported = run(skip_every_other=True)
+    assert raised >= 4 and reported == raised
+    assert run(skip_every_other=False) == (raised, raised)

@@ -273,3 +273,51 @@ def test_needs() -> None:
     have = families_for(("chunks", "tail"))
     assert "chunk_consistency" in have and "observation_novelty" not in have and "dynamics_consistency" not in have
     assert "dynamics_consistency" in families_for(("chunks", "observation"))
+
+
+def test_a_hold_or_an_invalid_chunk_breaks_the_chunk_chain() -> None:
+    # A self-consistent plan (x = t) never disagrees with itself; held steps or a NaN chunk between two chunks
+    # shift what the next chunk plans against the last valid one: it must not be compared with it.
+    plan = np.stack([np.arange(100.0), np.zeros(100)], axis=1)
+    for interruption in (None, "hold", "nan"):
+        guard = SafetyGuard(None, "monitor", executed_steps=2, monitor_families=["chunk_consistency"])
+        t = 0
+        for c in range(5):
+            if c == 2 and interruption == "hold":
+                guard.hold()
+                t += 2
+            elif c == 2 and interruption == "nan":
+                bad = plan[t:t + 4].copy()
+                bad[0, 0] = np.nan
+                guard.step(bad)
+                t += 2
+            _, report = guard.step(plan[t:t + 4].copy())
+            t += 2
+        assert report.monitors["chunk_consistency_max"] == 0.0, interruption
+        assert report.monitors["chunk_consistency_mean"] == 0.0, interruption
+
+
+def test_stagnation_windows_never_span_a_missing_observation() -> None:
+    # fit pairs chunk c with c + P by index and skips pairs with a gap; streaming must count the same way
+    params = ObservationNovelty.fit([_obs_episode(list(np.arange(40.0)))], CFG, observation_keys=["s"])
+    values = []
+    for xs in ([i * 0.5 for i in range(24)], [None if i % 4 == 3 else i * 0.5 for i in range(24)]):
+        fam = ObservationNovelty(CFG, 1, params=params)
+        for x in xs:
+            fam.update(ChunkView(np.zeros((1, 1)), np.zeros((2, 1)),
+                                 observation=None if x is None else {"s": np.array([x])}))
+        values.append(fam.values()["observation_stagnation"])
+    assert values[0] == pytest.approx(0.5) and values[1] == pytest.approx(0.5)
+
+
+def test_monitor_traces_carry_the_observation_and_the_params() -> None:
+    from safecontract.proxy.alarm.policy_calibration import monitor_traces
+
+    ref = _episodes(40, 10)
+    params = {cls.name: p for cls in families(NAMES)
+              if (p := cls.fit(ref, CFG, observation_keys=["pos"])) is not None}
+    ep = [v._replace(previous_raw=None, previous_executed=0) for v in _linear_world(0.9, 41, 1, chunks=9, k=3)[0]]
+    trace = monitor_traces(ep, CFG, families=NAMES, success=False, params=params)
+    last = {m: float(v[-1]) for m, v in trace.values.items()}
+    assert last == offline_metrics(ep, CFG, families=NAMES, params=params)
+    assert last["dynamics_residual"] > 0 and last["observation_novelty"] > 0

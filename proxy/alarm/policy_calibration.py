@@ -172,20 +172,21 @@ class EpisodeTrace:
 
 def monitor_traces(chunks: Sequence[ChunkView], config: MonitorConfig | None = None, dim: int | None = None,
                    families: Sequence[str] | None = None, *, success: bool, length: int | None = None,
-                   backend: str = "numpy") -> EpisodeTrace:
+                   backend: str = "numpy", params: Mapping[str, Mapping[str, Any]] | None = None) -> EpisodeTrace:
     """Stream one episode's ChunkViews through a fresh ``MonitorSet`` and record every metric after each chunk.
 
     chunks: the episode's views in order (``previous_raw`` / ``previous_executed`` filled in from the order
     where a view has none, as ``offline_metrics`` does). success: its outcome. length: its executed steps
     (default: the last chunk's ``step_start`` + its executed steps). A value is known at its chunk's
     ``step_start``; a record that never filled ``step_start`` in (every view 0) is counted from the executed
-    steps instead. The last values equal ``offline_metrics(chunks, config, dim=dim, families=families)``.
+    steps instead. params: the fitted families' parameters by name (``contract.metadata["monitor_params"]``).
+    The last values equal ``offline_metrics(chunks, config, dim=dim, families=families, params=params)``.
     """
     if dim is None:
         if not chunks:
             raise ValueError("monitor_traces of an empty episode needs dim")
         dim = int(chunks[0].raw.shape[1])
-    monitors = MonitorSet(config or MonitorConfig(), dim, backend=backend, families=families)
+    monitors = MonitorSet(config or MonitorConfig(), dim, backend=backend, families=families, params=params)
     names = tuple(monitors.values())
     rows: list[list[float]] = []
     starts: list[int] = []
@@ -193,8 +194,7 @@ def monitor_traces(chunks: Sequence[ChunkView], config: MonitorConfig | None = N
     prev: ChunkView | None = None
     for view in chunks:
         if prev is not None and view.previous_raw is None:
-            view = ChunkView(view.executed, view.raw, prev.raw, prev.executed.shape[0], view.state, view.step_start,
-                             view.chunk_index, view.received_at)
+            view = view._replace(previous_raw=prev.raw, previous_executed=prev.executed.shape[0])
         vals = monitors.update(view)
         rows.append([float(vals[n]) for n in names])
         starts.append(int(view.step_start))

@@ -166,7 +166,7 @@ class MonitorFamily(ABC):
         return dict(family.values())
 
 
-#: name -> family class, in registration order.
+#: name -> family class: the built-in ones by module name, then plugins in registration order.
 FAMILIES: dict[str, type[MonitorFamily]] = {}
 _builtins_loaded = False
 
@@ -205,9 +205,16 @@ def unregister(name: str) -> type[MonitorFamily]:
 def _load_builtins() -> None:
     global _builtins_loaded
     if not _builtins_loaded:
-        for info in pkgutil.iter_modules(importlib.import_module(_PACKAGE).__path__):  # (sorted by name)
+        for info in pkgutil.iter_modules(importlib.import_module(_PACKAGE).__path__):
             if not info.name.endswith("_numba"):   # compiled kernels import numba; jit.py loads them
                 importlib.import_module(f"{_PACKAGE}.{info.name}")
+        # Built-in families first, by module name, whichever module was imported first; then the plugins in
+        # registration order (a stable sort): reports list metrics in the same order in every process.
+        own = f"{_PACKAGE}."
+        ordered = sorted(FAMILIES.values(),
+                         key=lambda c: (0, c.__module__) if c.__module__.startswith(own) else (1, ""))
+        FAMILIES.clear()
+        FAMILIES.update((c.name, c) for c in ordered)
         _builtins_loaded = True
 
 

@@ -1,10 +1,12 @@
 """Dynamics consistency: the residual of how the world answers the policy, between two chunk requests.
 
-What the proxy sees per transition: the observation o_t at a chunk's request, the K actions the robot executed
-of that chunk, a_t..a_{t+K−1} (``view.previous_raw[:view.previous_executed]`` seen from the next chunk), and the
-next chunk's observation o_{t+K}. ``fit`` builds, from the policy's own in-distribution rollouts, a k-NN
-regression of the displacement y = o_{t+K} − o_t from the feature u = [standardised o_t, standardised actions
-flattened (K·D, each of the K·D columns with its reference mean / std)]; K is the reference's executed count
+What the proxy sees per transition: the observation o_t at a chunk's request, the K actions the policy asked
+the robot to execute of that chunk, a_t..a_{t+K−1} (``view.previous_raw[:view.previous_executed]`` seen from the
+next chunk: the raw actions, which the robot executed as they are in ``monitor`` mode; an enforcing mode may
+have changed some), and the next chunk's observation o_{t+K}. ``fit`` builds, from the policy's own
+in-distribution rollouts, a k-NN regression of the displacement y = o_{t+K} − o_t from the feature
+u = [standardised o_t, standardised actions flattened (K·D, each of the K·D columns with its reference mean /
+std)]; K is the reference's executed count
 (its most common one); a transition with another K (an episode's truncated last chunk) is skipped.
 Actions are taken relative to the robot's state at the chunk's request (``a_j − view.state``, ``"relative"``
 in the params) when every reference chunk carries a (D,) state: an action is a target position, and how far

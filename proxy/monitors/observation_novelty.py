@@ -184,13 +184,14 @@ class ObservationNovelty(MonitorFamily):
         if self._fitted:
             self._recent: deque[float] = deque(maxlen=self._window)
             self._stag_recent: deque[float] = deque(maxlen=self._window)
-            self._past: deque[np.ndarray] = deque(maxlen=self._pwin + 1)
+            self._past: deque[np.ndarray | None] = deque(maxlen=self._pwin + 1)
 
     def update(self, view: ChunkView) -> None:
         if not self._fitted:
             return
         x = observation_vector(view.observation, self._keys, self._dims)
         if x is None:
+            self._past.append(None)   # a gap: no movement window may span it (as ``fit`` skips such pairs)
             return
         z = (x - self._mean) / self._std
         score, _ = knn_mean_distance(self._ref, z, self._k)
@@ -199,7 +200,8 @@ class ObservationNovelty(MonitorFamily):
         self._recent.append(score)
         self._best = max(self._best, _window_mean(self._recent))
         self._past.append(z)
-        if self._move is not None and self._move > 0 and len(self._past) == self._pwin + 1:
+        if (self._move is not None and self._move > 0 and len(self._past) == self._pwin + 1
+                and self._past[0] is not None):
             moved = float(np.linalg.norm(self._past[-1] - self._past[0]))
             self._stag_recent.append(min(1.0, max(0.0, 1.0 - moved / self._move)))
             self._stag_best = max(self._stag_best, _window_mean(self._stag_recent))

@@ -27,8 +27,9 @@ Per entry and world:
   running maxima mapped through the calibration maxima's empirical CDF (mid-ranks): the ordering its alarm uses;
 - the length-only alarm, the check that a score is not "failures last longer": it fires at a constant per-step
   hazard h, P(it fires in an episode of T steps) = 1 − (1 − h)^T, with h set by bisection so that its mean over
-  the calibration episodes the thresholds rest on equals β. Its TPR, FPR and balanced accuracy are reported as
-  expected values (no random draw).
+  the calibration episodes the thresholds rest on equals (n − k) / n, the share of those n episodes a monitor's
+  threshold (their k-th smallest maximum) lets alarm: the same false-alarm budget (0 when k = n). Its TPR, FPR
+  and balanced accuracy are reported as expected values (no random draw).
 
 :func:`score_detection` returns the JSON-safe dict of ``results.json`` ``policies[NAME].detection``;
 :func:`detection_markdown` renders it for ``table.md``. Guard core: numpy + scipy, no I/O.
@@ -264,7 +265,11 @@ def score_detection(calibration: Sequence[EpisodeTrace], test: Sequence[EpisodeT
     entries = _Entries(cal, basis, names, _resolve_pairs(names, pairs, tuple(combine)), steps_arr)
     expert = dict(expert_success or {})
 
-    hazard = length_only_hazard([t.length for t in basis], cal.beta) if basis else None
+    # The same false-alarm budget the monitors' thresholds spend on their basis episodes: at most n − k of the
+    # n exceed the k-th largest maximum, so (n − k) / n (not β, which the monitors' finite-n rank never reaches).
+    basis_rate = (cal.n_episodes - cal.rank) / cal.n_episodes if cal.finite and cal.n_episodes else 0.0
+    hazard = (length_only_hazard([t.length for t in basis], basis_rate) if basis and basis_rate > 0
+              else 0.0 if basis else None)
     id_succ, id_len = _split(test)
     id_fail = ~id_succ
     id_alarms, id_scores = entries.world(test)
