@@ -88,6 +88,29 @@ def post_outcome(api_base: str, session_id: str, outcome: dict[str, Any], timeou
 # ---------------------------------------------------------------------------------------------
 # One episode
 # ---------------------------------------------------------------------------------------------
+#: npz key prefix of a recorded observation value: ``obs_observation.state`` (T, S) = the value of
+#: ``observation.state`` the robot held before executing step t (at a chunk start: what the policy saw).
+OBSERVATION_PREFIX = "obs_"
+#: Observation values up to this many elements are recorded (state vectors; camera frames are not).
+MAX_RECORDED_OBSERVATION_SIZE = 256
+
+
+def _record_observation(observed: dict[str, list[np.ndarray]], obs: dict[str, Any], t: int) -> None:
+    """Append step ``t``'s small real-valued observation arrays (float64) to ``observed`` (key -> list). A key
+    that a step lacks, or whose shape changes, stops being recorded (it would not line up with the steps)."""
+    for key, value in obs.items():
+        if (not isinstance(value, np.ndarray) or value.size > MAX_RECORDED_OBSERVATION_SIZE
+                or value.dtype.kind not in "fiu"):
+            continue
+        vals = observed.get(key)
+        if vals is None:
+            if t == 0:
+                observed[key] = [np.asarray(value, dtype=np.float64).copy()]
+            continue
+        if len(vals) == t and value.shape == vals[0].shape:
+            vals.append(np.asarray(value, dtype=np.float64).copy())
+
+
 @dataclass
 class SafetyTally:
     """Counts over the chunk reports (``response["safety"]``) of one episode.
@@ -184,6 +207,7 @@ def run_episode(task: SimTask, url: str, index: int, seed: int, *, exec_steps: i
     coverage: list[float] = []
     chunk_start: list[bool] = []
     step_fields: dict[str, list[np.ndarray]] = {}
+    observed: dict[str, list[np.ndarray]] = {}   # the small numeric observation values before each step
     tally = SafetyTally()
     saw_safety = False
     session_id: str | None = None
@@ -221,6 +245,7 @@ def run_episode(task: SimTask, url: str, index: int, seed: int, *, exec_steps: i
                 frame = camera_frame(task)
                 if frame is not None and frame[0] not in obs:
                     obs = {**obs, frame[0]: frame[1]}
+            _record_observation(observed, obs, t)
             result = broker.infer(obs)
             action = np.asarray(result["actions"], dtype=np.float64).reshape(-1)
             if action.shape != (task.action_dim,):
@@ -302,6 +327,9 @@ def run_episode(task: SimTask, url: str, index: int, seed: int, *, exec_steps: i
                 arrays_out[f"safety_{name}"] = np.stack(vals)
             except ValueError:
                 continue
+    for key, vals in observed.items():
+        if len(vals) == n:   # a key every step carried (the state vectors; never the camera frames)
+            arrays_out[f"{OBSERVATION_PREFIX}{key}"] = np.stack(vals)
     rel = f"{EPISODE_DIR}/{index:05d}.npz"
     (out_dir / EPISODE_DIR).mkdir(parents=True, exist_ok=True)
     tmp = out_dir / f"{rel}.tmp.npz"

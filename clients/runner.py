@@ -13,8 +13,10 @@ Run folder ``DIR``:
   have a record without ``error`` (resume) and re-runs the errored ones;
 * ``DIR/episodes/{index:05d}.npz``: ``executed_actions`` (T, D) (what was sent to the env),
   ``raw_actions`` (T, D) (the proxy's pre-enforcement actions when its ``safety`` report carries
-  them, else the executed ones), ``coverage`` (T,) for PushT, ``chunk_start`` (T,) bool, and one
-  ``safety_<name>`` (T, ...) array per per-step array field of the safety report.
+  them, else the executed ones), ``coverage`` (T,) for PushT, ``chunk_start`` (T,) bool, one
+  ``safety_<name>`` (T, ...) array per per-step array field of the safety report, and one
+  ``obs_<key>`` (T, ...) float64 array per small numeric observation value (state vectors, not camera
+  frames): its value before step t (at a chunk start, what the policy was sent).
 
 Episode ``i`` uses seed ``seed + i``. A dropped connection or server error ends the episode as a
 failure with an ``error`` field; the run goes on with the next episode.

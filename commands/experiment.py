@@ -84,6 +84,16 @@ def register(sub: argparse._SubParsersAction) -> None:
                                    "each policy's and the expert's success there, and whether the shift is "
                                    "benign (does not lower the policy's success). Needs the expert: not with "
                                    "--no-nominal unless it is a --policy."))
+    p.add_argument("--detection", action="store_true",
+                   help="the failure-detection study: per policy, N (--calibration-episodes) more rollouts in "
+                        "distribution on seeds of their own (S+2,000,000+i, into DIR/<policy>/calibration), "
+                        "thresholds for every monitor from them (a conformal quantile of their per-episode maxima "
+                        "at --beta; on the successes, or all of them when successes are too few, as said), the "
+                        "fitted monitor families (observation novelty, dynamics consistency) cross-fitted on them; "
+                        "then TPR / FPR, balanced accuracy, median lead and AUROC at steps 50/100/150/200 on the "
+                        "'none' runs and every --shift world (results.json policies[NAME].detection, table.md)")
+    p.add_argument("--calibration-episodes", type=int, default=None, metavar="M",
+                   help="calibration rollouts per policy for --detection (default: --episodes)")
     p.add_argument("--no-rerun", action="store_true",
                    help="do not record the proxies' Rerun view (default: DIR/recordings/<condition>-group<n>.rrd)")
     p.set_defaults(func=run)
@@ -110,7 +120,8 @@ def run(args: argparse.Namespace) -> int:
                            task_kwargs=task_kwargs, resamples=args.resamples, layout=args.layout,
                            alpha=args.alpha, beta=args.beta, nominal=not args.no_nominal,
                            per_condition_selection=args.per_condition_selection, progress=not args.no_progress,
-                           rerun=not args.no_rerun, shifts=shifts)
+                           rerun=not args.no_rerun, shifts=shifts, detection=args.detection,
+                           calibration_episodes=args.calibration_episodes)
     try:
         results = run_experiment(cfg)
     except (ExperimentError, StackError) as exc:

@@ -143,6 +143,30 @@ def _shift_section(results: dict[str, Any]) -> list[str]:
                         "Failures alarmed"], rows)
 
 
+def _detection_section(results: dict[str, Any]) -> list[str]:
+    """``--detection``: per policy, the detection tables (``selection/detection.py``'s markdown)."""
+    from safecontract.proxy.selection.detection import detection_markdown
+
+    pols = results["policies"]
+    dets = [(p["label"], p["detection"]) for p in pols.values() if "detection" in p]
+    if not dets:
+        return []
+    exp = results["experiment"]
+    lines = ["", "## Failure detection: thresholds from each policy's own rollouts", "",
+             (f"Calibration rollouts in distribution on seeds {exp['calibration_seeds'][0]}–"
+              f"{exp['calibration_seeds'][1]}; test rollouts in distribution and in every shifted world on seeds "
+              f"{exp['seeds'][0]}–{exp['seeds'][1]} (condition `none`). Balanced accuracy = mean of TPR on the "
+              "shifted world's failures and 1 − FPR on in-distribution successes; the length-only alarm fires at "
+              "a constant per-step rate with the monitors' false-alarm budget. Fitted families cross-fitted over "
+              "the calibration rollouts (lab/experiment/detection.py)."), ""]
+    for label, det in dets:
+        if "error" in det:
+            lines += [f"### {label}: failure detection", "", f"n/a: {det['error']}", ""]
+            continue
+        lines += [detection_markdown(det, policy=label), ""]
+    return lines
+
+
 def render_table(results: dict[str, Any]) -> str:
     """The Markdown report of results.json."""
     exp = results["experiment"]
@@ -192,6 +216,7 @@ def render_table(results: dict[str, Any]) -> str:
 
     lines += [""] + _trust_section(results)
     lines += _shift_section(results)
+    lines += _detection_section(results)
     lines += ["", "## Success and safety per policy and condition", "",
               ("Success with Wilson 95% CI; Fisher's exact two-sided p against `none` (same seeds, independent "
                "samples); violations are the proxy's counts of the raw actions against the contract (under "

@@ -80,6 +80,8 @@ SLOW_TESTS: frozenset[tuple[str, str]] = frozenset(
         ("test_demo.py", "test_heat_map_has_a_row_per_source"),  # ~2 s: imports matplotlib
         ("test_dashboard.py", "test_unreachable_viewer_never_blocks"),  # 12 s: waits out connect timeouts
         ("test_dashboard.py", "test_slow_viewer_never_slows_publishing"),  # 1-3 s per isolation mode
+        ("test_experiment_detection.py", "test_experiment_detection_end_to_end"),  # a real stack, ~60 s
+        ("test_experiment_detection.py", "test_detection_scores_a_world_that_answers_differently"),  # ~2-4 s
         ("test_stats.py", "test_bootstrap_ci_seeded_and_consistent_with_a_loop"),  # 2.4 s: a Python-loop reference
         # Seconds below: -m "not slow" runs at load average 6-8 (about 2.5x a quiet machine's times).
         # The users of the recording fixture: it records a run through the sink, in a child process (9 s)

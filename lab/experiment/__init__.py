@@ -26,6 +26,7 @@ Folder ``DIR``::
     stack/                   proxy.db (contracts, audit), logs/ of every service
     <policy>/<condition>/    a runner run folder (episodes.jsonl, episodes/NNNNN.npz, run.json)
     <policy>/shift-KIND=VALUE/  the same in a shifted world (``--shift``, through the ``none`` proxy)
+    <policy>/calibration/    ``--detection``: rollouts in distribution on seeds S+2,000,000+i (through ``none``)
     results.json, table.md, fig_auroc.png, fig_auroc_heatmap.png (policy x monitor), fig_violations.png
 
 Shifted worlds (``cfg.shifts``, PushT only, ``clients/shifts.py``): every policy, the task's expert included,
@@ -33,8 +34,13 @@ also runs the same seeds in each world; ``analysis.shift_results`` gives per wor
 against its own in distribution (condition ``none``), the expert's success there (the world's difficulty),
 and whether the world is benign for it (success not lowered).
 
+Detection (``--detection``, ``detection.py``): per policy, every monitor's threshold from its own calibration
+rollouts (a conformal quantile of their per-episode maxima at β), the fitted families cross-fitted on them,
+then TPR / FPR, balanced accuracy, lead and AUROC at fixed steps on the ``none`` runs and each shifted world
+(``results.json`` ``policies[NAME].detection``, a table.md section).
+
 Modules: ``config`` (what to run, the folder's config file), ``calibration`` (demos, contract),
-``runs`` (stacks and runner calls), ``analysis`` and ``alarms`` (numbers from the run folders);
+``runs`` (stacks and runner calls), ``analysis``, ``alarms`` and ``detection`` (numbers from the run folders);
 ``lab/report.py`` renders them.
 
 Resume: rerunning the same command resumes every run folder (the runner skips finished episodes); the

@@ -200,9 +200,18 @@ def analyze_experiment(out: Path, cfg: ExperimentConfig, folders: dict[str, str]
                 for cond in cfg.conditions if cond != "none"}
         policies[spec] = entry
     shifts = shift_results(out, cfg, folders, config, policies)
+    if cfg.detection:
+        from safecontract.lab.experiment.detection import detection_results
+
+        expert_success = {w: (row.get("expert") or {}).get("success_rate") for w, row in shifts.items()}
+        for spec in cfg.policies:
+            policies[spec]["detection"] = detection_results(out, cfg, spec, folders[spec], contract, config,
+                                                            expert_success)
     # Rounded (6 d.p.) and with non-finite values as None: strict JSON, stable across platforms.
     return round_tree({
         "experiment": {**cfg.identity(), "seeds": [cfg.seed, cfg.seed + cfg.episodes - 1],
+                       "calibration_seeds": ([cfg.calibration_seed, cfg.calibration_seed + cfg.n_calibration - 1]
+                                             if cfg.detection else None),
                        "demo_seed": cfg.seed + DEMO_SEED_OFFSET, "n_demos": len(demos),
                        "contract": {"name": contract.get("name"), "lower": contract.get("lower"),
                                     "upper": contract.get("upper"), "max_delta": contract.get("max_delta"),

@@ -34,9 +34,15 @@ DEMO_SEED_OFFSET = 1_000_000
 DEFAULT_PREFIXES: tuple[int, ...] = (25, 50, 100)
 #: Config keys that decide the results: they must match when an existing folder is resumed.
 IDENTITY_KEYS = ("task", "policies", "episodes", "seed", "conditions", "demos", "exec_steps", "task_kwargs",
-                 "resamples", "alpha", "beta", "prefixes", "shifts")
+                 "resamples", "alpha", "beta", "prefixes", "shifts", "detection", "calibration_episodes")
 #: What an identity key reads as in a folder written before the key existed.
-IDENTITY_DEFAULTS: dict[str, Any] = {"shifts": []}
+IDENTITY_DEFAULTS: dict[str, Any] = {"shifts": [], "detection": False, "calibration_episodes": None}
+#: Seeds of the detection study's calibration rollouts start here (+ S): disjoint from the demos' and from the
+#: test seeds S .. S+N-1 that every world shares (a shifted episode that starts like a calibration episode would
+#: hide its shift for its first steps).
+CALIBRATION_SEED_OFFSET = 2_000_000
+#: The run folder (under each policy's) of the detection study's calibration rollouts.
+CALIBRATION_CELL = "calibration"
 #: The condition (proxy) every shifted world runs through: monitor mode, so the world's own failures and
 #: the alarms on them are measured without enforcement changing the outcome.
 SHIFT_CONDITION = "none"
@@ -75,6 +81,22 @@ class ExperimentConfig:
     # Shifted worlds (clients/shifts.py canonical texts, e.g. "block_scale=1.4"): each runs every policy
     # through the SHIFT_CONDITION proxy, beside the in-distribution conditions. PushT only.
     shifts: list[str] = field(default_factory=list)
+    # The detection study (lab/experiment/detection.py): calibration rollouts in distribution on seeds of their
+    # own (S + CALIBRATION_SEED_OFFSET + i, i < calibration_episodes or episodes), the none runs and every shifted
+    # world as the test rollouts.
+    detection: bool = False
+    calibration_episodes: int | None = None
+
+    @property
+    def n_calibration(self) -> int:
+        """Calibration rollouts per policy of the detection study (0 without it)."""
+        if not self.detection:
+            return 0
+        return self.episodes if self.calibration_episodes is None else self.calibration_episodes
+
+    @property
+    def calibration_seed(self) -> int:
+        return self.seed + CALIBRATION_SEED_OFFSET
 
     def validate(self) -> None:
         if self.task not in TASKS:
@@ -110,6 +132,10 @@ class ExperimentConfig:
             raise ExperimentError(f"prefix lengths must be >= 4 steps, got {self.prefixes}")
         if self.layout not in ("auto", "shared", "per-policy"):
             raise ExperimentError(f"layout must be auto, shared or per-policy, got {self.layout!r}")
+        if self.calibration_episodes is not None and not self.detection:
+            raise ExperimentError("--calibration-episodes needs --detection")
+        if self.calibration_episodes is not None and self.calibration_episodes < 2:
+            raise ExperimentError(f"--calibration-episodes must be >= 2, got {self.calibration_episodes}")
         self.shift_worlds()
 
     def shift_worlds(self) -> list[Any]:

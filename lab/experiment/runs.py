@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from safecontract.lab.experiment.config import (
+    CALIBRATION_CELL,
     CONDITIONS,
     CONTRACT_NAME,
     SHIFT_CONDITION,
@@ -152,6 +153,13 @@ def cells(cfg: ExperimentConfig, spec: str, folders: dict[str, str]) -> list[tup
     return out
 
 
+def calibration_cell(cfg: ExperimentConfig, spec: str, folders: dict[str, str]) -> tuple[str, str] | None:
+    """The detection study's calibration run of one policy (run folder relative to DIR, condition), or None
+    without ``--detection``: in distribution through the ``SHIFT_CONDITION`` proxy, ``cfg.n_calibration``
+    episodes from seed ``cfg.calibration_seed``."""
+    return (f"{folders[spec]}/{CALIBRATION_CELL}", SHIFT_CONDITION) if cfg.detection else None
+
+
 def run_all(cfg: ExperimentConfig, out: Path, folders: dict[str, str], db: Path, token: str) -> dict[str, float]:
     """Run every (policy, condition) and (policy, shifted world); returns wall seconds per run folder
     (relative path)."""
@@ -161,7 +169,7 @@ def run_all(cfg: ExperimentConfig, out: Path, folders: dict[str, str], db: Path,
 
     groups = _plan_groups(cfg)
     walls: dict[str, float] = {}
-    total = len(cfg.policies) * (len(cfg.conditions) + len(cfg.shifts))
+    total = len(cfg.policies) * (len(cfg.conditions) + len(cfg.shifts) + int(cfg.detection))
     done = 0
     gi = 0
     while groups:
@@ -181,17 +189,23 @@ def run_all(cfg: ExperimentConfig, out: Path, folders: dict[str, str], db: Path,
                 groups = [[s] for s in group] + groups
                 continue
             for spec in group:
-                for rel, cond, shift in cells(cfg, spec, folders):
+                todo = [(rel, cond, shift, cfg.episodes, cfg.seed) for rel, cond, shift in cells(cfg, spec, folders)]
+                cal = calibration_cell(cfg, spec, folders)
+                if cal is not None:   # first: a policy's thresholds rest on them
+                    todo.insert(0, (*cal, None, cfg.n_calibration, cfg.calibration_seed))
+                for rel, cond, shift, episodes, seed in todo:
                     done += 1
                     if cfg.progress:
                         where = cond if shift is None else f"{shift} (through {cond})"
+                        if rel.endswith(f"/{CALIBRATION_CELL}"):
+                            where = f"detection calibration, seeds {seed}+ (through {cond})"
                         print(f"[{done}/{total}] {policy_label(spec)} / {where}", file=sys.stderr, flush=True)
                     # The shifted world is the robot's (its task); the policy server and proxy never hear of it.
                     task_kwargs = dict(cfg.task_kwargs) if shift is None else {**cfg.task_kwargs, "shift": shift}
                     # The runner posts each outcome while its session is open, so the record carries
                     # the proxy's own alarm count (the robot hears of an alarm one chunk late).
                     rc = RunConfig(task=cfg.task, server=stack.robot_url(None if is_url(spec) else spec, proxy=cond),
-                                   episodes=cfg.episodes, seed=cfg.seed, out=str(out / rel),
+                                   episodes=episodes, seed=seed, out=str(out / rel),
                                    exec_steps=cfg.exec_steps, proxy_api=stack.api(cond), proxy_token=stack.token,
                                    workers=cfg.workers, task_kwargs=task_kwargs)
                     before = {i for i, r in read_index(out / rel).items() if not r.get("error")}
@@ -213,4 +227,4 @@ def run_all(cfg: ExperimentConfig, out: Path, folders: dict[str, str], db: Path,
     return walls
 
 
-__all__ = ["cells", "post_missing_outcomes", "run_all"]
+__all__ = ["calibration_cell", "cells", "post_missing_outcomes", "run_all"]

@@ -1,0 +1,153 @@
+"""The experiment's detection study (``--detection``): do the monitors warn before a policy fails, scored as the
+detection literature scores (``proxy/selection/detection.py``), with thresholds from the policy's own rollouts.
+
+Rollouts, per policy (run folders, ``runs.py``): *calibration* in distribution on seeds of their own
+(``<policy>/calibration``, seeds S + ``CALIBRATION_SEED_OFFSET`` + i), *test* in distribution (the ``none``
+condition, seeds S + i) and in every shifted world on the same seeds S + i. Every rollout went through the
+``none`` proxy (monitor mode: nothing enforced, so the policy's own failures are measured).
+
+What a monitor sees is what the proxy sees, rebuilt from each episode's record (``clients/runner.py``): its
+chunks (``chunk_start``), the raw executed actions (``raw_actions``; the recorded chunks carry no unexecuted
+tail, so ``chunk_consistency`` has nothing to compare unless a policy's chunks overlap), and the observation
+values the robot sent at each chunk's request (``obs_<key>``: the LeRobot keys ``observation.*``, state
+vectors only; privileged simulator keys such as ``sim_state`` are left out), the contract's ``state_key`` as
+the robot's state.
+
+Fitted families (``observation_novelty``, ``dynamics_consistency``) are fitted on the calibration rollouts
+themselves, **cross-fitted**: the calibration episodes are split into ``FOLDS`` folds by index, each fold's
+traces come from params fitted on the other folds, and the thresholds (conformal quantile over per-episode
+maxima, ``alarm/policy_calibration.py``) rest on those out-of-fold traces; the test traces use params fitted on
+every calibration episode. A model fitted on more episodes is at least as close to a new one, so out-of-fold
+scores are, if anything, higher than a test episode's: the thresholds err on the quiet side.
+
+``detection_results`` returns ``results.json``'s ``policies[NAME].detection`` (``score_detection``'s dict, plus
+the seeds and the fit); pure: reads run folders, no services.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from safecontract.lab.experiment.config import CALIBRATION_CELL, SHIFT_CONDITION, ExperimentConfig
+
+#: Folds of the cross-fitting (module docstring).
+FOLDS = 5
+#: Observation keys the fitted families read: those the robot sends under LeRobot's names (``observation.*``).
+OBSERVATION_KEY_PREFIX = "observation."
+#: The families' headline metrics, combined in pairs (both / either) in the tables.
+PAIR_METRICS = ("observation_novelty", "dynamics_residual", "chunk_consistency_max", "observation_stagnation")
+
+
+def observation_keys(arrays: Sequence[Mapping[str, np.ndarray]]) -> list[str]:
+    """The ``observation.*`` keys recorded (``obs_<key>``) in every one of these episodes, sorted."""
+    from safecontract.clients.episode import OBSERVATION_PREFIX
+
+    common: set[str] | None = None
+    for arrs in arrays:
+        keys = {k[len(OBSERVATION_PREFIX):] for k in arrs if k.startswith(OBSERVATION_PREFIX + OBSERVATION_KEY_PREFIX)}
+        common = keys if common is None else common & keys
+    return sorted(common or ())
+
+
+def episode_views(arrays: Mapping[str, np.ndarray], keys: Sequence[str], state_key: str | None) -> list[Any]:
+    """The ChunkViews the proxy built for one recorded episode (module docstring), in order."""
+    from safecontract.clients.episode import OBSERVATION_PREFIX
+    from safecontract.proxy.monitors.base import ChunkView
+
+    raw = np.asarray(arrays["raw_actions"], dtype=np.float64)
+    t_len = raw.shape[0]
+    starts = np.flatnonzero(np.asarray(arrays["chunk_start"], dtype=bool)).tolist()
+    if not starts or starts[0] != 0:
+        starts = [0, *starts]
+    obs = {k: np.asarray(arrays[OBSERVATION_PREFIX + k], dtype=np.float64) for k in keys
+           if OBSERVATION_PREFIX + k in arrays}
+    state_arr = np.asarray(arrays[OBSERVATION_PREFIX + state_key], dtype=np.float64) \
+        if state_key and OBSERVATION_PREFIX + state_key in arrays else None
+    views: list[Any] = []
+    prev: tuple[np.ndarray, int] | None = None
+    for i, (a, b) in enumerate(zip(starts, [*starts[1:], t_len], strict=True)):
+        if b <= a:
+            continue
+        chunk = raw[a:b]
+        views.append(ChunkView(chunk, chunk, None if prev is None else prev[0], 0 if prev is None else prev[1],
+                               None if state_arr is None else state_arr[a], a, i, None,
+                               {k: v[a] for k, v in obs.items()} if obs else None))
+        prev = (chunk, b - a)
+    return views
+
+
+def _fit(episodes: Sequence[Sequence[Any]], config: Any, keys: Sequence[str], seed: int) -> dict[str, Any]:
+    """Every registered family's params fitted on ``episodes`` (JSON round trip: as a contract stores them)."""
+    from safecontract.proxy.monitors.base import families
+
+    params: dict[str, Any] = {}
+    for cls in families():
+        if not keys and "observation" in cls.needs:
+            continue   # nothing to fit it on: it stays idle
+        fitted = cls.fit(episodes, config, observation_keys=list(keys), seed=seed)
+        if fitted is not None:
+            params[cls.name] = json.loads(json.dumps(fitted))
+    return params
+
+
+def _traces(views: Sequence[Sequence[Any]], records: Sequence[Mapping[str, Any]], config: Any, dim: int,
+            params: Mapping[str, Any]) -> list[Any]:
+    from safecontract.proxy.alarm.policy_calibration import monitor_traces
+
+    return [monitor_traces(v, config, dim, success=bool(r["success"]), length=int(r["steps"]), params=params)
+            for v, r in zip(views, records, strict=True)]
+
+
+def _usable(eps: Sequence[tuple[dict[str, Any], dict[str, np.ndarray]]]) -> list[tuple[dict, dict]]:
+    return [(r, a) for r, a in eps if np.asarray(a["raw_actions"]).shape[0] > 0
+            and np.isfinite(np.asarray(a["raw_actions"])).all()]
+
+
+def detection_results(out: Path, cfg: ExperimentConfig, spec: str, folder: str, contract: Mapping[str, Any],
+                      config: Any, expert_success: Mapping[str, float | None]) -> dict[str, Any]:
+    """``policies[spec].detection`` (module docstring). config: the monitors' thresholds (MonitorConfig)."""
+    from safecontract.lab.experiment.analysis import finished
+    from safecontract.proxy.selection.detection import score_detection
+
+    cal_eps = _usable(finished(out / folder / CALIBRATION_CELL, cfg.n_calibration))
+    test_eps = _usable(finished(out / folder / SHIFT_CONDITION, cfg.episodes))
+    worlds = {str(w): _usable(finished(out / folder / w.slug, cfg.episodes)) for w in cfg.shift_worlds()}
+    seeds = {"calibration": [cfg.calibration_seed, cfg.calibration_seed + cfg.n_calibration - 1],
+             "test": [cfg.seed, cfg.seed + cfg.episodes - 1]}
+    if len(cal_eps) < FOLDS:
+        return {"error": f"{len(cal_eps)} usable calibration rollouts: the cross-fitting needs at least {FOLDS}",
+                "seeds": seeds}
+    state_key = contract.get("state_key")
+    keys = observation_keys([a for _, a in cal_eps + test_eps + [e for w in worlds.values() for e in w]])
+    dim = int(np.asarray(cal_eps[0][1]["raw_actions"]).shape[1])
+    cal_views = [episode_views(a, keys, state_key) for _, a in cal_eps]
+    folds = np.arange(len(cal_eps)) % FOLDS
+    cal_traces: list[Any] = [None] * len(cal_eps)
+    for f in range(FOLDS):
+        inside = np.flatnonzero(folds == f)
+        params_f = _fit([cal_views[i] for i in np.flatnonzero(folds != f)], config, keys, seed=cfg.seed + f)
+        for i, tr in zip(inside, _traces([cal_views[i] for i in inside], [cal_eps[i][0] for i in inside], config,
+                                         dim, params_f), strict=True):
+            cal_traces[i] = tr
+    params = _fit(cal_views, config, keys, seed=cfg.seed)
+    test_traces = _traces([episode_views(a, keys, state_key) for _, a in test_eps], [r for r, _ in test_eps],
+                          config, dim, params)
+    shift_traces = {w: _traces([episode_views(a, keys, state_key) for _, a in eps], [r for r, _ in eps], config,
+                               dim, params) for w, eps in worlds.items()}
+    names = list(cal_traces[0].values)
+    pairs = [(a, b) for i, a in enumerate(PAIR_METRICS) for b in PAIR_METRICS[i + 1:] if a in names and b in names]
+    det = score_detection(cal_traces, test_traces, shift_traces, beta=cfg.beta, expert_success=expert_success,
+                          pairs=pairs, fallback="all")
+    det["seeds"] = seeds
+    det["fit"] = {"observation_keys": keys, "state_key": state_key, "folds": FOLDS,
+                  "families": {k: {kk: v[kk] for kk in ("n_rows", "n_transitions", "steps", "relative") if kk in v}
+                               for k, v in params.items()}}
+    return det
+
+
+__all__ = ["FOLDS", "PAIR_METRICS", "detection_results", "episode_views", "observation_keys"]
