@@ -25,6 +25,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "record_demos",
     "train",
     "calibrate",
+    "calibrate_policy",
     "select",
     "experiment",
     "sweep",

@@ -3,12 +3,13 @@
     python -m safecontract.bench.failure_probe --reference 40 --calibration 30 --test 20 --workers 2 \\
         --cache /tmp/failure_probe/rollouts.pkl
 
-In-process (no network, no proxy) rollouts of the shipped Diffusion ``data/checkpoints/pusht/diffusion_s4-010000``
-(``make_policy(path)``), executing K = 4 steps per chunk as it is served (its ``n_action_steps``). Per chunk the
+In-process (no network, no proxy) rollouts of a LeRobot checkpoint (``--checkpoint``; default the shipped Diffusion
+``data/checkpoints/pusht/diffusion_s4-010000``, ``make_policy(path)``), executing K steps per chunk as it is served
+(its ``n_action_steps``, 4 for the Diffusion; a VQ-BeT's ``action_chunk_size``). Per chunk the
 probe records the raw chunk, the executed count and the observation at the chunk's request
 (``observation.state``, ``observation.environment_state``), and builds the ChunkViews the guard would build.
 
-Raw chunk: the served chunk is ``n_action_steps`` = 4 = K long, so it has no unexecuted tail and chunk
+Raw chunk: the Diffusion's served chunk is ``n_action_steps`` = 4 = K long, so it has no unexecuted tail and chunk
 consistency has nothing to compare. The probe asks the same model for its whole predicted horizon instead
 (``n_action_steps`` set to horizon − n_obs_steps + 1 = 15: the steps from the current one on); the sampling
 noise is drawn for the whole horizon either way, so the executed 4 steps are exactly the shipped serving's.
@@ -51,7 +52,8 @@ _CACHE: dict[str, Any] = {}
 
 
 def _policy(checkpoint: str) -> Any:
-    """The checkpoint as served, asked for its whole horizon (module docstring), one torch thread."""
+    """The checkpoint as served (one torch thread); a Diffusion is asked for its whole horizon (module
+    docstring), any other architecture serves its own chunk (``n_action_steps`` / ``action_chunk_size``)."""
     if "policy" not in _CACHE:
         import torch
 
@@ -60,11 +62,13 @@ def _policy(checkpoint: str) -> Any:
 
         policy = make_policy(checkpoint)
         cfg = policy.policy.config
-        full = int(cfg.horizon) - int(cfg.n_obs_steps) + 1
-        _CACHE["k"] = int(cfg.n_action_steps)  # K executed per chunk, as served
-        cfg.n_action_steps = full
-        policy.policy.diffusion.config.n_action_steps = full   # (the same object in LeRobot 0.6; set both)
-        policy.horizon = full
+        _CACHE["k"] = int(policy.horizon)  # K executed per chunk, as served
+        inner = getattr(policy.policy, "diffusion", None)
+        if inner is not None:
+            full = int(cfg.horizon) - int(cfg.n_obs_steps) + 1
+            cfg.n_action_steps = full
+            inner.config.n_action_steps = full   # (the same object in LeRobot 0.6; set both)
+            policy.horizon = full
         _CACHE["policy"] = policy
     return _CACHE["policy"]
 
@@ -182,7 +186,8 @@ def _load_or_record(a: argparse.Namespace, jobs: list[tuple[str | None, int]]) -
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m safecontract.bench.failure_probe", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--checkpoint", default=DEFAULT_CHECKPOINT, help=f"LeRobot Diffusion folder ({DEFAULT_CHECKPOINT})")
+    p.add_argument("--checkpoint", default=DEFAULT_CHECKPOINT,
+                   help=f"LeRobot checkpoint folder ({DEFAULT_CHECKPOINT}; a VQ-BeT works too)")
     p.add_argument("--reference", type=int, default=40, help="reference episodes the families are fitted on (40)")
     p.add_argument("--calibration", type=int, default=30, help="calibration episodes for the thresholds (30)")
     p.add_argument("--test", type=int, default=20, help="test episodes per world, the same seeds in each (20)")
@@ -256,7 +261,8 @@ def _score(a: argparse.Namespace, recs: list[dict[str, Any]], shifts: list[str])
     cal_t, test_t = worlds_t.pop("_cal"), worlds_t.pop(None)
     shift_t = {w: worlds_t[w] for w in shifts}
     sizes = {k: len(json.dumps(v)) for k, v in params.items()}
-    print(f"Diffusion {a.checkpoint}: K = 4 executed per chunk, raw chunk of {len(recs[0]['chunks'][0]['raw'])} "
+    k = max(int(c["executed"]) for c in recs[0]["chunks"])
+    print(f"{Path(a.checkpoint).name}: K = {k} executed per chunk, raw chunk of {len(recs[0]['chunks'][0]['raw'])} "
           f"steps. Fit on {len(ref)} reference episodes: " + ", ".join(f"{k} {v:.2f} s" for k, v in fit_s.items())
           + "; params JSON " + ", ".join(f"{k} {v / 1e3:.0f} kB" for k, v in sizes.items()) + ". Per chunk "
           "(numpy, streamed through a MonitorSet, this machine): "
@@ -272,7 +278,7 @@ def _score(a: argparse.Namespace, recs: list[dict[str, Any]], shifts: list[str])
               f"{np.mean([r['max_coverage'] for r in rs]):.2f} |")
     print("")
     det = score_detection(cal_t, test_t, shift_t, beta=a.beta, pairs=(), fallback="all")
-    print(detection_markdown(det, policy="diffusion_s4-010000"))
+    print(detection_markdown(det, policy=Path(a.checkpoint).name))
     if a.json:
         Path(a.json).parent.mkdir(parents=True, exist_ok=True)
         Path(a.json).write_text(json.dumps({"detection": det, "params_bytes": sizes, "fit_s": fit_s}, indent=1))

@@ -331,6 +331,8 @@ class SafetyGuard:
                 alarm = self._detectors.update(raw_exec, p)
                 tail = raw_exec[-2:]
                 self._soft_tail = np.concatenate((self._soft_tail, tail))[-2:] if self._soft_tail.size else tail
+            if self._detectors.policy is not None:  # the alarm calibrated on the policy's own rollouts
+                alarm = self._detectors.update_policy(monitors) or alarm
             self._n_alarms += int(alarm)
             self._alarms_unreported += int(alarm)
             monitoring = MonitoringReport(enforcement.chunk, monitors, [] if p is None else p.tolist(),

@@ -26,7 +26,6 @@ the seeds and the fit); pure: reads run folders, no services.
 
 from __future__ import annotations
 
-import json
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -35,7 +34,7 @@ import numpy as np
 
 from safecontract.lab.experiment.config import CALIBRATION_CELL, SHIFT_CONDITION, ExperimentConfig
 
-#: Folds of the cross-fitting (module docstring).
+#: Folds of the cross-fitting (module docstring; ``policy_alarm.cross_fitted_traces``).
 FOLDS = 5
 #: Observation keys the fitted families read: those the robot sends under LeRobot's names (``observation.*``).
 OBSERVATION_KEY_PREFIX = "observation."
@@ -81,28 +80,6 @@ def episode_views(arrays: Mapping[str, np.ndarray], keys: Sequence[str], state_k
     return views
 
 
-def _fit(episodes: Sequence[Sequence[Any]], config: Any, keys: Sequence[str], seed: int) -> dict[str, Any]:
-    """Every registered family's params fitted on ``episodes`` (JSON round trip: as a contract stores them)."""
-    from safecontract.proxy.monitors.base import families
-
-    params: dict[str, Any] = {}
-    for cls in families():
-        if not keys and "observation" in cls.needs:
-            continue   # nothing to fit it on: it stays idle
-        fitted = cls.fit(episodes, config, observation_keys=list(keys), seed=seed)
-        if fitted is not None:
-            params[cls.name] = json.loads(json.dumps(fitted))
-    return params
-
-
-def _traces(views: Sequence[Sequence[Any]], records: Sequence[Mapping[str, Any]], config: Any, dim: int,
-            params: Mapping[str, Any]) -> list[Any]:
-    from safecontract.proxy.alarm.policy_calibration import monitor_traces
-
-    return [monitor_traces(v, config, dim, success=bool(r["success"]), length=int(r["steps"]), params=params)
-            for v, r in zip(views, records, strict=True)]
-
-
 def _usable(eps: Sequence[tuple[dict[str, Any], dict[str, np.ndarray]]]) -> list[tuple[dict, dict]]:
     return [(r, a) for r, a in eps if np.asarray(a["raw_actions"]).shape[0] > 0
             and np.isfinite(np.asarray(a["raw_actions"])).all()]
@@ -112,6 +89,8 @@ def detection_results(out: Path, cfg: ExperimentConfig, spec: str, folder: str, 
                       config: Any, expert_success: Mapping[str, float | None]) -> dict[str, Any]:
     """``policies[spec].detection`` (module docstring). config: the monitors' thresholds (MonitorConfig)."""
     from safecontract.lab.experiment.analysis import finished
+    from safecontract.proxy.alarm.policy_alarm import cross_fitted_traces, fit_families
+    from safecontract.proxy.alarm.policy_calibration import monitor_traces
     from safecontract.proxy.selection.detection import score_detection
 
     cal_eps = _usable(finished(out / folder / CALIBRATION_CELL, cfg.n_calibration))
@@ -126,19 +105,17 @@ def detection_results(out: Path, cfg: ExperimentConfig, spec: str, folder: str, 
     keys = observation_keys([a for _, a in cal_eps + test_eps + [e for w in worlds.values() for e in w]])
     dim = int(np.asarray(cal_eps[0][1]["raw_actions"]).shape[1])
     cal_views = [episode_views(a, keys, state_key) for _, a in cal_eps]
-    folds = np.arange(len(cal_eps)) % FOLDS
-    cal_traces: list[Any] = [None] * len(cal_eps)
-    for f in range(FOLDS):
-        inside = np.flatnonzero(folds == f)
-        params_f = _fit([cal_views[i] for i in np.flatnonzero(folds != f)], config, keys, seed=cfg.seed + f)
-        for i, tr in zip(inside, _traces([cal_views[i] for i in inside], [cal_eps[i][0] for i in inside], config,
-                                         dim, params_f), strict=True):
-            cal_traces[i] = tr
-    params = _fit(cal_views, config, keys, seed=cfg.seed)
-    test_traces = _traces([episode_views(a, keys, state_key) for _, a in test_eps], [r for r, _ in test_eps],
-                          config, dim, params)
-    shift_traces = {w: _traces([episode_views(a, keys, state_key) for _, a in eps], [r for r, _ in eps], config,
-                               dim, params) for w, eps in worlds.items()}
+    cal_traces = cross_fitted_traces(cal_views, [bool(r["success"]) for r, _ in cal_eps],
+                                     [int(r["steps"]) for r, _ in cal_eps], config, dim, keys, folds=FOLDS,
+                                     seed=cfg.seed)
+    params = fit_families(cal_views, config, keys, seed=cfg.seed)
+
+    def traces(eps: list[tuple[dict, dict]]) -> list[Any]:
+        return [monitor_traces(episode_views(a, keys, state_key), config, dim, success=bool(r["success"]),
+                               length=int(r["steps"]), params=params) for r, a in eps]
+
+    test_traces = traces(test_eps)
+    shift_traces = {w: traces(eps) for w, eps in worlds.items()}
     names = list(cal_traces[0].values)
     pairs = [(a, b) for i, a in enumerate(PAIR_METRICS) for b in PAIR_METRICS[i + 1:] if a in names and b in names]
     det = score_detection(cal_traces, test_traces, shift_traces, beta=cfg.beta, expert_success=expert_success,

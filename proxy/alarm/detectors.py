@@ -9,6 +9,9 @@ one whose alarms the guard raises. The others' state is reported next to it.
 ``bernoulli_llr_cusum``  LLR CUSUM on x_t = 1[p_t < α], threshold from a computed in-control ARL
                          (``detect.BernoulliCUSUM``): exact for i.i.d. frames, not for episodes.
 ``paper_cusum``          the founding paper's CUSUM on the same exceedances (``detect.PaperCUSUM``).
+``policy_monitor``       a monitor's value against its threshold calibrated on the policy's own rollouts
+                         (``safecontract.proxy.alarm.policy_alarm``; ``contract.metadata["policy_alarm"]``):
+                         the default whenever the contract carries one.
 """
 
 from __future__ import annotations
@@ -21,20 +24,26 @@ import numpy as np
 
 from safecontract.proxy.alarm.cusum import BernoulliCUSUM, PaperCUSUM
 from safecontract.proxy.alarm.episode_alarm import EpisodeAlarm, EvidenceModel
+from safecontract.proxy.alarm.policy_alarm import KIND as POLICY_KIND
+from safecontract.proxy.alarm.policy_alarm import METADATA_KEY as POLICY_KEY
+from safecontract.proxy.alarm.policy_alarm import PolicyAlarm, PolicyMonitorAlarm
 from safecontract.proxy.contract.model import Contract
 from safecontract.proxy.contract.tiers import ALARM_KINDS
 from safecontract.proxy.reports import json_float
 
-__all__ = ["DetectorConfig", "GuardDetectors"]
+__all__ = ["DETECTOR_KINDS", "DetectorConfig", "GuardDetectors"]
+
+#: What ``DetectorConfig.kind`` may name: a contract's alarm kinds and the policy alarm.
+DETECTOR_KINDS: tuple[str, ...] = (*ALARM_KINDS, POLICY_KIND)
 
 
 @dataclass
 class DetectorConfig:
     """Which statistic raises the guard's alarms, and the per-frame detectors' parameters.
 
-    ``kind``: one of ``ALARM_KINDS``, or None = the contract's calibrated alarm when it has one
-    (``episode_cusum``), else ``bernoulli_llr_cusum``. ``alpha``: exceedance level of the per-frame
-    detectors (x_t = 1[p_t < alpha]); the LLR CUSUM tests rate p0 = alpha against ``p1`` with a
+    ``kind``: one of ``DETECTOR_KINDS``, or None = the contract's policy alarm when it has one, else its
+    calibrated alarm when it has one (``episode_cusum``), else ``bernoulli_llr_cusum``. ``alpha``: exceedance
+    level of the per-frame detectors (x_t = 1[p_t < alpha]); the LLR CUSUM tests rate p0 = alpha against ``p1`` with a
     threshold whose computed in-control ARL is ``target_arl0`` steps; ``paper_k`` (default alpha)
     and ``paper_h`` are the paper CUSUM's drift and threshold.
     """
@@ -47,8 +56,8 @@ class DetectorConfig:
     kind: str | None = None
 
     def __post_init__(self) -> None:
-        if self.kind is not None and self.kind not in ALARM_KINDS:
-            raise ValueError(f"unknown detector kind {self.kind!r}; choose one of {', '.join(ALARM_KINDS)}")
+        if self.kind is not None and self.kind not in DETECTOR_KINDS:
+            raise ValueError(f"unknown detector kind {self.kind!r}; choose one of {', '.join(DETECTOR_KINDS)}")
 
 
 class GuardDetectors:
@@ -62,10 +71,17 @@ class GuardDetectors:
             scorer = contract.soft.scorer if contract.soft is not None else None  # type: ignore[union-attr]
             model = EvidenceModel.from_params(alarm.params, scorer, hard=contract)
             self.episode = EpisodeAlarm(model, alarm.threshold)
-        kind = config.kind or (alarm.kind if alarm is not None else "bernoulli_llr_cusum")
+        stored = contract.metadata.get(POLICY_KEY) if contract is not None else None
+        self.policy: PolicyMonitorAlarm | None = (PolicyMonitorAlarm(PolicyAlarm.from_dict(stored))
+                                                  if stored is not None else None)
+        kind = config.kind or (POLICY_KIND if self.policy is not None
+                               else alarm.kind if alarm is not None else "bernoulli_llr_cusum")
         if kind == "episode_cusum" and self.episode is None:
             raise ValueError("detector kind 'episode_cusum' needs a contract with a calibrated alarm "
                              "(recalibrate it from demonstrations)")
+        if kind == POLICY_KIND and self.policy is None:
+            raise ValueError("detector kind 'policy_monitor' needs a contract with a policy alarm "
+                             "(safecontract calibrate-policy, or POST /v1/contracts/NAME/calibrate-policy)")
         self.kind = kind
         self.llr = _llr_cusum(config.alpha, config.p1, config.target_arl0)
         k = config.paper_k
@@ -79,6 +95,8 @@ class GuardDetectors:
         self.paper.reset()
         if self.episode is not None:
             self.episode.reset()
+        if self.policy is not None:
+            self.policy.reset()
 
     def update(self, raw_executed: np.ndarray, p_values: np.ndarray | None) -> bool:
         """Feed the raw executed steps (K, D) and their p-values (None without a scorer); True if
@@ -91,7 +109,16 @@ class GuardDetectors:
             exceed = p_values < self.config.alpha
             fired["bernoulli_llr_cusum"] = bool(self.llr.update(exceed))
             fired["paper_cusum"] = bool(self.paper.update(exceed))
-        return fired[self.kind]
+        return fired.get(self.kind, False)
+
+    def update_policy(self, monitors: dict[str, float]) -> bool:
+        """Feed the monitors' values after a chunk to the policy alarm; True if it fired and raises the
+        guard's alarms (``kind`` is ``policy_monitor``). No-op (False) without a policy alarm."""
+        if self.policy is None:
+            return False
+        self._state = None
+        fired = self.policy.update(monitors)
+        return fired and self.kind == POLICY_KIND
 
     def changed(self) -> None:
         """The statistics were updated from outside ``update`` (the compiled observe step)."""
@@ -117,6 +144,8 @@ class GuardDetectors:
             e = self.episode
             per_kind["episode_cusum"] = {"statistic": json_float(e.statistic), "threshold": json_float(e.threshold),
                                          "n_alarms": int(e.n_alarms), "maximum": json_float(e.maximum)}
+        if self.policy is not None:
+            per_kind[POLICY_KIND] = self.policy.state()
         sel = per_kind[self.kind]
         return {"kind": self.kind, "statistic": sel["statistic"], "threshold": sel["threshold"],
                 "n_alarms": sel["n_alarms"], "statistics": per_kind, "arl0": self._arl0,

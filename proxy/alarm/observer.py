@@ -161,7 +161,7 @@ class CompiledObserver:
         self.vecs, self.pf, self.pi, self.cal, self.tab, self.buckets = self.tables.arrays()
         self.has_scorer = scorer is not None
         self.has_soft = soft is not None
-        self._bit = _KIND_BIT[detectors.kind]
+        self._bit = _KIND_BIT.get(detectors.kind, 0)   # (the policy alarm is not the kernel's: the guard adds it)
         self._sf = np.zeros(2)
         self._si = np.zeros(9, dtype=np.int64)
         self._steps = np.empty((3, 64), dtype=np.int64)

@@ -63,7 +63,9 @@ MIN_PER_CLASS = 5
 TOP_GROUP_MARGIN = 0.05
 LENGTH_CONFOUND_MARGIN = 0.05
 _BODY_KEYS = {"episodes", "config", "bootstrap", "alpha"}
-_RECORD_KEYS = {"actions", "chunks", "executed", "states", "received_at"}
+_RECORD_KEYS = {"actions", "chunks", "executed", "states", "received_at", "observations"}
+#: At most this many numbers per chunk's observation (state vectors; never camera frames).
+MAX_OBSERVATION_NUMBERS = 4096
 _EPISODE_KEYS = {"success", "metrics", "id", "seed", "steps"} | _RECORD_KEYS
 
 
@@ -104,7 +106,7 @@ def _per_chunk(i: int, ep: Mapping[str, Any], key: str, n: int) -> list[Any] | N
     return v
 
 
-def _recorded_chunks(i: int, ep: Mapping[str, Any]) -> tuple[list[ChunkView], frozenset[str]]:
+def recorded_chunks(i: int, ep: Mapping[str, Any]) -> tuple[list[ChunkView], frozenset[str]]:
     """An episode's recorded actions → (its ChunkViews, the records they carry: a subset of base.RECORDS)."""
     if "actions" in ep:
         if any(k in ep for k in _RECORD_KEYS - {"actions"}):
@@ -140,6 +142,20 @@ def _recorded_chunks(i: int, ep: Mapping[str, Any]) -> tuple[list[ChunkView], fr
         if len({s.shape for s in states if s is not None}) > 1:
             raise ValueError(f"episodes[{i}].states have different lengths")
         records.add("state")
+    observations: list[dict[str, np.ndarray] | None] = [None] * n
+    given_obs = _per_chunk(i, ep, "observations", n)
+    if given_obs is not None:
+        for c, o in enumerate(given_obs):
+            if o is None:
+                continue
+            if not isinstance(o, dict) or not all(isinstance(k, str) for k in o):
+                raise ValueError(f"episodes[{i}].observations[{c}] must be an object {{key: [numbers]}} or null")
+            obs = {k: _rows(f"episodes[{i}].observations[{c}].{k}", [v if isinstance(v, list) else [v]], "S")[0]
+                   for k, v in o.items()}
+            if sum(v.size for v in obs.values()) > MAX_OBSERVATION_NUMBERS:
+                raise ValueError(f"episodes[{i}].observations[{c}] has more than {MAX_OBSERVATION_NUMBERS} numbers")
+            observations[c] = obs
+        records.add("observation")
     times: list[float | None] = [None] * n
     arrivals = _per_chunk(i, ep, "received_at", n)
     if arrivals is not None:
@@ -147,7 +163,8 @@ def _recorded_chunks(i: int, ep: Mapping[str, Any]) -> tuple[list[ChunkView], fr
         records.add("timing")
     views, step = [], 0
     for c, (raw, k) in enumerate(zip(raws, ks, strict=True)):
-        views.append(ChunkView(raw[:k], raw, state=states[c], step_start=step, chunk_index=c, received_at=times[c]))
+        views.append(ChunkView(raw[:k], raw, state=states[c], step_start=step, chunk_index=c, received_at=times[c],
+                               observation=observations[c]))
         step += k
     return views, frozenset(records)
 
@@ -169,7 +186,7 @@ def _parse_episode(i: int, ep: Any, config: MonitorConfig) -> tuple[bool, dict[s
     values: dict[str, float | None] = {}
     lacking: dict[str, str] = {}
     if "actions" in ep or "chunks" in ep:
-        views, records = _recorded_chunks(i, ep)
+        views, records = recorded_chunks(i, ep)
         names = families_for(records)
         try:
             values.update(offline_metrics(views, config, families=names))

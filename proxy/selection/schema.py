@@ -38,6 +38,11 @@ BODY_SCHEMA: dict[str, Any] = {
                     {"type": "array", "minItems": 1, "items": _NUMBER}, {"type": "null"}]},
                     "description": "observed state (S,) at each chunk's request, null where none"},
                 "received_at": {"type": "array", "items": _NUMBER, "description": "arrival of each chunk, s"},
+                "observations": {"type": "array", "items": {"anyOf": [
+                    {"type": "object", "additionalProperties": {"type": "array", "items": _NUMBER}},
+                    {"type": "null"}]},
+                    "description": "the robot's observation values {key: (S,)} at each chunk's request, null "
+                                   "where none (state vectors, for the fitted families)"},
                 "metrics": {"type": "object", "minProperties": 1,
                             "additionalProperties": {"anyOf": [_NUMBER, {"type": "null"}]}},
                 "id": {}, "seed": {}, "steps": {},

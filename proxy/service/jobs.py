@@ -154,6 +154,23 @@ def calibrate_job(body: JobInput, name: str, mode: str, exec_steps: int | None) 
                      max_array=4096)
 
 
+def calibrate_policy_job(body: JobInput, name: str, contract: dict[str, Any], mode: str,
+                         exec_steps: int | None) -> dict[str, Any]:
+    """``POST /v1/contracts/{name}/calibrate-policy``: parse the rollouts (policy_body.py), calibrate the policy
+    alarm and fit the families on them, check the result with the guard's loader; returns {contract, alarm}."""
+    from safecontract.proxy.service.contract_source import load_guard
+    from safecontract.proxy.service.policy_body import calibrated_contract, parse_policy_calibration
+
+    parsed = parse_policy_calibration(parse_object(body), contract.get("state_key"))
+    out, alarm = calibrated_contract(contract, parsed)
+    out["name"] = name
+    try:
+        load_guard(out, mode=mode, exec_steps=exec_steps)
+    except (ValueError, TypeError) as exc:
+        raise JobError(422, f"the calibrated contract cannot be loaded: {exc}") from None
+    return json_safe({"contract": out, "alarm": alarm}, max_array=1 << 20)
+
+
 def select_job(body: JobInput) -> Any:
     """``POST /v1/monitors/select``: ``select_monitors(body)``; its ValueError is a 422."""
     from safecontract.proxy.selection.ranking import select_monitors

@@ -14,6 +14,8 @@ GET endpoints are open; every POST/PUT/DELETE needs the token (``deps.require_wr
 ``DELETE /v1/contracts/{name}``            hides it (history kept for the audit trail); 204
 ``POST /v1/contracts/{name}/calibrate``    JSON or msgpack-numpy body (calibration_body.py);
                                            answers ``{name, version, contract, report, table}``
+``POST /v1/contracts/{name}/calibrate-policy``  a policy's rollouts as chunk records (policy_body.py): the
+                                           alarm on its own rollouts; ``{name, version, contract, alarm}``
 ``POST /v1/monitors/select``               ``select_monitors(body)``; its ValueError -> 422  monitors.py
 ``GET /v1/sessions[?state=active]``        ``{"sessions": [summary]}``              sessions.py
 ``GET /v1/sessions/{id}``                  counts, latest report, fault state, outcome (or the

@@ -1,4 +1,4 @@
-"""Contracts: list, get (any version), versions, PUT (new version), DELETE (hide), calibrate.
+"""Contracts: list, get (any version), versions, PUT (new version), DELETE (hide), calibrate, calibrate-policy.
 
 Every stored change is a new version. PUT and calibrate read their body only after the token
 check, within their limit (``routes/bodies.py``), and validate with the loader a robot session
@@ -15,7 +15,8 @@ from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import Response
 
 from safecontract.proxy.service.calibration_body import OPENAPI_REQUEST_BODY
-from safecontract.proxy.service.jobs import JobError, calibrate_job, contract_job
+from safecontract.proxy.service.jobs import JobError, calibrate_job, calibrate_policy_job, contract_job
+from safecontract.proxy.service.policy_body import OPENAPI_REQUEST_BODY as POLICY_BODY
 from safecontract.proxy.service.routes.bodies import as_http, read_body
 from safecontract.proxy.service.routes.deps import MAX_VERSION, NameParam, Service, Write, check_name
 
@@ -86,4 +87,24 @@ async def calibrate_contract(service: Service, name: NameParam, request: Request
         except JobError as exc:
             raise as_http(exc) from None
     version = await run_in_threadpool(service.store.put_contract, name, result["contract"], source="calibrate")
+    return {"name": name, "version": version, **result}
+
+
+@router.post("/v1/contracts/{name}/calibrate-policy", dependencies=[Write],
+             openapi_extra={"requestBody": POLICY_BODY})
+async def calibrate_policy(service: Service, name: NameParam, request: Request) -> dict[str, Any]:
+    """The alarm calibrated on a policy's own rollouts (proxy/alarm/policy_alarm.py): every monitor's threshold
+    from the rollouts' per-episode maxima, the fitted families' params; stored as a new version of the contract."""
+    check_name(name)
+    record = await run_in_threadpool(service.store.get_contract, name, None)
+    if record is None:
+        raise HTTPException(status_code=404, detail=f"contract {name!r} not found (calibrate it from demos first)")
+    cfg = service.config
+    async with read_body(request, limit=cfg.max_calibration_bytes, config=cfg) as body:
+        try:
+            result = await service.jobs.run(calibrate_policy_job, body, name, record.body, cfg.mode,
+                                            cfg.exec_steps)
+        except JobError as exc:
+            raise as_http(exc) from None
+    version = await run_in_threadpool(service.store.put_contract, name, result["contract"], source="calibrate-policy")
     return {"name": name, "version": version, **result}
