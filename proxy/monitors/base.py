@@ -50,6 +50,7 @@ __all__ = [
     "FAMILIES",
     "RECORDS",
     "ChunkView",
+    "FittedFamily",
     "MonitorFamily",
     "MonitorSet",
     "families",
@@ -164,6 +165,32 @@ class MonitorFamily(ABC):
         for view in chunks:
             family.update(view)
         return dict(family.values())
+
+
+class FittedFamily(MonitorFamily):
+    """A family whose metrics need parameters fitted on a policy's own rollouts (``fit``), read from the
+    observation keys those name. Without params it is idle (``live`` False: its no-evidence values). A
+    subclass implements ``_load(params, dim)``: read and check the params (a stored contract's: anything may be
+    wrong with them; KeyError / TypeError / ValueError become "malformed NAME params"), setting ``self._keys``."""
+
+    _keys: tuple[str, ...] = ()
+
+    def __init__(self, config: MonitorConfig, dim: int, *, backend: str = "auto",
+                 params: Mapping[str, Any] | None = None) -> None:
+        self._fitted = self.live = params is not None
+        if params is not None:
+            try:
+                self._load(params, dim)
+            except (KeyError, TypeError, ValueError) as exc:
+                raise ValueError(f"malformed {self.name} params: {exc}") from None
+        super().__init__(config, dim, backend=backend, params=params)
+
+    @abstractmethod
+    def _load(self, params: Mapping[str, Any], dim: int) -> None:
+        """Read and check the fitted params."""
+
+    def observation_keys(self) -> tuple[str, ...]:
+        return self._keys if self._fitted else ()
 
 
 #: name -> family class: the built-in ones by module name, then plugins in registration order.

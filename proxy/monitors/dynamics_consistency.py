@@ -36,7 +36,7 @@ from typing import Any
 
 import numpy as np
 
-from safecontract.proxy.monitors.base import ChunkView, MonitorFamily, register
+from safecontract.proxy.monitors.base import ChunkView, FittedFamily, register
 from safecontract.proxy.monitors.config import MonitorConfig
 from safecontract.proxy.monitors.observation_novelty import (
     DECIMALS,
@@ -79,23 +79,13 @@ def transitions(episode: Sequence[ChunkView], vectors: Sequence[np.ndarray | Non
 
 
 @register
-class DynamicsConsistency(MonitorFamily):
+class DynamicsConsistency(FittedFamily):
     """k-NN regression residual of the observation displacement over one executed chunk (module docstring).
     Unfitted (params None): reports 0.0."""
 
     name = "dynamics_consistency"
     metrics = ("dynamics_residual", "dynamics_residual_mean")
     needs = frozenset({"observation", "chunks"})
-
-    def __init__(self, config: MonitorConfig, dim: int, *, backend: str = "auto",
-                 params: Mapping[str, Any] | None = None) -> None:
-        self._fitted = self.live = params is not None
-        if params is not None:
-            try:
-                self._load(params, dim)
-            except (KeyError, TypeError, ValueError) as exc:
-                raise ValueError(f"malformed dynamics_consistency params: {exc}") from None
-        super().__init__(config, dim, backend=backend, params=params)
 
     def _load(self, params: Mapping[str, Any], dim: int) -> None:
         """Read and check the fitted params (a stored contract's: anything may be wrong with them)."""
@@ -121,9 +111,6 @@ class DynamicsConsistency(MonitorFamily):
             raise ValueError(f"shapes do not fit action dim {dim}: keys {self._keys}, "
                              f"dims {self._dims}, steps {self._steps}, features {self._u.shape}, "
                              f"displacements {self._y.shape}")
-
-    def observation_keys(self) -> tuple[str, ...]:
-        return self._keys if self._fitted else ()
 
     def reset(self) -> None:
         self._n = 0

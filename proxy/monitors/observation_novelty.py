@@ -31,7 +31,7 @@ from typing import Any
 
 import numpy as np
 
-from safecontract.proxy.monitors.base import ChunkView, MonitorFamily, register
+from safecontract.proxy.monitors.base import ChunkView, FittedFamily, register
 from safecontract.proxy.monitors.config import MonitorConfig
 
 __all__ = [
@@ -136,23 +136,13 @@ def _window_mean(window: deque[float]) -> float:
 
 
 @register
-class ObservationNovelty(MonitorFamily):
+class ObservationNovelty(FittedFamily):
     """k-NN distance of the standardised observation at each chunk start to the policy's own rollouts, and
     stagnation against their typical movement (module docstring). Unfitted (params None): reports 0.0."""
 
     name = "observation_novelty"
     metrics = ("observation_novelty", "observation_novelty_mean", "observation_stagnation")
     needs = frozenset({"observation"})
-
-    def __init__(self, config: MonitorConfig, dim: int, *, backend: str = "auto",
-                 params: Mapping[str, Any] | None = None) -> None:
-        self._fitted = self.live = params is not None
-        if params is not None:
-            try:
-                self._load(params, dim)
-            except (KeyError, TypeError, ValueError) as exc:
-                raise ValueError(f"malformed observation_novelty params: {exc}") from None
-        super().__init__(config, dim, backend=backend, params=params)
 
     def _load(self, params: Mapping[str, Any], dim: int) -> None:
         """Read and check the fitted params (a stored contract's: anything may be wrong with them)."""
@@ -172,9 +162,6 @@ class ObservationNovelty(MonitorFamily):
                 or not (self._std > 0).all() or self._k < 1 or self._window < 1 or self._pwin < 1):
             raise ValueError(f"shapes do not fit: keys {self._keys}, dims {self._dims}, "
                              f"reference {self._ref.shape}, k {self._k}, window {self._window}")
-
-    def observation_keys(self) -> tuple[str, ...]:
-        return self._keys if self._fitted else ()
 
     def reset(self) -> None:
         self._n = 0
