@@ -46,7 +46,7 @@ from safecontract.proxy.enforcement.enforcer import Enforcer, NoSafeActionError
 from safecontract.proxy.enforcement.modes import check_mode
 from safecontract.proxy.enforcement.violations import ViolationTable
 from safecontract.proxy.guard_inputs import as_array, is_valid_raw, unbounded_contract
-from safecontract.proxy.monitors.base import ChunkView, MonitorSet
+from safecontract.proxy.monitors.base import RECORDS, ChunkView, MonitorSet
 from safecontract.proxy.monitors.config import MonitorConfig
 from safecontract.proxy.reports import (
     WIRE_VIOLATION_LIMIT,
@@ -463,8 +463,11 @@ class SafetyGuard:
         contract = self.contract if self.contract is not None else unbounded_contract(self._dim)
         self._enforcer = Enforcer(contract, self.mode, executed_steps=self.executed_steps, backend=self.backend)
         config = self._monitor_config or MonitorConfig.for_contract(contract)
+        # Every chunk executed to its end (no executed_steps) leaves no unexecuted tail: families that read
+        # one would never see evidence, so they stay idle (the same values, none of the cost).
+        records = RECORDS if self.executed_steps is not None else tuple(r for r in RECORDS if r != "tail")
         self._monitors = MonitorSet(config, self._dim, backend=self.backend, families=self._monitor_families,
-                                    params=self._monitor_params)
+                                    params=self._monitor_params, records=records)
         if self._soft_tail.shape[1] != self._dim:
             self._soft_tail = np.empty((0, self._dim))
         return self._enforcer

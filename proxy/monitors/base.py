@@ -281,10 +281,12 @@ class MonitorSet:
 
     families: registry names (None = every registered family at construction time). params: the fitted
     parameters by family name (``contract.metadata["monitor_params"]``); a family without an entry gets None.
+    records: what the stream will carry (``RECORDS``, default all): a family that needs another is idle.
     """
 
     def __init__(self, config: MonitorConfig, dim: int, *, backend: str = "auto",
-                 families: Sequence[str] | None = None, params: Mapping[str, Mapping[str, Any]] | None = None) -> None:
+                 families: Sequence[str] | None = None, params: Mapping[str, Mapping[str, Any]] | None = None,
+                 records: Iterable[str] = RECORDS) -> None:
         self.config = config
         self.dim = dim
         params = params or {}
@@ -295,7 +297,8 @@ class MonitorSet:
             keys.update(dict.fromkeys(m.observation_keys()))
         #: the observation keys the members read, in order (what the proxy extracts from each request)
         self.observation_keys: tuple[str, ...] = tuple(keys)
-        self._live = tuple(m for m in self.members if m.live)
+        have = frozenset(records)
+        self._live = tuple(m for m in self.members if m.live and m.needs <= have)
         self._values: dict[str, float] = {}
         self._n = 0
         self.reset()
