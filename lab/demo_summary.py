@@ -55,20 +55,37 @@ def length_confounded(selection: Mapping[str, Any]) -> bool:
 
 
 def signature(selection: Mapping[str, Any]) -> tuple[str, dict[str, Any], bool] | None:
-    """(monitor, its entry, length_normalised_pick) of a ranking, or None without one.
+    """(monitor, its entry, length_normalised_pick) of a ranking, or None when the statistics support none.
 
-    The best monitor, except under the length confound: then the best monitor that is not a sum or
-    count over the episode (LENGTH_DRIVEN), so that the signature is not episode length in disguise.
+    Only a monitor the ranking recommends (``primary`` or ``secondary``: its AUROC is told apart from chance
+    after Holm's correction) can be a signature: the best of them, except under the length confound, where it
+    is the best recommended monitor that is not a sum or count over the episode (LENGTH_DRIVEN), so that the
+    signature is not episode length in disguise. None when no monitor is recommended (every one "avoid"), or
+    under the confound when only length-driven ones are.
     """
     ranking = list(selection.get("ranking") or [])
-    if not ranking:
+    rec = selection.get("recommended") or {}
+    supported = set(rec.get("primary") or ()) | set(rec.get("secondary") or ())
+    candidates = [m for m in ranking if m in supported]
+    if not candidates:
         return None
-    pick, normalised = ranking[0], False
+    pick = candidates[0]
     if length_confounded(selection):
-        rest = [m for m in ranking if m not in LENGTH_DRIVEN]
-        if rest:
-            pick, normalised = rest[0], rest[0] != ranking[0]
-    return pick, selection["monitors"][pick], normalised
+        rest = [m for m in candidates if m not in LENGTH_DRIVEN]
+        if not rest:
+            return None
+        pick = rest[0]
+    return pick, selection["monitors"][pick], pick != ranking[0]
+
+
+def no_signature_reason(selection: Mapping[str, Any]) -> str:
+    """Why ``signature`` found none (for the printed summary)."""
+    if not selection.get("ranking"):
+        return "no monitor could be evaluated"
+    if length_confounded(selection):
+        return ("no signature: the only monitors told apart from chance are sums or counts over the episode, "
+                "and episode length alone does as well (length confound)")
+    return "no signature: no monitor is told apart from chance (the ranking marks every one 'avoid')"
 
 
 def short_error(err: str | None) -> str:
@@ -114,7 +131,7 @@ def _signature_lines(spec: str, entry: Mapping[str, Any], prefix: int) -> list[s
         return [f"  {spec}: not ranked: {short_error(entry.get('selection_error'))}"]
     sig = signature(sel)
     if sig is None:
-        return [f"  {spec}: no monitor could be evaluated"]
+        return [f"  {spec}: {no_signature_reason(sel)}"]
     name, m, normalised = sig
     lines = [f"  signature: {name}  AUROC {m['auroc']:.2f} {_ci(m)}  ->  {READINGS.get(name, name)}"]
     length = (sel.get("baselines") or {}).get("episode_length")
@@ -141,19 +158,26 @@ def _signature_lines(spec: str, entry: Mapping[str, Any], prefix: int) -> list[s
 def finding_lines(results: Mapping[str, Any]) -> list[str]:
     """The headline: each ranked source's signature, and whether they differ."""
     sigs: dict[str, tuple[str, dict[str, Any]]] = {}
+    unsupported: dict[str, str] = {}
     for spec, entry in results["profiles"].items():
         sel = entry.get("selection")
         sig = signature(sel) if sel else None
         if sig is not None:
             sigs[spec] = (sig[0], sig[1])
+        elif sel:
+            unsupported[spec] = no_signature_reason(sel)
     lines = ["", "== the finding: which monitor each failure source lights up =="]
+    for spec, why in unsupported.items():
+        lines.append(f"  {spec:<40} {why}")
     if not sigs:
+        if unsupported:
+            return lines + ["=> no source has a signature the statistics support"]
         return lines + ["no source had enough successes and failures to rank (need 5 of each)"]
     for spec, (name, m) in sigs.items():
         lines.append(f"  {spec:<40} {name:<26} AUROC {m['auroc']:.2f} {_ci(m)}")
     distinct = {name for name, _ in sigs.values()}
     if len(sigs) < 2:
-        lines.append("=> only one source could be ranked: no comparison")
+        lines.append("=> only one source has a supported signature: no comparison")
     elif len(distinct) == len(sigs):
         lines.append("=> different failure sources light up different monitors (each source's own signature)")
     elif len(distinct) == 1:
@@ -219,5 +243,6 @@ def format_demo_summary(results: Mapping[str, Any], format_ranking_table: Any) -
     return "\n".join(lines)
 
 
-__all__ = ["LENGTH_DRIVEN", "READINGS", "finding_lines", "format_demo_summary", "length_confounded", "short_error",
+__all__ = ["LENGTH_DRIVEN", "READINGS", "finding_lines", "format_demo_summary", "length_confounded",
+           "no_signature_reason", "short_error",
            "signature", "trust_lines"]

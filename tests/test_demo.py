@@ -71,12 +71,15 @@ def _m(auroc: float, lo: float, hi: float) -> dict[str, Any]:
     return {"auroc": auroc, "ci95": [lo, hi], "p_value": 0.01, "p_holm": 0.05, "n": 20}
 
 
-def _selection(monitors: dict[str, float], length: float) -> dict[str, Any]:
+def _selection(monitors: dict[str, float], length: float, supported: int | None = None) -> dict[str, Any]:
+    """A ranking whose first ``supported`` monitors (default: those with AUROC >= 0.6) are recommended."""
     ranking = sorted(monitors, key=lambda k: -monitors[k])
+    n = sum(1 for k in ranking if monitors[k] >= 0.6) if supported is None else supported
     sel = {"n_success": 10, "n_failure": 10, "ranking": ranking,
            "monitors": {k: _m(v, v - 0.1, min(1.0, v + 0.1)) for k, v in monitors.items()},
            "baselines": {"episode_length": _m(length, length - 0.05, 1.0)},
-           "recommended": {"primary": ranking[:1], "secondary": [], "avoid": ranking[1:]}, "warnings": []}
+           "recommended": {"primary": ranking[:1][:n], "secondary": ranking[1:n], "avoid": ranking[n:]},
+           "warnings": []}
     if length >= monitors[ranking[0]] - 0.05:
         sel["warnings"].append("LENGTH CONFOUND: episode length alone predicts failure ...")
     return sel
@@ -89,6 +92,11 @@ def test_signature_is_length_normalised_under_the_length_confound() -> None:
     clean = _selection({"total_variation": 0.95, "stall_rate": 0.7}, length=0.6)
     assert signature(clean)[:1] == ("total_variation",) and signature(clean)[2] is False
     assert signature({"ranking": []}) is None
+    # Only a recommended monitor is a signature: when the ranking marks every monitor "avoid" there is none,
+    # and under the confound a length-driven one alone is none either.
+    assert signature(_selection({"stall_rate": 0.55, "jerk_rms": 0.52}, length=0.5, supported=0)) is None
+    only_sums = _selection({"total_variation": 0.95, "jerk_rms": 0.81}, length=1.0, supported=1)
+    assert signature(only_sums) is None
 
 
 def _results(sel_a: dict[str, Any], sel_b: dict[str, Any] | None) -> dict[str, Any]:
@@ -117,7 +125,13 @@ def test_the_finding_says_whether_the_signatures_differ() -> None:
     same = "\n".join(finding_lines(_results(stall, stall)))
     assert "same monitor (stall_rate): no difference shown" in same
     one = "\n".join(finding_lines(_results(stall, None)))
-    assert "only one source could be ranked" in one
+    assert "only one source has a supported signature" in one
+    # a source whose ranking supports no monitor is said to have none, never given the best "avoid" one
+    chance = _selection({"stall_rate": 0.58, "jerk_rms": 0.52}, length=0.5, supported=0)
+    text = "\n".join(finding_lines(_results(noise, chance)))
+    assert "no monitor is told apart from chance" in text and "only one source has a supported signature" in text
+    none = "\n".join(finding_lines(_results(chance, chance)))
+    assert "=> no source has a signature the statistics support" in none and "stall_rate" not in none
 
 
 def test_the_summary_prints_readings_the_length_check_and_trust_numbers() -> None:
