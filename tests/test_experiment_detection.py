@@ -108,6 +108,7 @@ def test_detection_scores_a_world_that_answers_differently(tmp_path: Path) -> No
     assert det["fit"]["folds"] == FOLDS and det["fit"]["observation_keys"] == [
         "observation.environment_state", "observation.state"]
     assert det["fit"]["families"]["dynamics_consistency"]["relative"] is True
+    assert "episode_length" not in det["in_distribution"]["monitors"]   # the baseline, not a monitor
     hard = det["shifts"]["damping=0.5"]
     assert hard["success"] == 0.0 and hard["expert_success"] == 0.0
     dyn = hard["monitors"]["dynamics_residual"]

@@ -91,6 +91,7 @@ def detection_results(out: Path, cfg: ExperimentConfig, spec: str, folder: str, 
     from safecontract.lab.experiment.analysis import finished
     from safecontract.proxy.alarm.policy_alarm import cross_fitted_traces, fit_families
     from safecontract.proxy.alarm.policy_calibration import monitor_traces
+    from safecontract.proxy.monitors.action_stream import BASELINE_METRICS
     from safecontract.proxy.selection.detection import score_detection
 
     cal_eps = _usable(finished(out / folder / CALIBRATION_CELL, cfg.n_calibration))
@@ -116,10 +117,13 @@ def detection_results(out: Path, cfg: ExperimentConfig, spec: str, folder: str, 
 
     test_traces = traces(test_eps)
     shift_traces = {w: traces(eps) for w, eps in worlds.items()}
-    names = list(cal_traces[0].values)
+    # episode_length is the length baseline, not a monitor: as a threshold on the steps so far it alarms on any
+    # episode that outlasts the calibration ones, a few steps before a time-out (the length-only alarm is the
+    # baseline the scoring reports instead).
+    names = [m for m in cal_traces[0].values if m not in BASELINE_METRICS]
     pairs = [(a, b) for i, a in enumerate(PAIR_METRICS) for b in PAIR_METRICS[i + 1:] if a in names and b in names]
     det = score_detection(cal_traces, test_traces, shift_traces, beta=cfg.beta, expert_success=expert_success,
-                          pairs=pairs, fallback="all")
+                          monitors=names, pairs=pairs, fallback="all")
     det["seeds"] = seeds
     det["fit"] = {"observation_keys": keys, "state_key": state_key, "folds": FOLDS,
                   "families": {k: {kk: v[kk] for kk in ("n_rows", "n_transitions", "steps", "relative") if kk in v}
