@@ -49,7 +49,7 @@ def test_and_or_combination_timing() -> None:
     assert mons["a|b"]["lead_steps_median"] == 260  # either: at the earlier crossing (40)
 
 
-def _hand_built() -> dict:
+def _hand_built(**kw) -> dict:
     # In distribution: 4 successes (a alarms on two of them, b on none), 2 failures (a alarms on one).
     test = [_tr(True, 300, [0.0, 5.0, 5.0]), _tr(True, 300, [0.0, 25.0, 25.0]),
             _tr(True, 300, [0.0, 10.0, 10.0]), _tr(True, 300, [0.0, 0.0, 30.0]),
@@ -61,7 +61,7 @@ def _hand_built() -> dict:
                _tr(False, 300, [0.0, 0.0, 0.0], [0.0, 0.0, 50.0]),      # a never,  b at 200
                _tr(True, 250, [0.0, 30.0, 30.0])]
     return score_detection(_calibration(), test, {"block_scale=1.4": shifted}, beta=0.1,
-                           expert_success={"block_scale=1.4": 0.9})
+                           expert_success={"block_scale=1.4": 0.9}, **kw)
 
 
 def test_tpr_fpr_balanced_accuracy_and_lead_on_a_hand_built_set() -> None:
@@ -93,6 +93,10 @@ def test_tpr_fpr_balanced_accuracy_and_lead_on_a_hand_built_set() -> None:
     assert m["a|b"]["balanced_accuracy"] == pytest.approx(0.75) and m["a|b"]["lead_steps_median"] == 150
     assert m["a|b"]["alarmed_failures"] == 4 and m["a|b"]["failures"] == 4
     assert w["best"] == "b"
+    assert w["best_early"] == "b" and out["early_lead"] == 100   # b's median lead is 100 steps
+    late = _hand_built(early_lead=101)["shifts"]["block_scale=1.4"]
+    assert late["best"] == "b" and late["best_early"] not in (None, "b")
+    assert late["monitors"][late["best_early"]]["lead_steps_median"] >= 101
     # JSON-safe and rendered.
     text = json.dumps(out, allow_nan=False)
     assert json.loads(text) == out

@@ -227,7 +227,7 @@ def score_detection(calibration: Sequence[EpisodeTrace], test: Sequence[EpisodeT
                     monitors: Sequence[str] | None = None, pairs: Iterable[tuple[str, str]] | None = None,
                     combine: Sequence[str] = (BOTH, EITHER), steps: Sequence[int] = DEFAULT_STEPS,
                     fallback: str = "all", trust_floor: int | None = None,
-                    thresholds: PolicyCalibration | None = None) -> dict[str, Any]:
+                    thresholds: PolicyCalibration | None = None, early_lead: int = 100) -> dict[str, Any]:
     """The ``policies[NAME].detection`` dict of ``results.json`` (module docstring), JSON-safe.
 
     calibration / test: in-distribution rollouts (calibration seeds / test seeds); shifts: shift string ->
@@ -238,6 +238,8 @@ def score_detection(calibration: Sequence[EpisodeTrace], test: Sequence[EpisodeT
     ``calibrate_policy`` (default: all in-distribution rollouts when successes are too few).
     thresholds: a calibration made already (its β then wins over ``beta``; ``calibration`` only supplies the
     length-only alarm's episodes and the pairs' reference maxima: those its ``calibrated_on`` names).
+    early_lead: a world's ``best_early`` is its best entry whose median lead is at least this many steps (a
+    sum over the episode can score well by firing just before every time-out: ``best`` does not see that).
     """
     calibration, test = list(calibration), list(test)
     if not calibration:
@@ -300,6 +302,7 @@ def score_detection(calibration: Sequence[EpisodeTrace], test: Sequence[EpisodeT
         "calibration": cal.to_dict(),
         "warnings": list(cal.warnings),
         "steps": [int(s) for s in steps_arr],
+        "early_lead": int(early_lead),
         "in_distribution": {
             "success": (int(id_succ.sum()) / n_test) if n_test else None,
             "episodes": n_test, "successes": int(id_succ.sum()),
@@ -343,6 +346,9 @@ def score_detection(calibration: Sequence[EpisodeTrace], test: Sequence[EpisodeT
             "length_only": {"tpr_shift": lo_tpr, "fpr_shift": lo_fpr, "fpr_id": lo_fpr_id, "balanced_accuracy": lo_ba},
             "monitors": mons,
             "best": max(ranked)[2] if ranked else None,
+            # An alarm a few steps before a time-out scores like an early one: the best that warns in time.
+            "best_early": max(early)[2] if (early := [r for r in ranked if (mons[r[2]]["lead_steps_median"] or 0)
+                                                       >= early_lead]) else None,
         }
     return _json_safe(out)
 
@@ -381,6 +387,14 @@ def _lead(x: float | None) -> str:
     return "–" if x is None else f"{x:g}"
 
 
+def _best(world: Mapping[str, Any], key: str) -> str:
+    name = world.get(key)
+    if name is None:
+        return "none"
+    m = world["monitors"][name]
+    return f"{_cell(name)} {_f(m['balanced_accuracy'])} (lead {_lead(m['lead_steps_median'])})"
+
+
 def detection_markdown(detection: Mapping[str, Any], *, policy: str | None = None, top: int | None = None) -> str:
     """``score_detection``'s dict as markdown (for ``table.md``): an in-distribution table, then one table per
     shift sorted by balanced accuracy (the best entry in bold). top: at most that many rows per table."""
@@ -411,7 +425,9 @@ def detection_markdown(detection: Mapping[str, Any], *, policy: str | None = Non
     for shift, w in detection.get("shifts", {}).items():
         lines += ["", (f"#### `{shift}`: success {_f(w.get('success'))} "
                        f"({w.get('successes')}/{w.get('episodes')}), expert {_f(w.get('expert_success'))}; "
-                       f"length-only balanced accuracy {_f(w.get('length_only_balanced_accuracy'))}"), "",
+                       f"length-only balanced accuracy {_f(w.get('length_only_balanced_accuracy'))}; best "
+                       f"{_best(w, 'best')}, best with a median lead of at least {detection.get('early_lead', 100)} "
+                       f"steps {_best(w, 'best_early')}"), "",
                   f"| monitor | balanced acc. | TPR shift | FPR shift | FPR id | median lead | {auroc_cols} |",
                   "|" + " --- |" * (6 + len(steps))]
         items = list(w.get("monitors", {}).items())
