@@ -192,14 +192,17 @@ def as_shift(shift: Shift | str | None) -> Shift | None:
     raise ValueError(f"a shift must be a Shift or its text, got {type(shift).__name__}")
 
 
-def parse_shifts(texts: Iterable[str] | None) -> list[Shift]:
-    """Parse repeated ``--shift`` texts; ValueError on a bad one or the same world twice."""
+def parse_shifts(texts: Iterable[str] | None, task: str | None = None) -> list[Shift]:
+    """Parse repeated ``--shift`` texts; ValueError on a bad one, the same world twice, or (given ``task``) a
+    task that cannot run under a shift (``check_task``)."""
     out: list[Shift] = []
     for text in texts or ():
         s = Shift.parse(text)
         if s in out:
             raise ValueError(f"the shift {s} is given twice")
         out.append(s)
+    if task is not None:
+        check_task(task, out)
     return out
 
 

@@ -113,11 +113,10 @@ def run(args: argparse.Namespace) -> int:
     if args.nominal_episodes < 0:
         print("error: --nominal-episodes must be >= 0", file=sys.stderr)
         return 2
-    from safecontract.clients.shifts import check_task, parse_shifts
+    from safecontract.clients.shifts import parse_shifts
 
     try:
-        shifts = parse_shifts(args.shift)
-        check_task(args.task, shifts)
+        shifts = parse_shifts(args.shift, args.task)
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

@@ -66,13 +66,12 @@ def run(args: argparse.Namespace) -> int:
     from safecontract.clients.runfolder import format_summary, load_episode, summarize
     from safecontract.clients.runner import RunConfig
     from safecontract.clients.runner import run as run_episodes
-    from safecontract.clients.shifts import check_task, parse_shifts
+    from safecontract.clients.shifts import parse_shifts
     from safecontract.lab.demos import save_demos
 
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     try:
-        shifts = parse_shifts(args.shift)
-        check_task(args.task, shifts)
+        shifts = parse_shifts(args.shift, args.task)
     except ValueError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

@@ -141,11 +141,10 @@ class ExperimentConfig:
     def shift_worlds(self) -> list[Any]:
         """The parsed shifts (``clients.shifts.Shift``), checked: PushT only, no world twice, canonical
         text, and the task's expert among the policies (its success in each world is the difficulty)."""
-        from safecontract.clients.shifts import check_task, parse_shifts
+        from safecontract.clients.shifts import parse_shifts
 
         try:
-            worlds = parse_shifts(self.shifts)
-            check_task(self.task, worlds)
+            worlds = parse_shifts(self.shifts, self.task)
         except ValueError as exc:
             raise ExperimentError(str(exc)) from None
         odd = [f"{s!r} (write {str(w)!r})" for s, w in zip(self.shifts, worlds, strict=True) if s != str(w)]
