@@ -112,6 +112,31 @@ def select_episode(arrays: dict[str, np.ndarray], success: bool, *, actions: str
     return {"success": bool(success), "chunks": [c.tolist() for c in np.split(acts, cuts)]}
 
 
+def chunk_bounds(arrays: dict[str, np.ndarray]) -> list[tuple[int, int]]:
+    """[start, end) of each chunk's executed steps in a recorded episode (``chunk_start`` (T,) bool; the first
+    step always starts one), empty chunks left out."""
+    t_len = int(np.asarray(arrays["raw_actions"]).shape[0])
+    starts = np.flatnonzero(np.asarray(arrays.get("chunk_start", np.zeros(0, dtype=bool)), dtype=bool)).tolist()
+    if not starts or starts[0] != 0:
+        starts = [0, *starts]
+    return [(a, b) for a, b in zip(starts, [*starts[1:], t_len], strict=True) if b > a]
+
+
+def policy_episode(arrays: dict[str, np.ndarray], success: bool, keys: list[str]) -> dict[str, Any] | None:
+    """One recorded rollout as a chunk record of ``POST /v1/contracts/{name}/calibrate-policy``: the raw
+    executed steps of each chunk and the observation values (``obs_<key>``, KEYS) the robot sent with its
+    request. None when it has no step or a non-finite action (an episode the proxy held)."""
+    from safecontract.clients.episode import OBSERVATION_PREFIX
+
+    raw = np.asarray(arrays["raw_actions"], dtype=np.float64)
+    if raw.ndim != 2 or raw.shape[0] == 0 or not np.isfinite(raw).all():
+        return None
+    bounds = chunk_bounds(arrays)
+    obs = {k: np.asarray(arrays[OBSERVATION_PREFIX + k], dtype=np.float64) for k in keys}
+    return {"success": bool(success), "chunks": [raw[a:b].tolist() for a, b in bounds],
+            "observations": [{k: v[a].tolist() for k, v in obs.items()} for a, _ in bounds]}
+
+
 def select_body_from_run(
     run_dir: str | Path,
     *,

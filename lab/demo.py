@@ -70,6 +70,26 @@ class DemoOptions:
     # Shifted worlds (clients/shifts.py canonical texts): after the in-distribution runs, the nominal
     # expert and every source run again in each (PushT only). Empty: the demo as it always was.
     shifts: list[str] = field(default_factory=list)
+    # The learned-policy demo (lab/demo_learned.py), PushT's default unless ``synthetic`` or sources are given:
+    # the checkpoint (None: the shipped Diffusion), its calibration rollouts (recorded once, cached) and the
+    # policy alarm's budget. With it, ``shifts`` are the test worlds (empty: its default world) and
+    # ``episodes`` the test episodes per world.
+    synthetic: bool = False
+    checkpoint: str | None = None
+    calibration_episodes: int = 100
+    policy_beta: float = 0.1
+
+    @property
+    def calibration_seed(self) -> int:
+        """The first seed of the policy's calibration rollouts: apart from every test seed (seed + i)."""
+        from safecontract.lab.experiment.config import CALIBRATION_SEED_OFFSET
+
+        return self.seed + CALIBRATION_SEED_OFFSET
+
+    @property
+    def learned(self) -> bool:
+        """Whether this runs the learned-policy demo (PushT, no --synthetic, no sources or server named)."""
+        return self.task == "pusht" and not self.synthetic and not self.profiles and not self.policy_server
 
 
 def task_envelope(task: str) -> dict[str, Any]:
@@ -151,31 +171,82 @@ def analyse_source(stack: Any, mode: str, run_dir: Path, episodes: int, monitor_
     return entry
 
 
+@dataclass
+class DemoLog:
+    """What a demo prints (nothing when quiet) and how long each of its stages took (name -> seconds)."""
+
+    quiet: bool = False
+    timings: dict[str, float] = field(default_factory=dict)
+
+    def say(self, msg: str = "") -> None:
+        if not self.quiet:
+            print(msg, flush=True)
+
+    def lap(self, name: str, t0: float) -> None:
+        """Record the stage NAME as having run since perf_counter() == t0."""
+        self.timings[name] = round(time.perf_counter() - t0, 2)
+
+    def closing(self, out: Path, wall_s: float) -> None:
+        """The last lines: the recording, the stage timings, the total."""
+        if (out / "rerun.rrd").exists():
+            self.say(f"recording:  {out / 'rerun.rrd'}   (open with: rerun {out / 'rerun.rrd'})")
+        self.say("timings: " + ", ".join(f"{k.removesuffix('_s')} {v:.0f} s" for k, v in self.timings.items()))
+        self.say(f"demo finished in {wall_s:.0f} s")
+
+
+def run_folder(opts: DemoOptions) -> Path:
+    """The demo's run folder (--out, default runs/demo-TIMESTAMP), created, absolute."""
+    out = Path(opts.out or Path("runs") / time.strftime("demo-%Y%m%d-%H%M%S")).resolve()
+    out.mkdir(parents=True, exist_ok=True)
+    return out
+
+
+def calibrate_contract(stack: Any, opts: DemoOptions, episodes: list[np.ndarray], contract_name: str, out: Path,
+                       say: Callable[[str], None]) -> tuple[dict[str, Any], Any]:
+    """``POST /v1/contracts/NAME/calibrate`` from the demonstrations (msgpack-numpy: no giant JSON); writes
+    contract.json and calibration.json, prints the report. Returns (the answer, the contract's monitor config:
+    offline scoring must use the thresholds the proxy monitored with)."""
+    from safecontract.lab.demos import calibration_payload
+    from safecontract.proxy.contract.calibrate import CalibrationReport
+    from safecontract.wire.msgpack_numpy import packb
+
+    envelope = task_envelope(opts.task)
+    body = packb(calibration_payload(opts.task, episodes, alpha=opts.alpha, beta=opts.beta, seed=0))
+    answer = stack.request(opts.mode, "POST", f"/v1/contracts/{contract_name}/calibrate", body,
+                           content_type="application/msgpack")
+    (out / "contract.json").write_text(json.dumps(answer["contract"], indent=2))
+    (out / "calibration.json").write_text(json.dumps(answer["report"], indent=2))
+    say(f"\n== calibration (POST /v1/contracts/{contract_name}/calibrate; envelope: {envelope['source']}; "
+        f"state_key: {envelope['state_key']}) ==")
+    say(CalibrationReport.from_dict(answer["report"]).format_table())
+    return answer, (answer["contract"].get("metadata") or {}).get("monitors")
+
+
 def run_demo(opts: DemoOptions) -> int:
+    """The demo: the learned-policy flow (lab/demo_learned.py) when ``opts.learned``, else the synthetic one."""
+    if opts.learned:
+        from safecontract.lab.demo_learned import run_learned_demo
+
+        return run_learned_demo(opts)
+    return run_sources_demo(opts)
+
+
+def run_sources_demo(opts: DemoOptions) -> int:
+    """Failure sources (synthetic profiles, or the ones given) ranked per source (module docstring)."""
     from safecontract.clients.runfolder import summarize
     from safecontract.clients.runner import RunConfig, run
     from safecontract.lab.demo_summary import format_demo_summary, short_error, signature
-    from safecontract.lab.demos import EXPERTS, calibration_payload, min_alarm_episodes
+    from safecontract.lab.demos import EXPERTS, min_alarm_episodes
     from safecontract.lab.experiment.alarms import trust_summary
     from safecontract.lab.experiment.analysis import finished
     from safecontract.lab.heatmap import write_auroc_heatmap
     from safecontract.lab.stack import LocalStack, ProxySpec
-    from safecontract.proxy.contract.calibrate import CalibrationReport
     from safecontract.proxy.selection.ranking import format_ranking_table
-    from safecontract.wire.msgpack_numpy import packb
 
     t_start = time.perf_counter()
-    timings: dict[str, float] = {}
-    out = Path(opts.out or Path("runs") / time.strftime("demo-%Y%m%d-%H%M%S")).resolve()
-    out.mkdir(parents=True, exist_ok=True)
-
-    def say(msg: str = "") -> None:
-        if not opts.quiet:
-            print(msg, flush=True)
-
-    def lap(name: str, t0: float) -> None:
-        timings[name] = round(time.perf_counter() - t0, 2)
-
+    out = run_folder(opts)
+    log = DemoLog(opts.quiet)
+    say, lap, timings = log.say, log.lap, log.timings
     contract_name = f"{opts.task}-demo"
     sources: Sources = resolve_sources(opts.task, [opts.policy_server] if opts.policy_server else opts.profiles)
     say(f"SafeContract demo ({opts.task}) -> {out}")
@@ -219,22 +290,11 @@ def run_demo(opts: DemoOptions) -> int:
             web = _viewer_url(stack.log_dir / f"proxy-{opts.mode}.log")
             say(f"live Rerun viewer: {web or 'see ' + str(stack.log_dir / f'proxy-{opts.mode}.log')}")
 
-        # 3. calibrate through the proxy's REST endpoint (msgpack-numpy: no giant JSON)
+        # 3. calibrate through the proxy's REST endpoint
         t0 = time.perf_counter()
-        envelope = task_envelope(opts.task)
-        body = packb(calibration_payload(opts.task, episodes, alpha=opts.alpha, beta=opts.beta, seed=0))
-        answer = stack.request(opts.mode, "POST", f"/v1/contracts/{contract_name}/calibrate", body,
-                               content_type="application/msgpack")
-        report = CalibrationReport.from_dict(answer["report"])
-        # Offline selection must score episodes with the same thresholds the proxy monitored with.
-        monitor_config = (answer["contract"].get("metadata") or {}).get("monitors")
+        answer, monitor_config = calibrate_contract(stack, opts, episodes, contract_name, out, say)
         results["alarm"] = answer["contract"].get("alarm")
-        (out / "contract.json").write_text(json.dumps(answer["contract"], indent=2))
-        (out / "calibration.json").write_text(json.dumps(answer["report"], indent=2))
         lap("calibration_s", t0)
-        say(f"\n== calibration (POST /v1/contracts/{contract_name}/calibrate; envelope: {envelope['source']}; "
-            f"state_key: {envelope['state_key']}) ==")
-        say(report.format_table())
 
         # 4. episodes through the proxy (the nominal expert first: the trust reference);
         # 5. rankings and trust numbers per source
@@ -288,10 +348,7 @@ def run_demo(opts: DemoOptions) -> int:
         say(format_shift_summary(results))
     say(f"\nrun folder: {out}")
     say(f"heat map:   {heatmap}")
-    if (out / "rerun.rrd").exists():
-        say(f"recording:  {out / 'rerun.rrd'}   (open with: rerun {out / 'rerun.rrd'})")
-    say("timings: " + ", ".join(f"{k.removesuffix('_s')} {v:.0f} s" for k, v in timings.items()))
-    say(f"demo finished in {results['wall_s']:.0f} s")
+    log.closing(out, results["wall_s"])
     return 0
 
 

@@ -187,7 +187,8 @@ def finding_lines(results: Mapping[str, Any]) -> list[str]:
     return lines
 
 
-def _rate(r: Mapping[str, Any] | None) -> str:
+def rate_text(r: Mapping[str, Any] | None) -> str:
+    """'k/n [lo, hi]' of a rate dict (``alarms.rate``: Wilson 95 %), '-' without trials."""
     if not r or not r.get("n"):
         return "-"
     lo, hi = r.get("wilson_ci95") or (float("nan"), float("nan"))
@@ -212,8 +213,8 @@ def trust_lines(results: Mapping[str, Any]) -> list[str]:
         mod = f"{t['steps_modified']:,}/{t['executed_steps']:,}" + ("" if frac is None else f" ({100 * frac:.2f}%)")
         lead = (t.get("lead_time_steps") or {}).get("median")
         lead_text = "-" if lead is None else f"{lead:.0f} steps"
-        lines.append(f"{spec:<40} {mod:>20} {_rate(t.get('false_alarms_on_successes')):>22} "
-                     f"{_rate(t.get('detection_on_failures')):>22} {lead_text:>13}")
+        lines.append(f"{spec:<40} {mod:>20} {rate_text(t.get('false_alarms_on_successes')):>22} "
+                     f"{rate_text(t.get('detection_on_failures')):>22} {lead_text:>13}")
     if results.get("nominal"):
         lines.append("(nominal: the expert alone, what a healthy policy gets from the proxy; alarms on successes of a "
                      "fault profile are not all false: a degraded episode may still succeed)")

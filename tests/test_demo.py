@@ -169,5 +169,7 @@ def test_demo_cli_defaults() -> None:
     from safecontract.lab.demo import DEFAULT_EPISODES
 
     args = build_parser().parse_args(["demo"])
-    assert args.episodes == DEFAULT_EPISODES == 20 and args.profiles is None and args.camera is True
+    # --episodes resolves per flow: 20 per source with --synthetic, DEFAULT_TEST_EPISODES per world otherwise
+    assert args.episodes is None and DEFAULT_EPISODES == 20 and args.profiles is None and args.camera is True
+    assert args.synthetic is False and args.checkpoint is None
     assert build_parser().parse_args(["demo", "--no-camera"]).camera is False

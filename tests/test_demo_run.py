@@ -1,6 +1,6 @@
 """`safecontract demo` end to end, small: real policy server, real proxy, real robots, the .rrd read back.
 
-Two runs: the default (synthetic) sources, whose recording must hold what each robot saw (camera
+Two runs of ``--synthetic`` (the learned-policy default: tests/test_demo_learned.py): the synthetic sources, whose recording must hold what each robot saw (camera
 frames, its state) and each session's panel; and learned sources, two tiny random-weight LeRobot ACT
 checkpoints found under ``$SAFECONTRACT_CHECKPOINTS/pusht`` (the path issue 16's trained checkpoints
 will take), which the demo must pick up and name as learned.
@@ -30,7 +30,7 @@ def test_demo_records_what_each_robot_saw(tmp_path: Path) -> None:
     from safecontract.lab.demo_sources import TASK_PROFILES
 
     out = tmp_path / "demo"
-    summary = _demo(out, "--episodes", "2", "--nominal-episodes", "2")
+    summary = _demo(out, "--synthetic", "--episodes", "2", "--nominal-episodes", "2")
     assert summary["sources"]["kind"] == "synthetic"
     assert list(summary["profiles"]) == list(TASK_PROFILES["pusht"])
     for entry in summary["profiles"].values():
@@ -68,7 +68,7 @@ def test_demo_uses_learned_checkpoints_when_present(tmp_path: Path, monkeypatch:
         make_tiny_lerobot_checkpoint("act", root / "pusht" / name, horizon=10, seed=seed)
     monkeypatch.setenv("SAFECONTRACT_CHECKPOINTS", str(root))
     out = tmp_path / "learned"
-    rc = cli_main(["demo", "--out", str(out), "--cache-dir", str(tmp_path / "cache"), "--demos", "4",
+    rc = cli_main(["demo", "--synthetic", "--out", str(out), "--cache-dir", str(tmp_path / "cache"), "--demos", "4",
                    "--episodes", "1", "--nominal-episodes", "0", "--workers", "1", "--rerun", "off"])
     assert rc == 0
     printed = capsys.readouterr().out

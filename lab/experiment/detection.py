@@ -56,22 +56,17 @@ def observation_keys(arrays: Sequence[Mapping[str, np.ndarray]]) -> list[str]:
 def episode_views(arrays: Mapping[str, np.ndarray], keys: Sequence[str], state_key: str | None) -> list[Any]:
     """The ChunkViews the proxy built for one recorded episode (module docstring), in order."""
     from safecontract.clients.episode import OBSERVATION_PREFIX
+    from safecontract.clients.runfolder import chunk_bounds
     from safecontract.proxy.monitors.base import ChunkView
 
     raw = np.asarray(arrays["raw_actions"], dtype=np.float64)
-    t_len = raw.shape[0]
-    starts = np.flatnonzero(np.asarray(arrays["chunk_start"], dtype=bool)).tolist()
-    if not starts or starts[0] != 0:
-        starts = [0, *starts]
     obs = {k: np.asarray(arrays[OBSERVATION_PREFIX + k], dtype=np.float64) for k in keys
            if OBSERVATION_PREFIX + k in arrays}
     state_arr = np.asarray(arrays[OBSERVATION_PREFIX + state_key], dtype=np.float64) \
         if state_key and OBSERVATION_PREFIX + state_key in arrays else None
     views: list[Any] = []
     prev: tuple[np.ndarray, int] | None = None
-    for i, (a, b) in enumerate(zip(starts, [*starts[1:], t_len], strict=True)):
-        if b <= a:
-            continue
+    for i, (a, b) in enumerate(chunk_bounds(arrays)):
         chunk = raw[a:b]
         views.append(ChunkView(chunk, chunk, None if prev is None else prev[0], 0 if prev is None else prev[1],
                                None if state_arr is None else state_arr[a], a, i, None,
@@ -89,16 +84,34 @@ def detection_results(out: Path, cfg: ExperimentConfig, spec: str, folder: str, 
                       config: Any, expert_success: Mapping[str, float | None]) -> dict[str, Any]:
     """``policies[spec].detection`` (module docstring). config: the monitors' thresholds (MonitorConfig)."""
     from safecontract.lab.experiment.analysis import finished
+
+    cal_eps = finished(out / folder / CALIBRATION_CELL, cfg.n_calibration)
+    test_eps = finished(out / folder / SHIFT_CONDITION, cfg.episodes)
+    worlds = {str(w): finished(out / folder / w.slug, cfg.episodes) for w in cfg.shift_worlds()}
+    seeds = {"calibration": [cfg.calibration_seed, cfg.calibration_seed + cfg.n_calibration - 1],
+             "test": [cfg.seed, cfg.seed + cfg.episodes - 1]}
+    return score_rollouts(cal_eps, test_eps, worlds, contract, config, beta=cfg.beta, seed=cfg.seed,
+                          expert_success=expert_success, seeds=seeds)
+
+
+def score_rollouts(cal_eps: Sequence[tuple[dict[str, Any], dict[str, np.ndarray]]],
+                   test_eps: Sequence[tuple[dict[str, Any], dict[str, np.ndarray]]],
+                   worlds: Mapping[str, Sequence[tuple[dict[str, Any], dict[str, np.ndarray]]]],
+                   contract: Mapping[str, Any], config: Any, *, beta: float, seed: int = 0,
+                   expert_success: Mapping[str, float | None] | None = None,
+                   seeds: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    """The detection scoring of recorded rollouts ((record, arrays) pairs, ``analysis.finished``): calibration
+    (in distribution, seeds of their own), in-distribution test, and test per shifted world (its canonical text);
+    the families cross-fitted on the calibration rollouts (module docstring). Returns ``score_detection``'s dict
+    plus ``seeds`` and ``fit``, or ``{"error": why}`` when the calibration rollouts are too few."""
     from safecontract.proxy.alarm.policy_alarm import cross_fitted_traces, fit_families
     from safecontract.proxy.alarm.policy_calibration import monitor_traces
     from safecontract.proxy.monitors.action_stream import BASELINE_METRICS
     from safecontract.proxy.selection.detection import score_detection
 
-    cal_eps = _usable(finished(out / folder / CALIBRATION_CELL, cfg.n_calibration))
-    test_eps = _usable(finished(out / folder / SHIFT_CONDITION, cfg.episodes))
-    worlds = {str(w): _usable(finished(out / folder / w.slug, cfg.episodes)) for w in cfg.shift_worlds()}
-    seeds = {"calibration": [cfg.calibration_seed, cfg.calibration_seed + cfg.n_calibration - 1],
-             "test": [cfg.seed, cfg.seed + cfg.episodes - 1]}
+    cal_eps, test_eps = _usable(cal_eps), _usable(test_eps)
+    worlds = {w: _usable(eps) for w, eps in worlds.items()}
+    seeds = dict(seeds or {})
     if len(cal_eps) < FOLDS:
         return {"error": f"{len(cal_eps)} usable calibration rollouts: the cross-fitting needs at least {FOLDS}",
                 "seeds": seeds}
@@ -108,8 +121,8 @@ def detection_results(out: Path, cfg: ExperimentConfig, spec: str, folder: str, 
     cal_views = [episode_views(a, keys, state_key) for _, a in cal_eps]
     cal_traces = cross_fitted_traces(cal_views, [bool(r["success"]) for r, _ in cal_eps],
                                      [int(r["steps"]) for r, _ in cal_eps], config, dim, keys, folds=FOLDS,
-                                     seed=cfg.seed)
-    params = fit_families(cal_views, config, keys, seed=cfg.seed)
+                                     seed=seed)
+    params = fit_families(cal_views, config, keys, seed=seed)
 
     def traces(eps: list[tuple[dict, dict]]) -> list[Any]:
         return [monitor_traces(episode_views(a, keys, state_key), config, dim, success=bool(r["success"]),
@@ -122,7 +135,7 @@ def detection_results(out: Path, cfg: ExperimentConfig, spec: str, folder: str, 
     # baseline the scoring reports instead).
     names = [m for m in cal_traces[0].values if m not in BASELINE_METRICS]
     pairs = [(a, b) for i, a in enumerate(PAIR_METRICS) for b in PAIR_METRICS[i + 1:] if a in names and b in names]
-    det = score_detection(cal_traces, test_traces, shift_traces, beta=cfg.beta, expert_success=expert_success,
+    det = score_detection(cal_traces, test_traces, shift_traces, beta=beta, expert_success=expert_success or {},
                           monitors=names, pairs=pairs, fallback="all")
     det["seeds"] = seeds
     det["fit"] = {"observation_keys": keys, "state_key": state_key, "folds": FOLDS,
@@ -131,4 +144,4 @@ def detection_results(out: Path, cfg: ExperimentConfig, spec: str, folder: str, 
     return det
 
 
-__all__ = ["FOLDS", "PAIR_METRICS", "detection_results", "episode_views", "observation_keys"]
+__all__ = ["FOLDS", "PAIR_METRICS", "detection_results", "episode_views", "observation_keys", "score_rollouts"]
