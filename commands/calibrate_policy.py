@@ -1,5 +1,6 @@
 """`safecontract calibrate-policy CONTRACT.json RUN_DIR... --out NEW.json`: the alarm calibrated on a policy's own
-rollouts (proxy/alarm/policy_alarm.py), offline, from run folders (``safecontract sim`` / ``experiment`` output).
+rollouts (proxy/alarm/policy_alarm.py), offline, from run folders (``safecontract sim`` / ``experiment`` output), or
+with ``--store DB --policy NAME`` from the sessions a proxy recorded (``safecontract proxy --record-rollouts``).
 
 The same calibration as ``POST /v1/contracts/{name}/calibrate-policy`` (which takes the rollouts as chunk records):
 every monitor's threshold from the rollouts' per-episode maxima (a conformal quantile at --beta), on the
@@ -10,8 +11,10 @@ successes, or on all of them when the successes are too few (said in a warning);
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from pathlib import Path
+from typing import Any
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -24,7 +27,13 @@ def register(sub: argparse._SubParsersAction) -> None:
             "(run folders written by this version record them: obs_<key>)."),
     )
     p.add_argument("contract", help="the contract JSON to extend (e.g. from `safecontract calibrate`)")
-    p.add_argument("runs", nargs="+", help="run folders of the policy's in-distribution rollouts")
+    p.add_argument("runs", nargs="*", help="run folders of the policy's in-distribution rollouts")
+    p.add_argument("--store", metavar="DB", default=None,
+                   help="instead of run folders: a proxy's SQLite database, whose recorded sessions of --policy "
+                        "(proxy --record-rollouts; the episodes robots posted an outcome for) are the rollouts")
+    p.add_argument("--since", type=float, default=0.0, metavar="UNIX_S",
+                   help="with --store: only sessions recorded at or after this time (default: all)")
+    p.add_argument("--limit", type=int, default=1000, help="with --store: the newest N episodes (default 1000)")
     p.add_argument("--out", required=True, help="where to write the contract with its policy alarm")
     p.add_argument("--policy", default=None,
                    help="the policy the rollouts are of (its server metadata name; default: the one policy that "
@@ -56,6 +65,11 @@ def run(args: argparse.Namespace) -> int:
     except (OSError, ValueError) as exc:
         print(f"error: cannot read the contract {args.contract}: {exc}", file=sys.stderr)
         return 2
+    if bool(args.runs) == bool(args.store):
+        print("error: give run folders or --store DB (one of them)", file=sys.stderr)
+        return 2
+    if args.store:
+        return _from_store(args, contract)
     records, skipped = [], {"shifted": 0, "errored": 0, "other policy": 0}
     served: set[str] = set()
     for run_dir in args.runs:
@@ -109,6 +123,47 @@ def run(args: argparse.Namespace) -> int:
           f"episode alarms) <= {cal.guarantee:.3f} at beta = {cal.beta:g}")
     print(f"alarm: {alarm.monitor} > {alarm.threshold:.6g}; observation keys {', '.join(keys)}")
     for w in cal.warnings:
+        print(f"warning: {w}")
+    print(f"wrote {args.out}")
+    return 0
+
+
+def _from_store(args: argparse.Namespace, contract: Any) -> int:
+    """``--store``: the same calibration as ``POST /v1/contracts/{name}/calibrate-policy/sessions``."""
+    from safecontract.proxy.service.jobs import JobError
+    from safecontract.proxy.service.policy_body import calibrated_contract, parse_policy_calibration
+    from safecontract.proxy.service.store import Store
+
+    if not args.policy:
+        print("error: --store needs --policy NAME (the upstream policy whose sessions to use)", file=sys.stderr)
+        return 2
+    if not Path(args.store).is_file():
+        print(f"error: {args.store} is not a file (a proxy's --db)", file=sys.stderr)
+        return 2
+    store = Store(args.store)
+    try:
+        episodes, left_out = store.stored_rollouts(args.policy, since=args.since, limit=args.limit)
+    finally:
+        store.close()
+    if not episodes:
+        print(f"error: {args.store} holds no recorded episode of {args.policy!r} with an outcome (left out: "
+              f"{left_out}); the proxy records them with --record-rollouts", file=sys.stderr)
+        return 2
+    body = {"policy": args.policy, "episodes": episodes, "monitor": args.monitor, "beta": args.beta,
+            "fallback": args.fallback, "folds": args.folds, "seed": args.seed}
+    try:
+        out, alarm = calibrated_contract(contract.to_dict(), parse_policy_calibration(body, contract.state_key))
+    except JobError as exc:
+        print(f"error: {exc.detail}", file=sys.stderr)
+        return 2
+    from safecontract.wire.json_safe import json_safe
+
+    Path(args.out).write_text(json.dumps(json_safe(out, max_array=1 << 20), indent=2))
+    print(f"policy {args.policy!r}: {len(episodes)} recorded episodes ({sum(e['success'] for e in episodes)} "
+          f"successes) from {args.store}; left out: {left_out}")
+    print(f"thresholds rest on {alarm['calibrated_on']} (n = {alarm['n_episodes']}); alarm: {alarm['monitor']} > "
+          f"{alarm['threshold']}")
+    for w in alarm.get("warnings") or ():
         print(f"warning: {w}")
     print(f"wrote {args.out}")
     return 0

@@ -95,6 +95,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="audit rows kept, oldest deleted first (default %(default)s; 0 = unbounded)")
     p.add_argument("--audit-max-age-days", type=float, default=d("audit_max_age_days"), metavar="D",
                    help="audit rows older than this are deleted (default %(default)s; 0 = unbounded)")
+    p.add_argument("--record-rollouts", action="store_true",
+                   help="store every chunk's raw actions and observation values (the contract's state_key, what "
+                        "its fitted families read, and --record-observation keys) per session and episode, so that "
+                        "POST /v1/contracts/NAME/calibrate-policy/sessions can calibrate a policy alarm on the "
+                        "sessions robots posted outcomes for (default: off)")
+    p.add_argument("--record-observation", action="append", default=[], metavar="KEY", dest="rollout_keys",
+                   help="one more observation value recorded with --record-rollouts (repeatable), e.g. "
+                        "observation.environment_state")
     p.add_argument("--max-frame-bytes", type=int, default=d("max_frame_bytes"), metavar="B",
                    help="largest robot frame; larger ones get openpi's error (text, close 1011) "
                         "(default %(default)s)")
@@ -171,6 +179,8 @@ def run(args: argparse.Namespace) -> int:
             insecure_no_token=args.insecure_no_token,
             audit_max_rows=args.audit_max_rows,
             audit_max_age_days=args.audit_max_age_days,
+            record_rollouts=args.record_rollouts,
+            rollout_keys=tuple(args.rollout_keys),
             max_frame_bytes=args.max_frame_bytes,
             body_idle_timeout=args.body_idle_timeout,
             max_upstream_frame_bytes=args.max_upstream_frame_bytes,

@@ -84,6 +84,8 @@ SLOW_TESTS: frozenset[tuple[str, str]] = frozenset(
         ("test_experiment_detection.py", "test_detection_scores_a_world_that_answers_differently"),  # ~2-4 s
         ("test_policy_alarm.py", "test_rest_calibrates_a_stored_contract_on_the_policys_rollouts"),  # a server
         ("test_policy_alarm.py", "test_a_proxy_session_raises_the_policy_alarm_from_the_robots_observations"),
+        ("test_policy_alarm.py", "test_the_proxy_calibrates_the_policy_alarm_on_the_sessions_it_recorded"),  # ~8 s
+        ("test_policy_alarm.py", "test_a_proxy_that_does_not_record_rollouts_says_how_to"),  # the server fixture
         ("test_stats.py", "test_bootstrap_ci_seeded_and_consistent_with_a_loop"),  # 2.4 s: a Python-loop reference
         # Seconds below: -m "not slow" runs at load average 6-8 (about 2.5x a quiet machine's times).
         # The users of the recording fixture: it records a run through the sink, in a child process (9 s)

@@ -255,3 +255,97 @@ def test_a_proxy_session_raises_the_policy_alarm_from_the_robots_observations(tm
             assert session.last_report["monitors"]["dynamics_residual"] > contract.metadata[METADATA_KEY]["threshold"]
             assert any(r["alarm"] for r in reports)       # reached the robot (one chunk after it fired)
             assert up.requests[-1]["observation.state"].tolist() == [250.0, 250.0]
+
+
+def test_the_proxy_calibrates_the_policy_alarm_on_the_sessions_it_recorded(tmp_path: Path) -> None:
+    # A real proxy (--record-rollouts) and upstream on loopback; one robot connection runs several episodes
+    # (in-band resets) and posts an outcome for all but the last. Calibrating on the stored sessions must give
+    # exactly what the same rollouts, as the robot saw them, give in a calibrate-policy body.
+    import sys
+
+    import websockets.sync.client
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    from upstream_fixtures import UpstreamServer
+
+    from safecontract.proxy.service.config import ProxyConfig
+    from safecontract.proxy.service.server import ProxyServer
+    from safecontract.wire import msgpack_numpy as wire
+
+    token = "rollout-token-0123456789"
+    auth = {"Authorization": f"Bearer {token}"}
+    rng = np.random.default_rng(3)
+    keys = ["observation.environment_state", "observation.state"]
+    with UpstreamServer(horizon=K, dim=2) as up:
+        cfg = ProxyConfig(upstream=up.url, port=0, contract="arm", db_path=tmp_path / "p.db", mode="monitor",
+                          token=token, log_level="warning", upstream_timeout=5.0, first_upstream_timeout=5.0,
+                          record_rollouts=True, rollout_keys=("observation.environment_state",))
+        with ProxyServer(cfg) as srv, httpx.Client(base_url=srv.http_url, timeout=60) as http:
+            assert http.put("/v1/contracts/arm", json=_contract().to_dict(), headers=auth).status_code == 200
+            seen: list[dict] = []  # what the robot saw: the body calibrate-policy would get
+            with websockets.sync.client.connect(srv.ws_url, compression=None, max_size=None) as ws:
+                sid = wire.unpackb(ws.recv(timeout=10))["safety"]["session_id"]
+                for episode in range(8):
+                    chunks, observations = [], []
+                    for step in range(6):
+                        obs = {"observation.state": rng.uniform(0, 500, 2),
+                               "observation.environment_state": rng.uniform(0, 500, 16),
+                               "observation.image": np.zeros((48, 48, 3), dtype=np.uint8)}  # never recorded
+                        ws.send(wire.packb({**obs, "reset": episode > 0 and step == 0}))
+                        chunks.append(np.asarray(wire.unpackb(ws.recv(timeout=10))["safety"]["raw_actions"]).tolist())
+                        observations.append({k: obs[k].tolist() for k in keys})
+                    if episode < 7:  # the last episode gets no outcome: it is left out
+                        ok = episode % 2 == 0
+                        r = http.post(f"/v1/sessions/{sid}/outcome", json={"success": ok, "steps": 6 * K},
+                                      headers=auth)
+                        assert r.status_code == 200, r.text
+                        seen.append({"success": ok, "chunks": chunks, "executed": [K] * 6,
+                                     "observations": observations})
+            body = {"policy": "fixture", "beta": 0.3, "observation_keys": keys}
+            stored = http.post("/v1/contracts/arm/calibrate-policy/sessions", json=body, headers=auth)
+            assert stored.status_code == 200, stored.text
+            got = stored.json()
+            assert got["version"] == 2 and got["sessions"] == {"episodes": 7, "successes": 4, "sessions": 1,
+                                                               "left_out": {"no_outcome": 1, "held": 0}}
+            direct = http.post("/v1/contracts/arm/calibrate-policy", json={**body, "episodes": seen}, headers=auth)
+            assert direct.status_code == 200, direct.text
+            assert got["alarm"]["n_episodes"] == direct.json()["alarm"]["n_episodes"] == 7
+            assert got["alarm"]["thresholds"] == pytest.approx(direct.json()["alarm"]["thresholds"])
+            assert got["alarm"]["observation_keys"] == keys
+            assert 0 < got["alarm"]["thresholds"]["dynamics_residual"] < float("inf")
+            versions = http.get("/v1/contracts/arm/versions", headers=auth).json()["versions"]
+            assert [v["source"] for v in versions][-2:] == ["calibrate-policy-sessions", "calibrate-policy"]
+            # refusals: a policy with no recorded episode, a bad body, no token
+            r = http.post("/v1/contracts/arm/calibrate-policy/sessions", json={"policy": "other"}, headers=auth)
+            assert r.status_code == 422 and "no recorded episode of policy 'other'" in r.text
+            for bad in ({"policy": "fixture", "episodes": []}, {"policy": "fixture", "limit": 0}, {}):
+                assert http.post("/v1/contracts/arm/calibrate-policy/sessions", json=bad,
+                                 headers=auth).status_code == 422
+            assert http.post("/v1/contracts/arm/calibrate-policy/sessions", json=body).status_code == 401
+        # the CLI reads the same store offline and calibrates the same alarm
+        from safecontract.cli import main as cli_main
+
+        _contract().to_json(tmp_path / "c.json")
+        assert cli_main(["calibrate-policy", str(tmp_path / "c.json"), "--store", str(tmp_path / "p.db"),
+                         "--policy", "fixture", "--beta", "0.3", "--out", str(tmp_path / "cli.json")]) == 0
+        cli = json.loads((tmp_path / "cli.json").read_text())["metadata"][METADATA_KEY]
+        assert cli["thresholds"] == pytest.approx(got["alarm"]["thresholds"])
+        assert cli_main(["calibrate-policy", str(tmp_path / "c.json"), "--store", str(tmp_path / "p.db"),
+                         "--out", str(tmp_path / "x.json")]) == 2  # --store needs --policy
+        # retention applies to the recorded rollouts too
+        from safecontract.proxy.service.store import Store
+
+        store = Store(tmp_path / "p.db")
+        assert len(store.stored_rollouts("fixture")[0]) == 7
+        store.prune_audit(max_rows=1)
+        assert store.stored_rollouts("fixture")[0] == []
+        store.close()
+
+
+def test_a_proxy_that_does_not_record_rollouts_says_how_to(http: httpx.Client) -> None:
+    auth = {"Authorization": "Bearer policy-token-0123456789"}
+    assert http.put("/v1/contracts/arm2", json=_contract().to_dict(), headers=auth).status_code == 200
+    r = http.post("/v1/contracts/arm2/calibrate-policy/sessions", json={"policy": "fixture"}, headers=auth)
+    assert r.status_code == 422 and "--record-rollouts" in r.text
+    assert http.post("/v1/contracts/nothing/calibrate-policy/sessions", json={"policy": "fixture"},
+                     headers=auth).status_code == 404

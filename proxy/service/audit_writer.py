@@ -18,7 +18,7 @@ class AuditWriter:
     The same thread keeps the store up (never the event loop): it heartbeats the store's instance
     every ``heartbeat_s``, and every ``maintenance_s`` applies the audit retention
     (``max_rows`` / ``max_age_s``, 0 = unbounded) and closes sessions that a proxy that is gone
-    left open.
+    left open. With ``rollouts`` it also stores the rollout each chunk event carries (``--record-rollouts``).
     """
 
     def __init__(
@@ -33,6 +33,7 @@ class AuditWriter:
         max_age_s: float = 0.0,
         heartbeat_s: float = 2.0,
         maintenance_s: float = 60.0,
+        rollouts: bool = False,
     ) -> None:
         self.store = store
         self.max_rows = max_rows
@@ -42,7 +43,9 @@ class AuditWriter:
         self.pruned = 0
         self.flush_interval = flush_interval
         self.batch_size = batch_size
-        self.sub: Subscription = bus.subscribe("audit", maxsize=queue_size, kinds=AUDIT_KINDS)
+        # rollouts: the chunk events too (their recorded rollout, never an audit row: Store.write_events)
+        kinds = (*AUDIT_KINDS, "chunk") if rollouts else AUDIT_KINDS
+        self.sub: Subscription = bus.subscribe("audit", maxsize=queue_size, kinds=kinds)
         self._done = 0  # events committed or failed (monotone); compared with sub.enqueued
         self._cond = threading.Condition()
         self._stop = threading.Event()

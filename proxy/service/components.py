@@ -34,6 +34,7 @@ class ProxyService:
         self.writer = AuditWriter(
             self.store, self.bus, flush_interval=config.audit_flush_interval, queue_size=config.audit_queue_size,
             max_rows=config.audit_max_rows, max_age_s=config.audit_max_age_days * 86400.0,
+            rollouts=config.record_rollouts,
         )
         self.registry = SessionRegistry(keep=config.sessions_kept)
         self.metrics.track_active_sessions(lambda: len(self.registry.active()))

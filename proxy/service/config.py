@@ -103,6 +103,11 @@ class ProxyConfig:
     # Audit retention (store.py): the oldest rows beyond either bound are deleted; 0 = unbounded.
     audit_max_rows: int = 1_000_000
     audit_max_age_days: float = 30.0
+    # Recorded rollouts (store.py ``rollout_chunks``): every chunk's raw actions and the observation values of
+    # the contract's state_key, its fitted families' keys and ``rollout_keys``, per session and episode, so that
+    # ``POST /v1/contracts/{name}/calibrate-policy/sessions`` can calibrate a policy alarm on the stored sessions.
+    record_rollouts: bool = False
+    rollout_keys: tuple[str, ...] = ()
     metrics_queue_size: int = 65_536
     sessions_kept: int = 1000  # finished sessions kept in memory for GET /v1/sessions
     log_level: str = "info"
@@ -147,6 +152,10 @@ class ProxyConfig:
             raise ValueError("body timeouts must be > 0 s")
         if self.audit_max_rows < 0 or not self.audit_max_age_days >= 0:
             raise ValueError("audit retention bounds must be >= 0 (0 = unbounded)")
+        if self.rollout_keys and not self.record_rollouts:
+            raise ValueError("rollout_keys name observation values to record: they need record_rollouts")
+        if any(not isinstance(k, str) or not k for k in self.rollout_keys):
+            raise ValueError(f"rollout_keys must be non-empty observation keys, got {list(self.rollout_keys)}")
 
     @property
     def robot_token_required(self) -> bool:

@@ -58,19 +58,56 @@ def _string(body: Mapping[str, Any], key: str, default: str | None = None) -> st
     return v
 
 
+#: ``POST /v1/contracts/{name}/calibrate-policy/sessions``: the keys above but ``episodes`` (the proxy reads them
+#: from its recorded rollouts), and which stored sessions: started at or after ``since`` (Unix s), the newest
+#: ``limit`` episodes.
+SESSIONS_KEYS = (POLICY_KEYS - {"episodes"}) | {"since", "limit"}
+MAX_STORED_EPISODES = 10_000
+
+SESSIONS_REQUEST_BODY: dict[str, Any] = {
+    "required": True,
+    "description": "which recorded sessions of a policy (proxy --record-rollouts) calibrate its alarm",
+    "content": {"application/json": {"schema": {
+        "type": "object", "required": ["policy"], "additionalProperties": False,
+        "properties": {
+            **{k: v for k, v in OPENAPI_REQUEST_BODY["content"]["application/json"]["schema"]["properties"].items()
+               if k != "episodes"},
+            "since": {"type": "number", "minimum": 0},
+            "limit": {"type": "integer", "minimum": 1, "maximum": MAX_STORED_EPISODES}}}}},
+}
+
+
+def _policy_of(body: Any, known: frozenset[str], what: str) -> str:
+    """The body's ``policy``, once the body is an object with known keys only (422 otherwise)."""
+    if not isinstance(body, Mapping):
+        raise JobError(422, "the body must be a JSON object")
+    unknown = sorted(set(body) - known)
+    if unknown:
+        raise JobError(422, f"unknown keys {unknown}; known: {sorted(known)}")
+    policy = _string(body, "policy")
+    if policy is None:
+        raise JobError(422, f"policy is required: {what}")
+    return policy
+
+
+def parse_sessions_request(body: Any) -> tuple[str, float, int, dict[str, Any]]:
+    """(policy, since, limit, the rest of the calibrate-policy body) of a ``calibrate-policy/sessions`` body."""
+    policy = _policy_of(body, SESSIONS_KEYS, "the upstream policy (its metadata's name) whose sessions to use")
+    since, limit = body.get("since", 0), body.get("limit", 1000)
+    if isinstance(since, bool) or not isinstance(since, (int, float)) or not since >= 0:
+        raise JobError(422, f"since must be Unix seconds >= 0, got {since!r}")
+    if isinstance(limit, bool) or not isinstance(limit, int) or not 1 <= limit <= MAX_STORED_EPISODES:
+        raise JobError(422, f"limit must be an integer in [1, {MAX_STORED_EPISODES}], got {limit!r}")
+    rest = {k: v for k, v in body.items() if k not in ("since", "limit")}
+    return policy, float(since), limit, rest
+
+
 def parse_policy_calibration(body: Any, state_key: str | None) -> dict[str, Any]:
     """Keyword arguments of ``calibrate_policy_alarm`` (plus ``episodes``, ``successes``, ``lengths``, ``dim``,
     ``observation_keys``) from the body; state_key: the contract's (fills a chunk's state from its observation)."""
     from safecontract.proxy.selection.ranking import recorded_chunks
 
-    if not isinstance(body, Mapping):
-        raise JobError(422, "the body must be a JSON object")
-    unknown = sorted(set(body) - POLICY_KEYS)
-    if unknown:
-        raise JobError(422, f"unknown keys {unknown}; known: {sorted(POLICY_KEYS)}")
-    policy = _string(body, "policy")
-    if policy is None:
-        raise JobError(422, "policy is required: the name of the policy these rollouts are of")
+    policy = _policy_of(body, POLICY_KEYS, "the name of the policy these rollouts are of")
     monitor = _string(body, "monitor", "dynamics_residual")
     beta = body.get("beta", 0.1)
     if isinstance(beta, bool) or not isinstance(beta, (int, float)) or not 0 < beta < 1 or math.isnan(beta):
@@ -144,4 +181,5 @@ def calibrated_contract(contract: Mapping[str, Any], parsed: Mapping[str, Any]) 
     return with_policy_alarm(c, alarm, params).to_dict(), alarm.to_dict()
 
 
-__all__ = ["OPENAPI_REQUEST_BODY", "calibrated_contract", "parse_policy_calibration"]
+__all__ = ["OPENAPI_REQUEST_BODY", "SESSIONS_REQUEST_BODY", "calibrated_contract", "parse_policy_calibration",
+           "parse_sessions_request"]

@@ -71,6 +71,28 @@ log = logging.getLogger("safecontract.proxy")
 _EVENT_VIOLATION_LIMIT = 16
 
 
+
+#: The largest observation value a recorded rollout keeps (elements): state vectors, keypoints; never images.
+ROLLOUT_MAX_ELEMENTS = 4096
+
+
+def rollout_observation(observation: Mapping[str, Any], keys: tuple[str, ...]) -> dict[str, list[float]]:
+    """The values of KEYS the robot sent that are finite numeric arrays of at most ``ROLLOUT_MAX_ELEMENTS``
+    elements, flattened to lists (what a recorded rollout keeps: ``--record-rollouts``)."""
+    out: dict[str, list[float]] = {}
+    for key in keys:
+        value = observation.get(key)
+        if value is None or isinstance(value, (str, bytes)):
+            continue
+        try:
+            arr = np.asarray(value, dtype=np.float64)
+        except (TypeError, ValueError):
+            continue
+        if 0 < arr.size <= ROLLOUT_MAX_ELEMENTS and np.isfinite(arr).all():
+            out[key] = arr.ravel().tolist()
+    return out
+
+
 class NoSafeHold(Exception):
     """A hold is needed and no safe action is known: the robot must get its protocol's error."""
 
@@ -136,10 +158,17 @@ class GuardedSession:
         #: the observation keys the guard's monitor families read (their fitted parameters name them)
         self.observation_keys: tuple[str, ...] = guard.observation_keys
         #: the top-level observation values a door must hand ``answer`` (it reads nothing else)
+        #: with --record-rollouts, the observation values each recorded chunk keeps: the state, what the fitted
+        #: families read, and the keys the proxy was told to record
+        self.rollout_keys: tuple[str, ...] = tuple(dict.fromkeys(
+            (*(() if self.state_key is None else (self.state_key,)), *self.observation_keys,
+             *self.config.rollout_keys))) if self.config.record_rollouts else ()
         self.wanted_keys: tuple[str, ...] = tuple(dict.fromkeys(
-            ("reset", *(() if self.state_key is None else (self.state_key,)), *self.observation_keys)))
+            ("reset", *(() if self.state_key is None else (self.state_key,)), *self.observation_keys,
+             *self.rollout_keys)))
         #: the last observation's ``obs[state_key]`` as (D,) float64, None when absent or unusable
         self.observed_state: np.ndarray | None = None
+        self._rollout_observation: dict[str, list[float]] | None = None
         self._first_answer = True  # the next upstream answer is the connection's first (warm-up deadline)
         self._upstream_error: str | None = None  # an upstream error text to relay on the next request
         self._last_timing: dict[str, Any] = {}  # _TIMING_KEYS of the last real answer
@@ -173,6 +202,7 @@ class GuardedSession:
         if observation.get("reset") is True and s.episode_chunks > 0:
             s.new_episode()  # an in-band episode start; the fault latch is NOT cleared
         self.observed_state = self._read_state(observation)
+        self._rollout_observation = rollout_observation(observation, self.rollout_keys) if self.rollout_keys else None
         if self._upstream_error is not None:
             raise UpstreamErrorRelayed(self._upstream_error)
         if s.fault is not None:
@@ -404,6 +434,13 @@ class GuardedSession:
                                  "proxy_timing": timing, "fault": answer.fault, "mode": self.state.mode}
         if answer.observation is not None:
             event["observation"] = answer.observation.event_value()  # {"codec", "bytes"}
+        if self.rollout_keys:
+            raw = answer.raw
+            meta = self.state.upstream_metadata
+            event["rollout"] = {
+                "episode": self.state.episode, "policy": meta.get("policy") if isinstance(meta, Mapping) else None,
+                "raw": raw.tolist() if raw is not None and np.isfinite(raw).all() else None,
+                "executed": self.config.exec_steps, "observation": self._rollout_observation}
         self.bus.publish("chunk", sid, event)
         violations = report.violations
         if violations:

@@ -1,4 +1,4 @@
-"""SQLite persistence: contracts with version history, and the audit log.
+"""SQLite persistence: contracts with version history, the audit log, and recorded rollouts.
 
 Durability, stated honestly:
 
@@ -13,16 +13,21 @@ Durability, stated honestly:
   the database, so it only shows committed rows) or ``AuditWriter.flush()`` returned True.
   A robot request never waits for the database.
 
+- **Recorded rollouts** (``--record-rollouts``, off by default): each chunk event carries its raw actions and a
+  few observation values; the same writer stores them in ``rollout_chunks`` (never audit rows), with the
+  same durability, and ``stored_rollouts`` joins them with the episodes' ``outcome`` rows for
+  ``POST /v1/contracts/{name}/calibrate-policy/sessions``.
+
 Deleting a contract hides it (404 afterwards) but keeps its versions for the audit trail; a later
 PUT of the same name continues the version numbering.
 
 Retention (``prune_audit``, run by the audit writer): audit rows beyond ``audit_max_rows`` or older
 than ``audit_max_age_days`` are deleted, oldest first, with the records of sessions that ended before
-the oldest row kept. Sessions a killed proxy left open are closed when a proxy starts on the
-database (``close_orphaned_sessions``: a ``session_end`` row with reason ``restart``). Each proxy
-process registers an *instance* (its sessions' owner) and heartbeats it, so proxies sharing one
-database close only the sessions of a proxy that is gone (its pid is dead on this host, or its
-heartbeat is older than ``stale_after_s``).
+the oldest row kept; recorded rollout chunks by the same bounds. Sessions a killed proxy left open are
+closed when a proxy starts on the database (``close_orphaned_sessions``: a ``session_end`` row with
+reason ``restart``). Each proxy process registers an *instance* (its sessions' owner) and heartbeats
+it, so proxies sharing one database close only the sessions of a proxy that is gone (its pid is dead
+on this host, or its heartbeat is older than ``stale_after_s``).
 """
 
 from __future__ import annotations
@@ -83,6 +88,16 @@ CREATE TABLE IF NOT EXISTS sessions (
     summary TEXT,
     owner TEXT
 );
+CREATE TABLE IF NOT EXISTS rollout_chunks (
+    id INTEGER PRIMARY KEY AUTOINCREMENT,
+    time REAL NOT NULL,
+    session_id TEXT NOT NULL,
+    episode INTEGER NOT NULL,
+    chunk INTEGER NOT NULL,
+    policy TEXT,
+    record TEXT NOT NULL
+);
+CREATE INDEX IF NOT EXISTS rollouts_by_policy ON rollout_chunks (policy, session_id, episode, chunk);
 CREATE TABLE IF NOT EXISTS instances (
     id TEXT PRIMARY KEY,
     host TEXT NOT NULL,
@@ -253,10 +268,17 @@ class Store(StoreUpkeep):
         """Append events to the audit log in one transaction; the number written."""
         rows = []
         session_ops: list[tuple[str, tuple[Any, ...]]] = []
+        rollout_rows = []
         for ev in events:
+            p = ev.payload
+            if ev.kind == "chunk":  # never an audit row: the rollout record, when the proxy records them
+                r = p.get("rollout")
+                if r is not None:
+                    rollout_rows.append((ev.time, ev.session_id, int(r["episode"]), int(p["chunk"]), r.get("policy"),
+                                         dumps({k: r[k] for k in ("raw", "executed", "observation")})))
+                continue
             payload = dumps(ev.payload)
             rows.append((ev.time, ev.session_id, ev.kind, payload))
-            p = ev.payload
             if ev.kind == "session_start":
                 session_ops.append(
                     (
@@ -274,7 +296,7 @@ class Store(StoreUpkeep):
                 )
             elif ev.kind == "outcome":
                 session_ops.append(("UPDATE sessions SET outcome=? WHERE session_id=?", (payload, ev.session_id)))
-        if not rows:
+        if not rows and not rollout_rows:
             return 0
         with self._lock:
             self._conn.execute("BEGIN")
@@ -282,13 +304,16 @@ class Store(StoreUpkeep):
                 self._conn.executemany(
                     "INSERT INTO audit(time, session_id, kind, payload) VALUES (?,?,?,?)", rows
                 )
+                self._conn.executemany(
+                    "INSERT INTO rollout_chunks(time, session_id, episode, chunk, policy, record) VALUES (?,?,?,?,?,?)",
+                    rollout_rows)
                 for sql, args in session_ops:
                     self._conn.execute(sql, args)
                 self._conn.execute("COMMIT")
             except BaseException:
                 self._conn.execute("ROLLBACK")
                 raise
-        return len(rows)
+        return len(rows) + len(rollout_rows)
 
     def audit(
         self,
@@ -315,6 +340,46 @@ class Store(StoreUpkeep):
             {"id": int(r[0]), "time": float(r[1]), "session_id": r[2], "kind": r[3], "payload": json.loads(r[4])}
             for r in rows
         ]
+
+    def stored_rollouts(self, policy: str, *, since: float = 0.0, limit: int = 1000) -> tuple[list[dict], dict]:
+        """The recorded episodes of POLICY (the upstream metadata's ``policy``) whose robot posted an outcome, as
+        chunk records of ``POST /v1/contracts/{name}/calibrate-policy`` (``success``, ``chunks`` (H, D) each,
+        ``executed``, ``observations``, ``id`` = SESSION/EPISODE), the newest ``limit`` started at or after
+        ``since`` (Unix s), oldest first; and the counts left out (``no_outcome``: episodes no outcome names)."""
+        with self._lock:
+            rows = self._conn.execute(
+                "SELECT session_id, episode, chunk, time, record FROM rollout_chunks WHERE policy = ? AND time >= ? "
+                "ORDER BY session_id, episode, chunk", (policy, since)).fetchall()
+            sids = sorted({r[0] for r in rows})
+            outcomes: dict[tuple[str, int], dict[str, Any]] = {}
+            for i in range(0, len(sids), 500):
+                part = sids[i:i + 500]
+                for sid, payload in self._conn.execute(
+                        "SELECT session_id, payload FROM audit WHERE kind = 'outcome' AND session_id IN "
+                        f"({','.join('?' * len(part))}) ORDER BY id", part):
+                    o = json.loads(payload)
+                    outcomes[(sid, int(o.get("episode", 0)))] = o  # the last outcome of an episode wins
+        episodes: dict[tuple[str, int], dict[str, Any]] = {}
+        for sid, ep, _chunk, t, record in rows:
+            e = episodes.setdefault((sid, ep), {"t": t, "chunks": [], "executed": [], "observations": []})
+            r = json.loads(record)
+            if r.get("raw") is None:
+                e["held"] = True  # a fault: no upstream chunk (the episode is no calibration rollout)
+                continue
+            e["chunks"].append(r["raw"])
+            e["executed"].append(int(r["executed"]) if r.get("executed") else len(r["raw"]))
+            e["observations"].append(r.get("observation") or {})
+        kept, skipped = [], {"no_outcome": 0, "held": 0}
+        for key, e in sorted(episodes.items(), key=lambda kv: kv[1]["t"]):
+            o = outcomes.get(key)
+            if o is None or not isinstance(o.get("success"), bool):
+                skipped["no_outcome"] += 1
+            elif e.get("held") or not e["chunks"]:
+                skipped["held"] += 1
+            else:
+                kept.append({"id": f"{key[0]}/{key[1]}", "success": o["success"], "chunks": e["chunks"],
+                             "executed": e["executed"], "observations": e["observations"]})
+        return kept[-limit:] if limit else kept, skipped
 
     def session_record(self, session_id: str) -> dict[str, Any] | None:
         """The persisted record of a session (from before a restart, too)."""

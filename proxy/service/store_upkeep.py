@@ -74,29 +74,37 @@ class StoreUpkeep:
         return gone
 
     def prune_audit(self, *, max_rows: int = 0, max_age_s: float = 0.0, batch: int = 10_000) -> int:
-        """Delete the oldest audit rows beyond ``max_rows`` or older than ``max_age_s`` (0 = no
-        bound), ``batch`` rows per transaction (the lock is released in between); rows deleted."""
-        deleted = 0
-        while True:
-            with self._lock:
-                head = self._conn.execute("SELECT MIN(id), MAX(id) FROM audit").fetchone()
-                if head[0] is None:
-                    break
-                cut = int(head[1]) - max_rows if max_rows else 0  # ids <= cut are beyond the row bound
-                if max_age_s:
-                    newer = self._conn.execute("SELECT id FROM audit WHERE time >= ? ORDER BY id LIMIT 1",
-                                               (time.time() - max_age_s,)).fetchone()
-                    cut = max(cut, (int(newer[0]) if newer else int(head[1]) + 1) - 1)
-                upto = min(cut, int(head[0]) + batch - 1)
-                if upto < int(head[0]):
-                    break
-                deleted += self._conn.execute("DELETE FROM audit WHERE id <= ?", (upto,)).rowcount
+        """Delete the oldest audit rows (and recorded rollout chunks, by the same bounds) beyond ``max_rows`` or
+        older than ``max_age_s`` (0 = no bound), ``batch`` rows per transaction (the lock is released in
+        between); audit rows deleted."""
+        deleted = self._prune("audit", max_rows, max_age_s, batch)
+        rollouts = self._prune("rollout_chunks", max_rows, max_age_s, batch)
         if deleted:
             with self._lock:
                 oldest = self._conn.execute("SELECT time FROM audit ORDER BY id LIMIT 1").fetchone()
                 self._conn.execute("DELETE FROM sessions WHERE ended_at IS NOT NULL AND ended_at < ?",
                                    (oldest[0] if oldest else time.time(),))
             log.info("audit retention: deleted %d row(s)", deleted)
+        if rollouts:
+            log.info("audit retention: deleted %d recorded rollout chunk(s)", rollouts)
+        return deleted
+
+    def _prune(self, table: str, max_rows: int, max_age_s: float, batch: int) -> int:
+        deleted = 0
+        while True:
+            with self._lock:
+                head = self._conn.execute(f"SELECT MIN(id), MAX(id) FROM {table}").fetchone()
+                if head[0] is None:
+                    break
+                cut = int(head[1]) - max_rows if max_rows else 0  # ids <= cut are beyond the row bound
+                if max_age_s:
+                    newer = self._conn.execute(f"SELECT id FROM {table} WHERE time >= ? ORDER BY id LIMIT 1",
+                                               (time.time() - max_age_s,)).fetchone()
+                    cut = max(cut, (int(newer[0]) if newer else int(head[1]) + 1) - 1)
+                upto = min(cut, int(head[0]) + batch - 1)
+                if upto < int(head[0]):
+                    break
+                deleted += self._conn.execute(f"DELETE FROM {table} WHERE id <= ?", (upto,)).rowcount
         return deleted
 
 

@@ -16,6 +16,8 @@ GET endpoints are open; every POST/PUT/DELETE needs the token (``deps.require_wr
                                            answers ``{name, version, contract, report, table}``
 ``POST /v1/contracts/{name}/calibrate-policy``  a policy's rollouts as chunk records (policy_body.py): the
                                            alarm on its own rollouts; ``{name, version, contract, alarm}``
+``POST /v1/contracts/{name}/calibrate-policy/sessions``  the same on the sessions the proxy recorded
+                                           (``--record-rollouts``) of ``policy``; ``{..., sessions}``
 ``POST /v1/monitors/select``               ``select_monitors(body)``; its ValueError -> 422  monitors.py
 ``GET /v1/sessions[?state=active]``        ``{"sessions": [summary]}``              sessions.py
 ``GET /v1/sessions/{id}``                  counts, latest report, fault state, outcome (or the

@@ -1,4 +1,5 @@
-"""Contracts: list, get (any version), versions, PUT (new version), DELETE (hide), calibrate, calibrate-policy.
+"""Contracts: list, get (any version), versions, PUT (new version), DELETE (hide), calibrate, calibrate-policy
+(on rollouts in the body, or on the sessions the proxy recorded).
 
 Every stored change is a new version. PUT and calibrate read their body only after the token
 check, within their limit (``routes/bodies.py``), and validate with the loader a robot session
@@ -8,6 +9,7 @@ calibrate body is described (and validated) in ``calibration_body.py``.
 
 from __future__ import annotations
 
+import json
 from typing import Annotated, Any
 
 from fastapi import APIRouter, HTTPException, Query, Request
@@ -15,8 +17,16 @@ from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import Response
 
 from safecontract.proxy.service.calibration_body import OPENAPI_REQUEST_BODY
-from safecontract.proxy.service.jobs import JobError, calibrate_job, calibrate_policy_job, contract_job
+from safecontract.proxy.service.jobs import (
+    JobError,
+    JobInput,
+    calibrate_job,
+    calibrate_policy_job,
+    contract_job,
+    parse_object,
+)
 from safecontract.proxy.service.policy_body import OPENAPI_REQUEST_BODY as POLICY_BODY
+from safecontract.proxy.service.policy_body import SESSIONS_REQUEST_BODY, parse_sessions_request
 from safecontract.proxy.service.routes.bodies import as_http, read_body
 from safecontract.proxy.service.routes.deps import MAX_VERSION, NameParam, Service, Write, check_name
 
@@ -90,15 +100,21 @@ async def calibrate_contract(service: Service, name: NameParam, request: Request
     return {"name": name, "version": version, **result}
 
 
+async def _calibrated_from_demos(service: Any, name: str) -> Any:
+    """The stored contract a policy alarm extends (404 when there is none)."""
+    check_name(name)
+    record = await run_in_threadpool(service.store.get_contract, name, None)
+    if record is None:
+        raise HTTPException(status_code=404, detail=f"contract {name!r} not found (calibrate it from demos first)")
+    return record
+
+
 @router.post("/v1/contracts/{name}/calibrate-policy", dependencies=[Write],
              openapi_extra={"requestBody": POLICY_BODY})
 async def calibrate_policy(service: Service, name: NameParam, request: Request) -> dict[str, Any]:
     """The alarm calibrated on a policy's own rollouts (proxy/alarm/policy_alarm.py): every monitor's threshold
     from the rollouts' per-episode maxima, the fitted families' params; stored as a new version of the contract."""
-    check_name(name)
-    record = await run_in_threadpool(service.store.get_contract, name, None)
-    if record is None:
-        raise HTTPException(status_code=404, detail=f"contract {name!r} not found (calibrate it from demos first)")
+    record = await _calibrated_from_demos(service, name)
     cfg = service.config
     async with read_body(request, limit=cfg.max_calibration_bytes, config=cfg) as body:
         try:
@@ -108,3 +124,34 @@ async def calibrate_policy(service: Service, name: NameParam, request: Request) 
             raise as_http(exc) from None
     version = await run_in_threadpool(service.store.put_contract, name, result["contract"], source="calibrate-policy")
     return {"name": name, "version": version, **result}
+
+
+@router.post("/v1/contracts/{name}/calibrate-policy/sessions", dependencies=[Write],
+             openapi_extra={"requestBody": SESSIONS_REQUEST_BODY})
+async def calibrate_policy_from_sessions(service: Service, name: NameParam, request: Request) -> dict[str, Any]:
+    """The policy alarm calibrated on the sessions this proxy recorded (``--record-rollouts``) of one upstream
+    policy, the episodes whose robot posted an outcome; stored as a new version of the contract."""
+    record = await _calibrated_from_demos(service, name)
+    cfg = service.config
+    async with read_body(request, limit=cfg.max_small_body_bytes, config=cfg) as body:
+        try:
+            policy, since, limit, rest = parse_sessions_request(parse_object(body))
+        except JobError as exc:
+            raise as_http(exc) from None
+    episodes, left_out = await run_in_threadpool(service.store.stored_rollouts, policy, since=since, limit=limit)
+    if not episodes:
+        hint = "" if cfg.record_rollouts else " (this proxy does not record them: start it with --record-rollouts)"
+        raise HTTPException(status_code=422, detail=(
+            f"no recorded episode of policy {policy!r} with an outcome{hint}; robots post outcomes with "
+            f"POST /v1/sessions/{{id}}/outcome (left out: {left_out})"))
+    data = json.dumps({**rest, "episodes": episodes}).encode()
+    try:
+        result = await service.jobs.run(calibrate_policy_job, JobInput("application/json", len(data), data), name,
+                                        record.body, cfg.mode, cfg.exec_steps)
+    except JobError as exc:
+        raise as_http(exc) from None
+    version = await run_in_threadpool(service.store.put_contract, name, result["contract"],
+                                      source="calibrate-policy-sessions")
+    sessions = {"episodes": len(episodes), "successes": sum(e["success"] for e in episodes), "left_out": left_out,
+                "sessions": len({e["id"].rsplit("/", 1)[0] for e in episodes})}
+    return {"name": name, "version": version, "sessions": sessions, **result}
