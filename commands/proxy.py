@@ -78,6 +78,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         "(default %(default)s s; 0 = refuse it with 503)")
     p.add_argument("--hold-on-upstream-error", action="store_true",
                    help="on an upstream error keep answering holds until a REST reset (default: relay the error)")
+    p.add_argument("--samples", type=int, default=d("samples"), metavar="N",
+                   help="sample dispersion: ask the policy for N answers to each observation (N - 1 extra upstream "
+                        "connections per robot, in parallel); the robot gets the first, enforced as with 1; the "
+                        "spread is reported per chunk (safety.samples) and monitored (sample_dispersion_*). "
+                        "1..16; a contract's metadata.samples wins (default %(default)s = off)")
+    p.add_argument("--samples-wait", type=float, default=d("samples_wait"), metavar="S",
+                   help="after the robot's own answer, wait at most S seconds for the extra samples (later ones are "
+                        "counted missing; the robot never waits longer) (default %(default)s)")
     p.add_argument("--upstream-connect-timeout", type=float, default=d("upstream_connect_timeout"), metavar="S",
                    help="upstream connect deadline (default %(default)s s)")
     p.add_argument("--hold-horizon", type=int, default=d("hold_horizon"), metavar="H",
@@ -164,6 +172,8 @@ def run(args: argparse.Namespace) -> int:
             first_upstream_timeout=args.first_upstream_timeout,
             upstream_wait=args.upstream_wait,
             hold_on_upstream_error=args.hold_on_upstream_error,
+            samples=args.samples,
+            samples_wait=args.samples_wait,
             hold_horizon=args.hold_horizon,
             token=token,
             require_robot_token=args.require_robot_token,

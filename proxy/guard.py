@@ -76,6 +76,8 @@ class SafetyGuard:
     detector: which alarm statistic raises alarms (default: the contract's calibrated one).
     backend: "auto" (default), "numpy" or "numba": who computes enforcement, monitors, p-values and the
         alarm (``safecontract.proxy.jit``; the outputs are the same, the compiled kernels are faster).
+    samples: N, how many samples of each chunk the caller gives (``enforce_chunk(samples=)``, the proxy's
+        ``samples: N``); 1 = none, and the families that read them (``needs`` "samples") stay idle.
     """
 
     def __init__(
@@ -90,8 +92,12 @@ class SafetyGuard:
         scorer: ConformalScorer | None = None,
         detector: DetectorConfig | None = None,
         backend: str = "auto",
+        samples: int = 1,
     ) -> None:
         check_mode(mode)
+        if isinstance(samples, bool) or not isinstance(samples, int) or samples < 1:
+            raise ValueError(f"samples must be an integer >= 1, got {samples!r}")
+        self.samples = samples
         self.backend = jit.select(backend)
         if executed_steps is not None and executed_steps < 1:
             raise ValueError(f"executed_steps must be >= 1 or None; got {executed_steps}")
@@ -155,14 +161,15 @@ class SafetyGuard:
 
     # ------------------------------------------------------------------ the hot path
     def step(self, chunk: Any, *, current_state: Any = None, received_at: float | None = None,
-             observation: Mapping[str, np.ndarray] | None = None) -> tuple[np.ndarray, ChunkReport]:
+             observation: Mapping[str, np.ndarray] | None = None,
+             samples: np.ndarray | None = None) -> tuple[np.ndarray, ChunkReport]:
         """Validate, enforce and monitor one chunk. chunk: (H, D) numeric, env units.
 
         `enforce_chunk` followed by `observe`: the report carries this chunk's monitors, p-values and
         alarm (also an earlier chunk's alarm no report carried yet; an alarm it reports is not reported again).
         Raises NoSafeActionError as `enforce_chunk` does.
         """
-        enforced, enforcement = self._enforce(chunk, current_state, received_at, observation)
+        enforced, enforcement = self._enforce(chunk, current_state, received_at, observation, samples)
         monitoring = self._observe(enforcement)
         if self._alarms_unreported > monitoring.alarm:
             # an earlier chunk whose observe() was skipped alarmed when _enforce caught it up: say so now
@@ -172,7 +179,8 @@ class SafetyGuard:
         return enforced, ChunkReport(enforcement, monitoring)
 
     def enforce_chunk(self, chunk: Any, *, current_state: Any = None, received_at: float | None = None,
-                      observation: Mapping[str, np.ndarray] | None = None) -> tuple[np.ndarray, ChunkReport]:
+                      observation: Mapping[str, np.ndarray] | None = None,
+                      samples: np.ndarray | None = None) -> tuple[np.ndarray, ChunkReport]:
         """The latency-critical half of `step`: validate and enforce; monitors are not updated yet.
 
         current_state: (D,) robot position (action units, ``obs[guard.state_key]``): the hold target if
@@ -180,16 +188,19 @@ class SafetyGuard:
         NoSafeActionError and the guard's state is unchanged), and what monitors see as the chunk's
         state. received_at: the request's arrival (``time.perf_counter`` seconds), for monitors.
         observation: the robot's values of ``observation_keys`` at this request (float64 arrays), for monitors.
+        samples: (N, H, D) float64, the policy's N answers to this observation (``samples[0]`` = this chunk,
+        missing ones NaN), for monitors (``ChunkView.samples``); None = one sample only.
         The report's monitoring part is the state observed through the previous chunk (monitors and
         detector; no p-values or soft-tier counts: those are per chunk); its `alarm` is True when an alarm
         raised while observing an earlier chunk has not been reported yet. Pass the report to `observe`
         after the send.
         """
-        enforced, enforcement = self._enforce(chunk, current_state, received_at, observation)
+        enforced, enforcement = self._enforce(chunk, current_state, received_at, observation, samples)
         return enforced, self._issue(enforcement)
 
     def _enforce(self, chunk: Any, current_state: Any, received_at: float | None,
-                 observation: Mapping[str, np.ndarray] | None) -> tuple[np.ndarray, EnforcementReport]:
+                 observation: Mapping[str, np.ndarray] | None,
+                 samples: np.ndarray | None = None) -> tuple[np.ndarray, EnforcementReport]:
         """`enforce_chunk` up to its report: the enforced chunk and this chunk's EnforcementReport (state updated)."""
         t0 = time.perf_counter()
         if self._unobserved is not None:
@@ -197,7 +208,7 @@ class SafetyGuard:
         enforcer = self._enforcer
         if enforcer is not None and type(chunk) is np.ndarray and (
                 fast := enforcer.enforce_fast(chunk, self._chunk_index + 1, self._step)) is not None:
-            return self._fast_enforcement(fast, t0, current_state, received_at, observation)
+            return self._fast_enforcement(fast, t0, current_state, received_at, observation, samples)
         arr = chunk if type(chunk) is np.ndarray else as_array(chunk)
         if enforcer is None:  # the first chunk of a guard (a monitor-only one learns D from it)
             if self._dim is None and arr is not None and arr.ndim == 2 and arr.shape[1] >= 1:
@@ -247,12 +258,13 @@ class SafetyGuard:
         enforcement = EnforcementReport(
             chunk_index, step_start, horizon, k, self.mode, self._contract_name, result.held, result.hold_reason,
             n_modified, max_correction, executed, counts, n_table - len(executed),
-            (time.perf_counter() - t0) * 1e6, None, raw, state, received_at, observation)
+            (time.perf_counter() - t0) * 1e6, None, raw, state, received_at, observation, samples)
         return enforced, enforcement
 
     def _fast_enforcement(self, fast: tuple[np.ndarray, np.ndarray, ViolationTable, dict[str, int], int, float],
                           t0: float, current_state: Any, received_at: float | None,
-                          observation: Mapping[str, np.ndarray] | None) -> tuple[np.ndarray, EnforcementReport]:
+                          observation: Mapping[str, np.ndarray] | None,
+                          samples: np.ndarray | None = None) -> tuple[np.ndarray, EnforcementReport]:
         """The rest of `enforce_chunk` after `Enforcer.enforce_fast` (a valid float chunk, never held):
         the same report and state updates as the general path, without its checks."""
         enforced, raw, table, counts, n_modified, max_correction = fast
@@ -274,7 +286,7 @@ class SafetyGuard:
         enforcement = EnforcementReport(
             chunk_index, step_start, horizon, k, self.mode, self._contract_name, False, None, n_modified,
             max_correction, table, counts, unexecuted, (time.perf_counter() - t0) * 1e6, None, raw, state,
-            received_at, observation)
+            received_at, observation, samples)
         return enforced, enforcement
 
     def observe(self, report: ChunkReport) -> ChunkReport:
@@ -319,7 +331,7 @@ class SafetyGuard:
             raw_exec = raw if k == raw.shape[0] else raw[:k]
             view = ChunkView(raw_exec, raw, self._prev_raw, self._prev_executed, enforcement.state,
                              enforcement.step_start, enforcement.chunk, enforcement.received_at,
-                             enforcement.observation)
+                             enforcement.observation, enforcement.samples)
             self._prev_raw, self._prev_executed = raw, k
             monitors = self._monitors.update(view) if self._monitors is not None else {}
             observer = compiled_observer(self)
@@ -427,6 +439,11 @@ class SafetyGuard:
         return None if self.contract is None else self.contract.state_key
 
     @property
+    def monitor_config(self) -> MonitorConfig | None:
+        """The thresholds the monitor families run with (None before the first chunk built them)."""
+        return None if self._monitors is None else self._monitors.config
+
+    @property
     def observation_keys(self) -> tuple[str, ...]:
         """The observation keys the monitor families read (from their fitted parameters): what a caller
         passes as ``observation`` with each chunk. Empty when no family reads any."""
@@ -465,7 +482,9 @@ class SafetyGuard:
         config = self._monitor_config or MonitorConfig.for_contract(contract)
         # Every chunk executed to its end (no executed_steps) leaves no unexecuted tail: families that read
         # one would never see evidence, so they stay idle (the same values, none of the cost).
-        records = RECORDS if self.executed_steps is not None else tuple(r for r in RECORDS if r != "tail")
+        # Without samples (N = 1) the families that read them stay idle too.
+        records = tuple(r for r in RECORDS if (r != "tail" or self.executed_steps is not None)
+                        and (r != "samples" or self.samples > 1))
         self._monitors = MonitorSet(config, self._dim, backend=self.backend, families=self._monitor_families,
                                     params=self._monitor_params, records=records)
         if self._soft_tail.shape[1] != self._dim:

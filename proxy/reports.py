@@ -55,6 +55,8 @@ class EnforcementReport(NamedTuple):
     received_at: float | None = None
     #: the robot's values of the observation keys the monitors read (``SafetyGuard.observation_keys``)
     observation: Mapping[str, np.ndarray] | None = None
+    #: (N, H, D) float64 samples of this chunk's observation for the monitors (``ChunkView.samples``), or None
+    samples: np.ndarray | None = None
 
     def to_dict(self) -> dict[str, Any]:
         v = self.violations

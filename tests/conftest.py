@@ -117,6 +117,11 @@ SLOW_TESTS: frozenset[tuple[str, str]] = frozenset(
         # Byte compatibility with openpi stays fast (test_bytes_identical_to_openpi_and_cross_decodable).
         ("test_wire.py", "test_array_roundtrip_is_identity"),  # 0.85 s: a property over every dtype
         ("test_wire.py", "test_openpi_packer_instance_matches"),  # 0.8 s: the same property with openpi's Packer
+        # Sample dispersion through a real proxy and policy server, with PushT observations (2-3 s each)
+        ("test_sample_dispersion.py", "test_a_stochastic_policy_at_four_samples_gives_the_robot_its_one_sample_chunk"),
+        ("test_sample_dispersion.py", "test_the_deterministic_expert_has_no_dispersion"),
+        ("test_sample_dispersion.py", "test_a_dying_extra_connection_never_breaks_the_robot_session"),
+        ("test_sample_dispersion.py", "test_late_samples_are_missing_and_the_robot_waits_at_most_the_bound"),
     }
 )
 
@@ -132,6 +137,7 @@ INTEGRATION_FILES: frozenset[str] = frozenset(
         "test_lerobot_through_proxy.py",
         "test_policy_server.py",
         "test_runner.py",
+        "test_sample_dispersion.py",
         "test_service_first_chunk.py",
         "test_service_persistence.py",
         "test_service_relay.py",

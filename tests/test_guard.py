@@ -287,7 +287,7 @@ def test_chunk_report_fields_keep_the_order_the_guard_builds_them_in():
     assert list(EnforcementReport._fields) == [
         "chunk", "step_start", "n_steps", "executed_steps", "mode", "contract", "held", "hold_reason",
         "modified_steps", "max_correction", "violations", "violation_counts", "unexecuted_violations", "guard_us",
-        "fault", "raw", "state", "received_at", "observation"]
+        "fault", "raw", "state", "received_at", "observation", "samples"]
     assert list(MonitoringReport._fields) == [
         "observed_through_chunk", "monitors", "p_values", "detector", "alarm", "soft_exceedances", "observe_us"]
     assert list(ChunkReport._fields) == ["enforcement", "monitoring"]
@@ -296,7 +296,7 @@ def test_chunk_report_fields_keep_the_order_the_guard_builds_them_in():
     _, report = guard.step(np.zeros((4, 2)))
     for part in (report.enforcement, report.monitoring):
         for name in part._fields:
-            if name not in ("raw", "state", "received_at", "observation"):
+            if name not in ("raw", "state", "received_at", "observation", "samples"):
                 assert getattr(report, name) is getattr(part, name)
 
 

@@ -69,9 +69,10 @@ _PACKAGE = "safecontract.proxy.monitors"
 #: record must carry for its metrics to be computed offline: ``chunks`` = the chunk boundaries (which
 #: executed steps arrived together), ``tail`` = each raw chunk's unexecuted steps (``raw[K:]``, also of
 #: ``previous_raw``), ``state`` = the observed state per chunk, ``timing`` = the arrival time per chunk,
-#: ``observation`` = the observation values a family names (``observation_keys``) per chunk.
-#: The guard always has all five; a record of executed actions only has none of them.
-RECORDS: tuple[str, ...] = ("chunks", "tail", "state", "timing", "observation")
+#: ``observation`` = the observation values a family names (``observation_keys``) per chunk, ``samples`` = the
+#: policy's N samples of each chunk (``ChunkView.samples``, only when the proxy asks for them: ``samples: N``).
+#: The guard has all six (``samples`` when it is given them); a record of executed actions only has none of them.
+RECORDS: tuple[str, ...] = ("chunks", "tail", "state", "timing", "observation", "samples")
 
 
 class ChunkView(NamedTuple):
@@ -90,6 +91,8 @@ class ChunkView(NamedTuple):
     received_at: the request's arrival in seconds (``time.perf_counter`` clock), None when unknown.
     observation: ``{key: float64 array}``, the robot's values at this chunk's request of the observation keys
         the families read (``MonitorSet.observation_keys``), None when none were asked for or given.
+    samples: (N, H, D) float64, the policy's N answers to this chunk's observation (``samples[0]`` = ``raw``, a
+        missing sample all NaN; ``proxy/service/samples.py``), None when the proxy asked for one only.
     """
 
     executed: np.ndarray
@@ -101,6 +104,7 @@ class ChunkView(NamedTuple):
     chunk_index: int = 0
     received_at: float | None = None
     observation: Mapping[str, np.ndarray] | None = None
+    samples: np.ndarray | None = None
 
 
 class MonitorFamily(ABC):

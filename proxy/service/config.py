@@ -17,6 +17,18 @@ DB_ENV = "SAFECONTRACT_DB"
 from safecontract.proxy.enforcement.modes import mode_names  # noqa: E402
 from safecontract.wire.msgpack_numpy import WireLimits  # noqa: E402
 
+#: The most samples per observation (``--samples N``, a contract's ``metadata["samples"]``): N − 1 extra upstream
+#: connections per robot session, each one more inference per chunk.
+MAX_SAMPLES = 16
+
+
+def check_samples(value: Any, where: str = "--samples") -> int:
+    """``value`` as the number of samples N (an int in 1..MAX_SAMPLES; 1 = off), else ValueError naming ``where``."""
+    if isinstance(value, bool) or not isinstance(value, int) or not 1 <= value <= MAX_SAMPLES:
+        raise ValueError(f"{where} must be an integer in 1..{MAX_SAMPLES} (1 = one sample, no dispersion), "
+                         f"got {value!r}")
+    return value
+
 
 def default_db_path() -> Path:
     """Where the SQLite store lives when ``--db`` is not given.
@@ -75,6 +87,11 @@ class ProxyConfig:
     # request in flight and then, on its next request, the upstream's error text and close 1011, as
     # it would directly. True: keep answering latched holds until a REST reset instead.
     hold_on_upstream_error: bool = False
+    # Sample dispersion (samples.py): N answers per observation, N − 1 of them on extra upstream connections;
+    # 1 = off. A contract's ``metadata["samples"]`` wins over this default.
+    samples: int = 1
+    # After the robot's own answer, the extra samples are awaited this long at most (s); later ones are missing.
+    samples_wait: float = 0.05
     token: str | None = None  # REST (and, with require_robot_token, WebSocket) token
     require_robot_token: bool = False  # robots must send the token (implied beyond loopback)
     insecure_no_robot_token: bool = False  # beyond loopback, serve robots that send no token
@@ -123,6 +140,10 @@ class ProxyConfig:
             raise ValueError(f"--first-upstream-timeout must be > 0 s, got {self.first_upstream_timeout}")
         if not self.upstream_wait >= 0:
             raise ValueError(f"--upstream-wait must be >= 0 s, got {self.upstream_wait}")
+        check_samples(self.samples)
+        if not (0 <= self.samples_wait <= self.upstream_timeout):
+            raise ValueError(f"--samples-wait must be in 0..--upstream-timeout ({self.upstream_timeout:g}) s, "
+                             f"got {self.samples_wait}")
         if not 0 <= self.port <= 65535:
             raise ValueError(f"--port must be in 0..65535, got {self.port}")
         if self.hold_horizon < 1:

@@ -2,7 +2,8 @@
 loader that turns a contract body into what a session runs (``load_guard``).
 
 ``PUT /v1/contracts/{name}`` and ``calibrate`` validate with ``load_guard`` before they store, and
-a session is built with it, so a stored contract is one a robot session can load. Should a stored
+a session is built with it, so a stored contract is one a robot session can load (its ``metadata["samples"]``
+too: ``contract_samples``). Should a stored
 one still fail (a contract written by another version, or straight into the database), the robot
 is refused with 503 ("contract unusable"), never an HTTP 500.
 """
@@ -16,6 +17,7 @@ from typing import Any
 
 from safecontract.proxy.contract.model import Contract
 from safecontract.proxy.guard import SafetyGuard
+from safecontract.proxy.service.config import check_samples
 
 log = logging.getLogger("safecontract.proxy")
 
@@ -25,15 +27,27 @@ class ContractUnusable(ValueError):
 
 
 def load_guard(contract: Contract | Mapping[str, Any] | None, *, mode: str,
-               exec_steps: int | None) -> tuple[Contract | None, SafetyGuard]:
+               exec_steps: int | None, samples: int = 1) -> tuple[Contract | None, SafetyGuard]:
     """(contract, guard) exactly as a robot session builds them; None = monitor-only.
+
+    samples: the proxy's ``--samples`` N; the contract's ``metadata["samples"]`` wins (``guard.samples``).
 
     contract: a Contract or its stored dict (``Contract.to_dict()``). Raises ValueError or
     TypeError (message says what is wrong) if it cannot be loaded or guarded in ``mode``.
     """
     if contract is not None and not isinstance(contract, Contract):
         contract = Contract.from_dict(contract)
-    return contract, SafetyGuard(contract, mode if contract is not None else "monitor", executed_steps=exec_steps)
+    n = contract_samples(contract) or samples
+    return contract, SafetyGuard(contract, mode if contract is not None else "monitor", executed_steps=exec_steps,
+                                 samples=n)
+
+
+def contract_samples(contract: Contract | None) -> int | None:
+    """The contract's ``metadata["samples"]`` (sample dispersion's N, samples.py), None when it names none.
+    Raises ValueError for a value outside 1..MAX_SAMPLES (PUT and calibrate refuse such a contract)."""
+    if contract is None or "samples" not in contract.metadata:
+        return None
+    return check_samples(contract.metadata["samples"], "contract metadata.samples")
 
 
 class ContractSource:

@@ -17,13 +17,15 @@ Event payloads (``Event.payload``; every event also has ``seq``, ``kind``, ``ses
 
 ``session_start``
     ``{"contract": str|None, "contract_version": int|None, "mode": str, "exec_steps": int|None,
-    "upstream": str, "peer": str, "path": str, "monitor_only": bool, "upstream_metadata": dict,
+    "upstream": str, "peer": str, "path": str, "monitor_only": bool, "samples": int, "upstream_metadata": dict,
     "contract_bounds": {"lower": [..], "upper": [..], "joint_names": [..] | None} | None}``
 ``chunk`` (one per answered request, holds included)
     ``{"chunk": int, "raw": ndarray (H, D) | None, "enforced": ndarray (H, D),
     "report": dict (ChunkReport.to_dict()), "proxy_timing": {"upstream_ms", "guard_ms", "total_ms"},
-    "fault": dict | None, "mode": str}``. ``raw`` is None when no upstream chunk existed (fault,
-    latched); ``enforced`` is exactly what the robot received.
+    "fault": dict | None, "mode": str[, "samples": dict]}``. ``raw`` is None when no upstream chunk existed (fault,
+    latched); ``enforced`` is exactly what the robot received. ``samples`` (sample dispersion on, samples.py):
+    ``{"n", "received", "missing", "busy", "late", "failed", "extra_inferences", "extra_wait_ms",
+    "sample_dispersion_mmd", "sample_dispersion_entropy"}`` (NaN = no value), as in the robot's ``safety``.
 ``violation`` (one per chunk that had violations, not one per violation)
     ``{"chunk": int, "step_start": int, "counts": {kind: n}, "total": int,
     "violations": [Violation.to_dict(), ...] (first 16), "truncated": bool}``
@@ -41,7 +43,7 @@ Event payloads (``Event.payload``; every event also has ``seq``, ``kind``, ``ses
     ``{"success": bool, "steps": int, "coverage": float | None, "episode": int}``
 ``session_end``
     ``{"reason": str, "chunks": int, "holds": int, "violations": int, "alarms": int, "faulted": bool,
-    "duration_s": float, "summary": dict}``
+    "duration_s": float, "summary": dict, "samples": dict | None}`` (``samples``: ``ExtraSamples.summary()``)
 """
 
 from __future__ import annotations

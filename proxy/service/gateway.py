@@ -19,7 +19,8 @@ robot, ``open``:
 4. registers the session, publishes ``session_start`` and returns the ``GuardedSession``, whose
    ``hello()`` is the upstream's metadata plus ``"safety": {session_id, contract,
    contract_version, mode, proxy_version, exec_steps, upstream_timeout_s, first_upstream_timeout_s,
-   monitor_only[, warning]}``.
+   monitor_only, samples[, warning]}``; with ``samples`` N > 1 (the contract's ``metadata["samples"]``, else
+   ``--samples``) the session gets an ``ExtraSamples`` (samples.py) whose N − 1 connections open lazily.
 
 Without a robot token a robot's ``Authorization`` header is passed on to the upstream (hosted
 policy endpoints use it); with one, the header is the proxy's token and is not passed on.
@@ -44,6 +45,7 @@ from safecontract.proxy.service.contract_source import ContractSource, load_guar
 from safecontract.proxy.service.events import EventBus
 from safecontract.proxy.service.metrics import ProxyMetrics
 from safecontract.proxy.service.robot_session import GuardedSession
+from safecontract.proxy.service.samples import ExtraSamples
 from safecontract.proxy.service.session import Session, SessionRegistry, new_session_id
 from safecontract.proxy.service.upstream import UpstreamClient, UpstreamConnector, UpstreamError
 
@@ -131,8 +133,9 @@ class SessionGateway:
             raise self._refuse(503, "proxy contract unusable: the configured contract cannot be loaded "
                                     "(see the proxy log); fix it with PUT or calibrate", "contract") from None
         mode = cfg.mode if contract is not None else "monitor"
-        upstream = await self._connect_upstream(connector, {"Authorization": header} if header else None, path,
-                                                peer, accept)
+        samples = guard.samples   # load_guard: the contract's metadata.samples, else --samples
+        headers = {"Authorization": header} if header else None
+        upstream = await self._connect_upstream(connector, headers, path, peer, accept)
 
         state = Session(
             id=new_session_id(), peer=peer, path=path, upstream_url=upstream.url, mode=mode,
@@ -149,6 +152,7 @@ class SessionGateway:
             "upstream_timeout_s": cfg.upstream_timeout,
             "first_upstream_timeout_s": cfg.first_upstream_timeout,
             "monitor_only": contract is None,
+            "samples": samples,
         }
         if contract is None:
             safety_meta["warning"] = MONITOR_ONLY_WARNING
@@ -156,6 +160,8 @@ class SessionGateway:
         session = GuardedSession(
             state, hello={**upstream.metadata, "safety": safety_meta}, config=cfg, bus=self.bus,
             metrics=self.metrics, connector=connector, on_close=self._closed,
+            extra_samples=None if samples == 1 else ExtraSamples(samples, connector, path=path, headers=headers,
+                                                                 config=cfg),
         )
         self.registry.add(state)
         self._live[state.id] = session
@@ -168,6 +174,7 @@ class SessionGateway:
             "peer": peer,
             "path": path,
             "monitor_only": contract is None,
+            "samples": samples,
             "upstream_metadata": upstream.metadata,
             # For the dashboard's bound series (dashboard/sink.py reads this key).
             "contract_bounds": None if contract is None else {
@@ -206,7 +213,8 @@ class SessionGateway:
 
     def _load_contract(self) -> tuple[Contract | None, str | None, int | None, SafetyGuard]:
         contract, name, version = self.contracts.resolve()
-        contract, guard = load_guard(contract, mode=self.config.mode, exec_steps=self.config.exec_steps)
+        contract, guard = load_guard(contract, mode=self.config.mode, exec_steps=self.config.exec_steps,
+                                     samples=self.config.samples)
         return contract, name, version, guard
 
     def _closed(self, session: GuardedSession, reason: str) -> None:

@@ -79,6 +79,15 @@ class ProxyMetrics:
             buckets=_OVERHEAD_BUCKETS,
             registry=r,
         )
+        # Sample dispersion (samples.py), from the chunk events' "samples" cost
+        self.sample_inferences = Counter(
+            "safecontract_sample_extra_inferences", "Extra samples requested upstream (sample dispersion)", registry=r)
+        self.samples_missing = Counter(
+            "safecontract_samples_missing", "Extra samples a chunk went without", ["reason"], registry=r)
+        self.sample_wait = Histogram(
+            "safecontract_sample_wait_seconds", "Time the robot's answer waited for the extra samples",
+            buckets=_OVERHEAD_BUCKETS, registry=r,
+        )
         # Counted directly by the service, not via events.
         self.auth_failures = Counter("safecontract_auth_failures", "Rejected tokens", ["surface", "reason"], registry=r)
         self.malformed_frames = Counter(
@@ -133,6 +142,13 @@ class ProxyMetrics:
                 self.upstream_latency.observe(t["upstream_ms"] / 1000.0)
                 self.proxy_overhead.observe(max(0.0, t["total_ms"] - t["upstream_ms"]) / 1000.0)
                 self.guard_latency.observe(t["guard_ms"] / 1000.0)
+            cost = p.get("samples")
+            if cost:
+                self.sample_inferences.inc(cost.get("extra_inferences", 0))
+                for reason in ("busy", "late", "failed"):
+                    if cost.get(reason):
+                        self.samples_missing.labels(reason=reason).inc(cost[reason])
+                self.sample_wait.observe(cost.get("extra_wait_ms", 0.0) / 1000.0)
         elif k == "violation":
             for kind, n in (p.get("counts") or {}).items():
                 self.violations.labels(kind=kind).inc(n)

@@ -44,7 +44,7 @@ import logging
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -63,6 +63,9 @@ from safecontract.proxy.service.upstream import (
     check_response,
     metadata_horizon,
 )
+
+if TYPE_CHECKING:
+    from safecontract.proxy.service.samples import ExtraSamples, SampleRound
 
 log = logging.getLogger("safecontract.proxy")
 
@@ -104,6 +107,7 @@ class Answer:
     hold_source: str | None = None    # "guard" | "fault" | "latched" when the robot got a hold
     observed: bool = False            # the chunk is monitored in after_send (a hold is not)
     observation: RobotBody | None = None  # the robot's observation body, sampled for the dashboard's camera
+    samples: dict[str, Any] | None = None  # sample dispersion: this chunk's cost and dispersion (safety["samples"])
 
 
 class GuardedSession:
@@ -120,6 +124,7 @@ class GuardedSession:
         connector: UpstreamConnector,
         on_close: Callable[[GuardedSession, str], None],
         clock: Callable[[], float] = time.perf_counter,
+        extra_samples: ExtraSamples | None = None,
     ) -> None:
         self.state = state
         self._hello = hello
@@ -136,8 +141,16 @@ class GuardedSession:
         #: the observation keys the guard's monitor families read (their fitted parameters name them)
         self.observation_keys: tuple[str, ...] = guard.observation_keys
         #: the top-level observation values a door must hand ``answer`` (it reads nothing else)
+        #: sample dispersion's N − 1 extra upstream connections (samples.py), None when N = 1
+        self.extra_samples = extra_samples
+        if extra_samples is not None:
+            state.samples = extra_samples.totals
         self.wanted_keys: tuple[str, ...] = tuple(dict.fromkeys(
-            ("reset", *(() if self.state_key is None else (self.state_key,)), *self.observation_keys)))
+            ("reset", *(() if self.state_key is None else (self.state_key,)), *self.observation_keys,
+             *(() if extra_samples is None else ("seed",)))))
+        # (guard chunk index, (N, H, D) samples, executed K) of the last chunk with samples: the per-chunk MMD's
+        # previous set (the same chain the sample_dispersion family follows)
+        self._sample_prev: tuple[int, np.ndarray, int] | None = None
         #: the last observation's ``obs[state_key]`` as (D,) float64, None when absent or unusable
         self.observed_state: np.ndarray | None = None
         self._first_answer = True  # the next upstream answer is the connection's first (warm-up deadline)
@@ -179,6 +192,9 @@ class GuardedSession:
             return self._hold(t0, s.fault, source="latched")
 
         upstream = s.upstream
+        extra = self.extra_samples
+        # The extra samples go out first, so they run in parallel with the robot's own exchange.
+        rnd = await extra.launch(observation, body) if extra is not None and upstream is not None else None
         t_send = self.clock()
         try:
             if upstream is None:
@@ -193,9 +209,9 @@ class GuardedSession:
             if problem is not None:
                 raise UpstreamFault("invalid_response", f"upstream response is invalid: {problem}")
         except TimeoutError:
-            return self._fault(t0, "timeout", f"upstream did not answer within {deadline:g} s")
+            return self._fault(t0, "timeout", f"upstream did not answer within {deadline:g} s", rnd)
         except UpstreamClosed as exc:
-            return self._fault(t0, "disconnected", str(exc))
+            return self._fault(t0, "disconnected", str(exc), rnd)
         except UpstreamFault as exc:
             if exc.detail is not None:
                 log.error("session %s: upstream error frame: %.500s", s.id, exc.detail)
@@ -203,15 +219,19 @@ class GuardedSession:
                 self.metrics.malformed_frames.labels(side="upstream").inc()
             if exc.kind == "upstream_error" and not self.config.hold_on_upstream_error:
                 self._upstream_error = exc.detail or exc.message
-            return self._fault(t0, exc.kind, exc.message)
+            return self._fault(t0, exc.kind, exc.message, rnd)
         self._first_answer = False
 
         raw: np.ndarray = response["actions"]
+        samples = sample_cost = None
+        if rnd is not None and extra is not None:
+            # At most config.samples_wait s: the robot's answer never waits longer for the extra samples.
+            samples, sample_cost = await extra.collect(rnd, np.asarray(raw, dtype=np.float64))
         t_guard = self.clock()
         try:
             # Enforcement only: monitors and change detection run after the send (after_send).
             enforced, report = s.guard.enforce_chunk(raw, current_state=self.observed_state, received_at=t0,
-                                                     observation=self._monitored(observation))
+                                                     observation=self._monitored(observation), samples=samples)
         except NoSafeActionError as exc:
             raise NoSafeHold(f"no safe hold is possible: {exc}") from exc
         except Exception:
@@ -230,6 +250,12 @@ class GuardedSession:
         safety = {**enforcement_dict, **report.monitoring.to_dict(), "session_id": s.id}
         if raw.shape[:1] == enforced.shape[:1]:
             safety["raw_actions"] = raw  # same leading dimension: ActionChunkBroker slices it per step
+        if samples is not None and sample_cost is not None:
+            sample_cost = {**sample_cost, **self._dispersion(report, samples)}
+            safety["samples"] = sample_cost
+            if samples.shape[1] == enforced.shape[0]:  # (H, N, D): the broker slices it per step, like raw_actions
+                safety["sample_actions"] = samples.transpose(1, 0, 2).astype(
+                    raw.dtype if raw.dtype.kind == "f" else np.float64)
         out["safety"] = safety
         out["proxy_timing"] = timing
         self._finish_timing(timing, t0)
@@ -243,7 +269,24 @@ class GuardedSession:
             self._observation_published_at = t0
             observation = body
         return Answer(out, report, enforcement_dict, raw, enforced, timing, hold_source=held_source, observed=True,
-                      observation=observation)
+                      observation=observation, samples=sample_cost)
+
+    def _dispersion(self, report: ChunkReport, samples: np.ndarray) -> dict[str, float]:
+        """This chunk's ``sample_dispersion_mmd`` / ``_entropy`` (monitors/sample_dispersion.py; NaN = none), on the
+        chain of chunks the family follows: the previous set counts when it is the guard's previous chunk."""
+        from safecontract.proxy.monitors.sample_dispersion import chunk_dispersion, dispersion_scale
+
+        enf = report.enforcement
+        config = self.state.guard.monitor_config
+        if enf.raw is None or config is None:   # a chunk the guard could not use: the family skips it too
+            self._sample_prev = None
+            return {"sample_dispersion_mmd": float("nan"), "sample_dispersion_entropy": float("nan")}
+        prev = self._sample_prev
+        previous = prev[1] if prev is not None and prev[0] == enf.chunk - 1 else None
+        values = chunk_dispersion(samples, previous, 0 if previous is None else prev[2],  # type: ignore[index]
+                                  dispersion_scale(config, samples.shape[2]))
+        self._sample_prev = (enf.chunk, samples, enf.executed_steps)
+        return values
 
     def after_send(self, answer: Answer, *, received_at: float | None = None) -> None:
         """Monitors, p-values and the detector for the chunk just sent, then its events.
@@ -276,9 +319,11 @@ class GuardedSession:
 
     # ------------------------------------------------------------------ faults and holds
 
-    def _fault(self, t0: float, kind: str, message: str) -> Answer:
+    def _fault(self, t0: float, kind: str, message: str, rnd: SampleRound | None = None) -> Answer:
         """Trip the watchdog: latch, drop the upstream, raise fault + alarm, answer with a hold."""
         s = self.state
+        if rnd is not None and self.extra_samples is not None:
+            self.extra_samples.abandon(rnd)   # the extra samples of a request the robot got no answer to
         chunk = s.guard.next_chunk  # the hold below is that chunk (the guard's per-episode index)
         # What the robot reads: no upstream address (the fault event and the log carry it).
         fault = {"kind": kind, "message": message, "latched": True, "chunk": chunk,
@@ -404,6 +449,8 @@ class GuardedSession:
                                  "proxy_timing": timing, "fault": answer.fault, "mode": self.state.mode}
         if answer.observation is not None:
             event["observation"] = answer.observation.event_value()  # {"codec", "bytes"}
+        if answer.samples is not None:
+            event["samples"] = answer.samples
         self.bus.publish("chunk", sid, event)
         violations = report.violations
         if violations:
@@ -465,9 +512,12 @@ class GuardedSession:
         if s.upstream is not None:
             s.upstream.drop()
         s.upstream = None
+        if self.extra_samples is not None:
+            self.extra_samples.close()
         self._on_close(self, reason)
         self.bus.publish("session_end", s.id, {
             "reason": reason, "chunks": s.chunks, "holds": s.holds, "violations": sum(s.violations.values()),
             "alarms": s.alarms, "faulted": s.fault is not None,
             "duration_s": (s.ended_at or time.time()) - s.started_at, "summary": s.guard.summary(),
+            "samples": None if self.extra_samples is None else self.extra_samples.summary(),
         })

@@ -58,6 +58,8 @@ class Session:
     outcome: dict[str, Any] | None = None
     ended_at: float | None = None
     end_reason: str | None = None
+    #: sample dispersion's totals (``ExtraSamples.summary()``: n, extra inferences, missing, ...), None when off
+    samples: dict[str, Any] | None = None
 
     @property
     def monitor_only(self) -> bool:
@@ -112,6 +114,7 @@ class Session:
                 "latest_report": self.last_report,
                 "guard": self.guard.summary(),
                 "end_reason": self.end_reason,
+                "samples": self.samples,
             }
         )
         return to_jsonable(d)
