@@ -111,6 +111,77 @@ def _record_observation(observed: dict[str, list[np.ndarray]], obs: dict[str, An
             vals.append(np.asarray(value, dtype=np.float64).copy())
 
 
+#: npz keys of sample dispersion (the proxy's ``samples: N``), one row per chunk: the proxy's (N, H, D) sample set
+#: (row 0 the robot's raw chunk, a missing sample NaN) and its per-chunk ``safety["samples"]`` numbers.
+SAMPLE_ACTIONS = "sample_actions"
+SAMPLE_FIELDS = ("sample_dispersion_mmd", "sample_dispersion_entropy", "received", "extra_inferences",
+                 "extra_wait_ms")
+
+
+class _LastAnswer:
+    """The policy ActionChunkBroker calls: the client, keeping the last whole (unsliced) answer."""
+
+    def __init__(self, client: Any) -> None:
+        self.client = client
+        self.last: dict[str, Any] | None = None
+
+    def infer(self, obs: dict) -> dict:
+        self.last = self.client.infer(obs)
+        return self.last
+
+    def reset(self) -> None:
+        self.client.reset()
+
+
+@dataclass
+class SampleRecord:
+    """Sample dispersion per chunk (``safety["samples"]`` and ``safety["sample_actions"]`` of each whole answer)."""
+
+    sets: list[np.ndarray | None] = field(default_factory=list)     # (N, H, D) per chunk, None without samples
+    fields: dict[str, list[float]] = field(default_factory=lambda: {k: [] for k in SAMPLE_FIELDS})
+
+    def add(self, safety: Any) -> None:
+        cost = safety.get("samples") if isinstance(safety, dict) else None
+        acts = safety.get(SAMPLE_ACTIONS) if isinstance(safety, dict) else None
+        ok = isinstance(cost, dict) and isinstance(acts, np.ndarray) and acts.ndim == 3
+        self.sets.append(np.asarray(acts, dtype=np.float64).transpose(1, 0, 2) if ok else None)  # type: ignore[union-attr]
+        for k in SAMPLE_FIELDS:
+            v = cost.get(k) if ok else None  # type: ignore[union-attr]
+            self.fields[k].append(float(v) if isinstance(v, (int, float)) and not isinstance(v, bool) else np.nan)
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """The npz arrays (``SAMPLE_ACTIONS`` (C, N, H, D), ``sample_<field>`` (C,)); empty without samples."""
+        shapes = {a.shape for a in self.sets if a is not None}
+        if len(shapes) != 1:   # none, or sets of several shapes (cannot be stacked): record none
+            return {}
+        shape = shapes.pop()
+        out = {SAMPLE_ACTIONS: np.stack([np.full(shape, np.nan) if a is None else a for a in self.sets])}
+        for k, v in self.fields.items():
+            out[k if k.startswith("sample_") else f"sample_{k}"] = np.asarray(v, dtype=np.float64)
+        return out
+
+    def summary(self) -> dict[str, Any] | None:
+        """The episode's sample cost: n, chunks with samples, extra inferences per chunk, missing samples,
+        median extra wait (ms) and the per-chunk dispersion maxima; None without samples."""
+        n_sets = [a.shape[0] for a in self.sets if a is not None]
+        if not n_sets:
+            return None
+        f = {k: np.asarray(v, dtype=np.float64) for k, v in self.fields.items()}
+        have = np.asarray([a is not None for a in self.sets])
+
+        def finite_max(x: np.ndarray) -> float | None:
+            x = x[np.isfinite(x)]
+            return float(x.max()) if x.size else None
+
+        n = int(max(n_sets))
+        return {"n": n, "chunks": int(have.sum()),
+                "extra_inferences": int(np.nansum(f["extra_inferences"])),
+                "missing": int(have.sum() * n - np.nansum(f["received"][have])),
+                "extra_wait_ms_median": float(np.nanmedian(f["extra_wait_ms"][have])),
+                "sample_dispersion_mmd_max": finite_max(f["sample_dispersion_mmd"]),
+                "sample_dispersion_entropy_max": finite_max(f["sample_dispersion_entropy"])}
+
+
 @dataclass
 class SafetyTally:
     """Counts over the chunk reports (``response["safety"]``) of one episode.
@@ -209,6 +280,7 @@ def run_episode(task: SimTask, url: str, index: int, seed: int, *, exec_steps: i
     step_fields: dict[str, list[np.ndarray]] = {}
     observed: dict[str, list[np.ndarray]] = {}   # the small numeric observation values before each step
     tally = SafetyTally()
+    sampled = SampleRecord()
     saw_safety = False
     session_id: str | None = None
     client = None
@@ -234,7 +306,8 @@ def run_episode(task: SimTask, url: str, index: int, seed: int, *, exec_steps: i
             if task_factory is None:
                 raise ValueError("run_episode needs a task or a task_factory")
             task = task_factory(meta)
-        broker = ActionChunkBroker(client, action_horizon=k)
+        answers = _LastAnswer(client)   # the whole answer of each chunk (the broker hands out slices)
+        broker = ActionChunkBroker(answers, action_horizon=k)
         obs = dict(task.reset(seed))
         obs["reset"] = True
         obs["seed"] = int(seed)
@@ -259,6 +332,8 @@ def run_episode(task: SimTask, url: str, index: int, seed: int, *, exec_steps: i
                 arrays, rest = split_safety(safety)
                 if start:
                     tally.add(rest, step=t)
+                    sampled.add(answers.last.get("safety") if isinstance(answers.last, dict) else None)
+                arrays.pop(SAMPLE_ACTIONS, None)   # recorded whole per chunk (sampled), not per step
                 if "raw_actions" in arrays:
                     raw_a = np.asarray(arrays.pop("raw_actions"), dtype=np.float64).reshape(-1)
                 for name, arr in arrays.items():
@@ -304,6 +379,10 @@ def run_episode(task: SimTask, url: str, index: int, seed: int, *, exec_steps: i
         record["shift_events"] = json_safe(task.shift_events)  # type: ignore[union-attr]
     record["safety"] = tally.to_dict() if saw_safety else None
     if record["safety"] is not None:
+        sample_summary = sampled.summary()
+        if sample_summary is not None:
+            record["safety"]["samples"] = sample_summary
+    if record["safety"] is not None:
         # Steps the robot executed that differ from what the policy asked (enforcement or a hold):
         # NaN raw steps (held) count as modified; under monitor mode this is 0.
         ex, rw = np.asarray(executed, dtype=np.float64), np.asarray(raw, dtype=np.float64)
@@ -330,6 +409,8 @@ def run_episode(task: SimTask, url: str, index: int, seed: int, *, exec_steps: i
     for key, vals in observed.items():
         if len(vals) == n:   # a key every step carried (the state vectors; never the camera frames)
             arrays_out[f"{OBSERVATION_PREFIX}{key}"] = np.stack(vals)
+    if len(sampled.sets) == int(np.count_nonzero(chunk_start)):   # one row per chunk the robot started
+        arrays_out.update(sampled.arrays())
     rel = f"{EPISODE_DIR}/{index:05d}.npz"
     (out_dir / EPISODE_DIR).mkdir(parents=True, exist_ok=True)
     tmp = out_dir / f"{rel}.tmp.npz"

@@ -16,7 +16,11 @@ Run folder ``DIR``:
   them, else the executed ones), ``coverage`` (T,) for PushT, ``chunk_start`` (T,) bool, one
   ``safety_<name>`` (T, ...) array per per-step array field of the safety report, and one
   ``obs_<key>`` (T, ...) float64 array per small numeric observation value (state vectors, not camera
-  frames): its value before step t (at a chunk start, what the policy was sent).
+  frames): its value before step t (at a chunk start, what the policy was sent). Through a proxy with
+  sample dispersion on (``samples: N``), per chunk c: ``sample_actions`` (C, N, H, D) (the proxy's sample set of
+  that chunk, row 0 the robot's raw chunk, missing samples NaN) and ``sample_dispersion_mmd``,
+  ``sample_dispersion_entropy``, ``sample_received``, ``sample_extra_inferences``, ``sample_extra_wait_ms`` (C,);
+  the record's ``safety.samples`` sums the cost (extra inferences, missing, median extra wait).
 
 Episode ``i`` uses seed ``seed + i``. A dropped connection or server error ends the episode as a
 failure with an ``error`` field; the run goes on with the next episode.

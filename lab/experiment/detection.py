@@ -11,7 +11,8 @@ chunks (``chunk_start``), the raw executed actions (``raw_actions``; the recorde
 tail, so ``chunk_consistency`` has nothing to compare unless a policy's chunks overlap), and the observation
 values the robot sent at each chunk's request (``obs_<key>``: the LeRobot keys ``observation.*``, state
 vectors only; privileged simulator keys such as ``sim_state`` are left out), the contract's ``state_key`` as
-the robot's state.
+the robot's state, and with ``--samples N`` each chunk's sample set (``sample_actions``, whole chunks: the
+``sample_dispersion`` family computes offline exactly what the proxy computed).
 
 Fitted families (``observation_novelty``, ``dynamics_consistency``) are fitted on the calibration rollouts
 themselves, **cross-fitted**: the calibration episodes are split into ``FOLDS`` folds by index, each fold's
@@ -55,7 +56,7 @@ def observation_keys(arrays: Sequence[Mapping[str, np.ndarray]]) -> list[str]:
 
 def episode_views(arrays: Mapping[str, np.ndarray], keys: Sequence[str], state_key: str | None) -> list[Any]:
     """The ChunkViews the proxy built for one recorded episode (module docstring), in order."""
-    from safecontract.clients.episode import OBSERVATION_PREFIX
+    from safecontract.clients.episode import OBSERVATION_PREFIX, SAMPLE_ACTIONS
     from safecontract.proxy.monitors.base import ChunkView
 
     raw = np.asarray(arrays["raw_actions"], dtype=np.float64)
@@ -67,15 +68,20 @@ def episode_views(arrays: Mapping[str, np.ndarray], keys: Sequence[str], state_k
            if OBSERVATION_PREFIX + k in arrays}
     state_arr = np.asarray(arrays[OBSERVATION_PREFIX + state_key], dtype=np.float64) \
         if state_key and OBSERVATION_PREFIX + state_key in arrays else None
+    # sample dispersion's per-chunk sample sets (C, N, H, D), one row per chunk start (clients/episode.py)
+    sample_sets = np.asarray(arrays[SAMPLE_ACTIONS], dtype=np.float64) if SAMPLE_ACTIONS in arrays else None
+    if sample_sets is not None and sample_sets.shape[0] != len(starts):
+        sample_sets = None
     views: list[Any] = []
     prev: tuple[np.ndarray, int] | None = None
     for i, (a, b) in enumerate(zip(starts, [*starts[1:], t_len], strict=True)):
         if b <= a:
             continue
         chunk = raw[a:b]
+        samples = None if sample_sets is None or np.isnan(sample_sets[i, 0]).all() else sample_sets[i]
         views.append(ChunkView(chunk, chunk, None if prev is None else prev[0], 0 if prev is None else prev[1],
                                None if state_arr is None else state_arr[a], a, i, None,
-                               {k: v[a] for k, v in obs.items()} if obs else None))
+                               {k: v[a] for k, v in obs.items()} if obs else None, samples))
         prev = (chunk, b - a)
     return views
 
