@@ -94,6 +94,11 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "'none' runs and every --shift world (results.json policies[NAME].detection, table.md)")
     p.add_argument("--calibration-episodes", type=int, default=None, metavar="M",
                    help="calibration rollouts per policy for --detection (default: --episodes)")
+    p.add_argument("--samples", type=int, default=defaults.samples, metavar="N",
+                   help="sample dispersion: every proxy asks the policy for N samples per observation (safecontract "
+                        "proxy --samples N; 1..16); the rollouts record them, the sample_dispersion_* monitors score "
+                        "them, and the table prints the cost (extra inferences per chunk, median added latency) "
+                        "(default %(default)s = off)")
     p.add_argument("--no-rerun", action="store_true",
                    help="do not record the proxies' Rerun view (default: DIR/recordings/<condition>-group<n>.rrd)")
     p.set_defaults(func=run)
@@ -121,7 +126,7 @@ def run(args: argparse.Namespace) -> int:
                            alpha=args.alpha, beta=args.beta, nominal=not args.no_nominal,
                            per_condition_selection=args.per_condition_selection, progress=not args.no_progress,
                            rerun=not args.no_rerun, shifts=shifts, detection=args.detection,
-                           calibration_episodes=args.calibration_episodes)
+                           calibration_episodes=args.calibration_episodes, samples=args.samples)
     try:
         results = run_experiment(cfg)
     except (ExperimentError, StackError) as exc:

@@ -167,6 +167,30 @@ def _detection_section(results: dict[str, Any]) -> list[str]:
     return lines
 
 
+def _samples_section(results: dict[str, Any]) -> list[str]:
+    """Sample dispersion's cost per policy and condition (``--samples N``), or nothing when it was off."""
+    n = results["experiment"].get("samples", 1)
+    if n == 1:
+        return []
+    lines = ["", f"## Sample dispersion: its cost at N = {n} samples per observation", "",
+             ("Every proxy asked the policy for N samples of each observation, N - 1 on extra upstream connections "
+              "in parallel with the robot's own; the robot got the first, enforced as with one. Extra inferences "
+              "per chunk, samples missing per chunk (late, failed, or a connection still busy), and the median "
+              "over chunks of the added latency: how long the robot's answer waited for the extra samples after "
+              "its own arrived (at most the proxy's --samples-wait)."), ""]
+    rows = []
+    for pol in results["policies"].values():
+        for cond, c in pol["conditions"].items():
+            cost = c.get("samples")
+            if not cost:
+                rows.append([pol["label"], f"`{cond}`", "–", "–", "–", "–"])
+                continue
+            rows.append([pol["label"], f"`{cond}`", str(cost["chunks"]), f"{cost['extra_inferences_per_chunk']:.2f}",
+                         f"{cost['missing_per_chunk']:.2f}", f"{cost['extra_wait_ms_median']:.1f}"])
+    return lines + _md(["Policy", "Condition", "Chunks", "Extra inferences / chunk", "Missing / chunk",
+                        "Added latency, median ms"], rows)
+
+
 def render_table(results: dict[str, Any]) -> str:
     """The Markdown report of results.json."""
     exp = results["experiment"]
@@ -240,6 +264,7 @@ def render_table(results: dict[str, Any]) -> str:
     lines += _md(["Policy", "Condition", "Success", "95% CI", "Fisher p", "Violations (by kind)", "Holds",
                   "Alarms", "Jerk RMS", "Stall steps"], rows)
 
+    lines += _samples_section(results)
     lines += ["", "## Length confound: episode length and fixed-prefix AUROCs (condition `none`)", "",
               ("Every monitor on the first k steps only, over the episodes still running at step k (an early "
                "warning that cannot see the episode's length)."), ""]

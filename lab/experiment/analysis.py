@@ -100,6 +100,28 @@ def condition_summary(eps: Episodes, config: Any, errors: int) -> dict[str, Any]
             "mean_steps": _r(float(np.mean([r["steps"] for r, _ in eps]))) if eps else None}
 
 
+def sample_cost(eps: Episodes) -> dict[str, Any] | None:
+    """Sample dispersion's cost over one cell's episodes (their npz ``sample_*`` arrays, clients/episode.py):
+    chunks with samples, extra inferences per chunk, missing samples per chunk, the median over chunks of the
+    time the robot's answer waited for the extra samples (ms); None when no episode carries samples."""
+    inferences, received, wait, n = [], [], [], 0
+    for _rec, arrs in eps:
+        if "sample_actions" not in arrs:
+            continue
+        n = max(n, int(np.asarray(arrs["sample_actions"]).shape[1]))
+        have = np.isfinite(np.asarray(arrs["sample_extra_wait_ms"], dtype=np.float64))
+        inferences.append(np.asarray(arrs["sample_extra_inferences"], dtype=np.float64)[have])
+        received.append(np.asarray(arrs["sample_received"], dtype=np.float64)[have])
+        wait.append(np.asarray(arrs["sample_extra_wait_ms"], dtype=np.float64)[have])
+    chunks = int(sum(x.size for x in wait))
+    if not chunks:
+        return None
+    return {"n": n, "chunks": chunks,
+            "extra_inferences_per_chunk": _r(float(np.concatenate(inferences).mean())),
+            "missing_per_chunk": _r(float(n - np.concatenate(received).mean())),
+            "extra_wait_ms_median": _r(float(np.median(np.concatenate(wait))))}
+
+
 def rank_monitors(episodes: list[dict[str, Any]], config: Any, resamples: int, seed: int,
                   alpha: float) -> dict[str, Any]:
     """select_monitors on (success, actions) episodes; {'error': why} when it refuses (too few per class)."""
@@ -172,6 +194,8 @@ def analyze_experiment(out: Path, cfg: ExperimentConfig, folders: dict[str, str]
             summ["trust"] = trust_summary(eps)
             summ["missing"] = missing
             summ["folder"] = f"{folders[spec]}/{cond}"
+            if cfg.samples > 1:
+                summ["samples"] = sample_cost(eps)
             conds[cond] = summ
             per_cond_eps[cond] = eps
             if cond == "none":

@@ -34,9 +34,9 @@ DEMO_SEED_OFFSET = 1_000_000
 DEFAULT_PREFIXES: tuple[int, ...] = (25, 50, 100)
 #: Config keys that decide the results: they must match when an existing folder is resumed.
 IDENTITY_KEYS = ("task", "policies", "episodes", "seed", "conditions", "demos", "exec_steps", "task_kwargs",
-                 "resamples", "alpha", "beta", "prefixes", "shifts", "detection", "calibration_episodes")
+                 "resamples", "alpha", "beta", "prefixes", "shifts", "detection", "calibration_episodes", "samples")
 #: What an identity key reads as in a folder written before the key existed.
-IDENTITY_DEFAULTS: dict[str, Any] = {"shifts": [], "detection": False, "calibration_episodes": None}
+IDENTITY_DEFAULTS: dict[str, Any] = {"shifts": [], "detection": False, "calibration_episodes": None, "samples": 1}
 #: Seeds of the detection study's calibration rollouts start here (+ S): disjoint from the demos' and from the
 #: test seeds S .. S+N-1 that every world shares (a shifted episode that starts like a calibration episode would
 #: hide its shift for its first steps).
@@ -86,6 +86,9 @@ class ExperimentConfig:
     # world as the test rollouts.
     detection: bool = False
     calibration_episodes: int | None = None
+    # Sample dispersion (proxy/service/samples.py): every proxy asks the policy for N samples per observation
+    # (``safecontract proxy --samples N``); the rollouts record them, the sample_dispersion family scores them.
+    samples: int = 1
 
     @property
     def n_calibration(self) -> int:
@@ -134,6 +137,10 @@ class ExperimentConfig:
             raise ExperimentError(f"layout must be auto, shared or per-policy, got {self.layout!r}")
         if self.calibration_episodes is not None and not self.detection:
             raise ExperimentError("--calibration-episodes needs --detection")
+        from safecontract.proxy.service.config import MAX_SAMPLES
+
+        if isinstance(self.samples, bool) or not isinstance(self.samples, int) or not 1 <= self.samples <= MAX_SAMPLES:
+            raise ExperimentError(f"--samples must be an integer in 1..{MAX_SAMPLES}, got {self.samples!r}")
         if self.calibration_episodes is not None and self.calibration_episodes < 2:
             raise ExperimentError(f"--calibration-episodes must be >= 2, got {self.calibration_episodes}")
         self.shift_worlds()

@@ -62,10 +62,11 @@ def _proxies(cfg: ExperimentConfig, recordings: Path | None = None, group: int =
     from safecontract.lab.stack import ProxySpec
 
     def extra(c: str) -> tuple[str, ...]:
+        samples = () if cfg.samples == 1 else ("--samples", str(cfg.samples))
         if recordings is None or not cfg.rerun:
-            return ()
+            return samples
         recordings.mkdir(parents=True, exist_ok=True)
-        return ("--rerun", "save", str(recordings / f"{c}-group{group}.rrd"))
+        return (*samples, "--rerun", "save", str(recordings / f"{c}-group{group}.rrd"))
 
     return {c: ProxySpec(mode=CONDITIONS[c], contract=CONTRACT_NAME, exec_steps=cfg.exec_steps,
                          extra_args=extra(c)) for c in cfg.conditions}
