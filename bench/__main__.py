@@ -2,7 +2,8 @@
 
 NAME: guard (the guard core), proxy (relay overhead), dashboard (Rerun sink on/off),
 pusht_expert, pusht_shifts (the expert in shifted worlds), aloha_expert, failure_probe (the fitted
-monitor families on the shipped Diffusion, in and out of distribution), or all (guard + proxy +
+monitor families on the shipped Diffusion, in and out of distribution), samples (sample dispersion's cost
+at --samples 1 / 4 / 8 against the shipped VQ-BeT), or all (guard + proxy +
 dashboard with their defaults).
 ARGS go to the benchmark (try `NAME --help`). Every benchmark prints a table of medians.
 """
@@ -12,7 +13,7 @@ from __future__ import annotations
 import importlib
 import sys
 
-SUITES = ("guard", "proxy", "dashboard", "pusht_expert", "pusht_shifts", "aloha_expert", "failure_probe")
+SUITES = ("guard", "proxy", "dashboard", "pusht_expert", "pusht_shifts", "aloha_expert", "failure_probe", "samples")
 
 
 def main(argv: list[str]) -> int:
