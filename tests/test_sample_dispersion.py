@@ -338,3 +338,90 @@ def test_the_counting_factory_counts(tmp_path) -> None:
             c.get_server_metadata()
             c._ws.close()
     assert factory.made == 2
+
+
+def test_the_robot_records_the_sample_sets_and_offline_scoring_recomputes_them(tmp_path) -> None:
+    """clients/episode.py records each chunk's sample set and numbers; lab/experiment/detection.py's views give the
+    family exactly the proxy's per-chunk values back."""
+    from safecontract.clients.episode import run_episode
+    from safecontract.clients.runfolder import load_episode
+    from safecontract.clients.tasks import make_task
+    from safecontract.lab.experiment.detection import episode_views
+    from safecontract.proxy.monitors.sample_dispersion import chunk_dispersion
+
+    with stack(Counting(NOISY), tmp_path, samples=4, samples_wait=2.0) as (_, srv):
+        task = make_task("pusht")
+        task.max_steps = 40   # 10 chunks of K = 4
+        record, task = run_episode(task, srv.ws_url, 0, 11, exec_steps=4, out_dir=tmp_path)
+        task.close()
+    assert "error" not in record, record.get("error")
+    cost = record["safety"]["samples"]
+    assert cost["n"] == 4 and cost["chunks"] == 10 and cost["extra_inferences"] == 30 and cost["missing"] == 0
+    assert cost["sample_dispersion_entropy_max"] > 0 and cost["extra_wait_ms_median"] >= 0
+    arrays = load_episode(tmp_path, 0)
+    sets = arrays["sample_actions"]
+    assert sets.shape == (10, 4, 8, 2)
+    starts = np.flatnonzero(arrays["chunk_start"])
+    np.testing.assert_array_equal(sets[:, 0, :4], arrays["raw_actions"].reshape(10, 4, 2))  # row 0: the robot's
+    assert "safety_sample_actions" not in arrays     # whole sets per chunk, not per-step slices
+    views = episode_views(arrays, [], None)
+    assert len(views) == len(starts) == 10
+    contract = Contract.box(lower=0.0, upper=512.0, max_delta=20.0, dim=2, name="pusht-box")
+    scale = dispersion_scale(MonitorConfig.for_contract(contract), 2)
+    prev = None
+    for c, view in enumerate(views):
+        again = chunk_dispersion(view.samples, prev, 4, scale)
+        assert again["sample_dispersion_entropy"] == pytest.approx(arrays["sample_dispersion_entropy"][c], rel=1e-9)
+        if c == 0:
+            assert math.isnan(arrays["sample_dispersion_mmd"][c])
+        else:
+            assert again["sample_dispersion_mmd"] == pytest.approx(arrays["sample_dispersion_mmd"][c], rel=1e-9)
+        prev = view.samples
+    offline = offline_metrics(views, MonitorConfig.for_contract(contract), families=["sample_dispersion"])
+    assert offline["sample_dispersion_entropy_max"] == pytest.approx(np.nanmax(arrays["sample_dispersion_entropy"]))
+    assert offline["sample_dispersion_mmd_max"] == pytest.approx(np.nanmax(arrays["sample_dispersion_mmd"]))
+
+
+# ------------------------------------------------------------------------------------------- the experiment
+
+
+def test_the_experiment_takes_samples_as_an_identity_key_and_passes_it_to_every_proxy(tmp_path, capsys) -> None:
+    from safecontract.cli import main
+    from safecontract.lab.experiment.config import ExperimentConfig, ExperimentError
+    from safecontract.lab.experiment.runs import _proxies
+
+    cfg = ExperimentConfig(task="pusht", policies=["pusht-expert"], episodes=2, out=str(tmp_path), samples=4)
+    cfg.validate()
+    assert cfg.identity()["samples"] == 4
+    assert all(spec.extra_args[:2] == ("--samples", "4") for spec in _proxies(cfg).values())
+    off = ExperimentConfig(task="pusht", policies=["pusht-expert"], episodes=2, out=str(tmp_path))
+    assert off.identity()["samples"] == 1 and all("--samples" not in s.extra_args for s in _proxies(off).values())
+    with pytest.raises(ExperimentError, match=r"--samples must be an integer in 1\.\.16"):
+        ExperimentConfig(task="pusht", policies=["pusht-expert"], episodes=2, out=str(tmp_path), samples=0).validate()
+    assert main(["experiment", "--task", "pusht", "--policy", "pusht-expert", "--episodes", "2", "--samples", "17",
+                 "--out", str(tmp_path / "x"), "--no-progress"]) == 2
+    assert "--samples must be an integer in 1..16" in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()
+
+
+def test_the_experiment_table_prints_the_sample_cost() -> None:
+    from safecontract.lab.experiment.analysis import sample_cost
+    from safecontract.lab.report import _samples_section
+
+    def arrays(inferences, received, wait):
+        c = len(wait)
+        return {"sample_actions": np.zeros((c, 4, 8, 2)), "sample_extra_inferences": np.asarray(inferences, float),
+                "sample_received": np.asarray(received, float), "sample_extra_wait_ms": np.asarray(wait, float)}
+
+    eps = [({}, arrays([3, 3, 3], [4, 4, 3], [2.0, 4.0, 50.0])),
+           ({}, arrays([3, 0], [4, np.nan], [1.0, np.nan])),     # a hold: no samples on its 2nd chunk
+           ({}, {"raw_actions": np.zeros((4, 2))})]              # recorded without samples
+    cost = sample_cost(eps)
+    assert cost == {"n": 4, "chunks": 4, "extra_inferences_per_chunk": 3.0, "missing_per_chunk": 0.25,
+                    "extra_wait_ms_median": 3.0}
+    assert sample_cost([({}, {"raw_actions": np.zeros((4, 2))})]) is None
+    results = {"experiment": {"samples": 4},
+               "policies": {"p": {"label": "P", "conditions": {"none": {"samples": cost}, "clip": {"samples": None}}}}}
+    text = "\n".join(_samples_section(results))
+    assert "N = 4 samples" in text and "| P | `none` | 4 | 3.00 | 0.25 | 3.0 |" in text and "| P | `clip` | –" in text
+    assert _samples_section({"experiment": {"samples": 1}, "policies": {}}) == []
