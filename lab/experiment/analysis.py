@@ -176,6 +176,7 @@ def analyze_experiment(out: Path, cfg: ExperimentConfig, folders: dict[str, str]
         PAPER_METRICS,
     )
     from safecontract.proxy.monitors.base import metric_names
+    from safecontract.proxy.monitors.sample_dispersion import SampleDispersion
     from safecontract.proxy.selection.stats import fisher_exact_p
 
     config = monitor_config_for(contract, demos)
@@ -244,7 +245,9 @@ def analyze_experiment(out: Path, cfg: ExperimentConfig, folders: dict[str, str]
                        "monitor_config": config.to_dict(),
                        "condition_modes": {c: CONDITIONS[c] for c in cfg.conditions}},
         "metrics": {"paper": list(PAPER_METRICS), "corrected": list(CORRECTED_METRICS),
-                    "other": [m for m in metric_names() if m not in ALL_METRICS],   # other registered families
+                    # other registered families (sample dispersion's only with --samples: else it has no data)
+                    "other": [m for m in metric_names() if m not in ALL_METRICS
+                              and (cfg.samples > 1 or m not in SampleDispersion.metrics)],
                     "baseline": list(BASELINE_METRICS)},
         "policies": policies,
         "shifts": shifts,

@@ -98,6 +98,7 @@ def detection_results(out: Path, cfg: ExperimentConfig, spec: str, folder: str, 
     from safecontract.proxy.alarm.policy_alarm import cross_fitted_traces, fit_families
     from safecontract.proxy.alarm.policy_calibration import monitor_traces
     from safecontract.proxy.monitors.action_stream import BASELINE_METRICS
+    from safecontract.proxy.monitors.sample_dispersion import SampleDispersion
     from safecontract.proxy.selection.detection import score_detection
 
     cal_eps = _usable(finished(out / folder / CALIBRATION_CELL, cfg.n_calibration))
@@ -126,7 +127,10 @@ def detection_results(out: Path, cfg: ExperimentConfig, spec: str, folder: str, 
     # episode_length is the length baseline, not a monitor: as a threshold on the steps so far it alarms on any
     # episode that outlasts the calibration ones, a few steps before a time-out (the length-only alarm is the
     # baseline the scoring reports instead).
-    names = [m for m in cal_traces[0].values if m not in BASELINE_METRICS]
+    # Sample dispersion scores only rollouts that recorded samples (--samples N); without, it would be a row of zeros.
+    sampled = any(v.samples is not None for views in cal_views for v in views)
+    names = [m for m in cal_traces[0].values if m not in BASELINE_METRICS
+             and (sampled or m not in SampleDispersion.metrics)]
     pairs = [(a, b) for i, a in enumerate(PAIR_METRICS) for b in PAIR_METRICS[i + 1:] if a in names and b in names]
     det = score_detection(cal_traces, test_traces, shift_traces, beta=cfg.beta, expert_success=expert_success,
                           monitors=names, pairs=pairs, fallback="all")
