@@ -33,6 +33,11 @@ frame) is answered with a hold for the request in flight and then, on the robot'
 answer; ``proxy_timing.prev_total_ms`` / ``prev_added_ms`` report the previous request's whole time in
 the proxy, encode and send included (the openpi server's ``prev_total_ms`` convention).
 
+Sample dispersion (``samples: N`` > 1, samples.py): the extra samples of each request are launched before the
+robot's own exchange and collected after its answer (at most ``samples_wait`` s), then the robot's chunk is
+enforced as with one sample; the response's ``safety.samples`` carries their cost and this chunk's dispersion,
+``safety.sample_actions`` (H, N, D) the set. An extra sample never faults, holds or latches the session.
+
 Over 400 lines: the request path, the watchdog and the holds share the session's state and are
 read together; splitting them would scatter one invariant (one-in/one-out) over files.
 """
@@ -140,11 +145,11 @@ class GuardedSession:
         self.state_key: str | None = getattr(guard, "state_key", None)
         #: the observation keys the guard's monitor families read (their fitted parameters name them)
         self.observation_keys: tuple[str, ...] = guard.observation_keys
-        #: the top-level observation values a door must hand ``answer`` (it reads nothing else)
         #: sample dispersion's N − 1 extra upstream connections (samples.py), None when N = 1
         self.extra_samples = extra_samples
         if extra_samples is not None:
             state.samples = extra_samples.totals
+        #: the top-level observation values a door must hand ``answer`` (it reads nothing else)
         self.wanted_keys: tuple[str, ...] = tuple(dict.fromkeys(
             ("reset", *(() if self.state_key is None else (self.state_key,)), *self.observation_keys,
              *(() if extra_samples is None else ("seed",)))))
