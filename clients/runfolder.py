@@ -97,7 +97,8 @@ def select_episode(arrays: dict[str, np.ndarray], success: bool, *, actions: str
     """One episode of a `POST /v1/monitors/select` body from its npz arrays (None when it has no step).
 
     With ``chunk_start`` (T,) the steps go as chunk records: ``chunks`` = the executed steps of each
-    chunk, without ``executed`` (a robot records no chunk's unexecuted tail); else as ``actions``.
+    chunk, without ``executed`` (a robot records no chunk's unexecuted tail), and the sample sets of sample
+    dispersion (``samples``) when the episode recorded them; else as ``actions``.
     actions: "raw_actions" (what the policy asked for) or "executed_actions"; prefix: the first steps only.
     """
     acts = np.asarray(arrays[actions], dtype=np.float64)
@@ -109,7 +110,13 @@ def select_episode(arrays: dict[str, np.ndarray], success: bool, *, actions: str
     if starts.shape != (acts.shape[0],) or not starts[0]:
         return {"success": bool(success), "actions": acts.tolist()}
     cuts = np.flatnonzero(starts)[1:]
-    return {"success": bool(success), "chunks": [c.tolist() for c in np.split(acts, cuts)]}
+    body: dict[str, Any] = {"success": bool(success), "chunks": [c.tolist() for c in np.split(acts, cuts)]}
+    sets = arrays.get("sample_actions")   # sample dispersion (clients/episode.py): (C, N, H, D), one per chunk
+    if sets is not None and np.shape(sets)[0] == int(np.count_nonzero(np.asarray(arrays["chunk_start"]))):
+        body["samples"] = [None if np.isnan(chunk[0]).all() else
+                           [None if np.isnan(s).any() else s.tolist() for s in chunk]
+                           for chunk in np.asarray(sets, dtype=np.float64)[:len(body["chunks"])]]
+    return body
 
 
 def select_body_from_run(

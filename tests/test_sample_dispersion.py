@@ -425,3 +425,39 @@ def test_the_experiment_table_prints_the_sample_cost() -> None:
     text = "\n".join(_samples_section(results))
     assert "N = 4 samples" in text and "| P | `none` | 4 | 3.00 | 0.25 | 3.0 |" in text and "| P | `clip` | –" in text
     assert _samples_section({"experiment": {"samples": 1}, "policies": {}}) == []
+
+
+# ------------------------------------------------------------------------------------------- monitor selection
+
+
+def test_selection_scores_sample_dispersion_from_chunk_records() -> None:
+    from safecontract.clients.runfolder import select_episode
+    from safecontract.proxy.selection.ranking import select_monitors
+
+    rng = np.random.default_rng(1)
+    episodes = []
+    for i in range(12):
+        ok = i % 2 == 0
+        spread = 0.5 if ok else 20.0          # failures: samples that disagree
+        c, n, h = 6, 4, 4
+        base = np.cumsum(rng.normal(0, 1, (c * h, 2)), axis=0).reshape(c, h, 2) + 256
+        sets = base[:, None] + rng.normal(0, spread, (c, n, h, 2))
+        sets[:, 0] = base
+        if i == 3:
+            sets[2, 1] = np.nan               # a missing sample
+        arrays = {"raw_actions": base.reshape(-1, 2), "chunk_start": np.tile([True, False, False, False], c),
+                  "sample_actions": sets}
+        episodes.append(select_episode(arrays, ok))
+    assert episodes[3]["samples"][2][1] is None and len(episodes[0]["samples"]) == 6
+    out = select_monitors({"episodes": episodes, "config": {"task": "pusht"}, "bootstrap": {"resamples": 200}})
+    m = out["monitors"]["sample_dispersion_entropy_max"]
+    assert m["auroc"] == 1.0 and m["n"] == 12
+    # without sample records the family is excluded, never computed from invented data
+    plain = [{k: v for k, v in e.items() if k != "samples"} for e in episodes]
+    out = select_monitors({"episodes": plain, "config": {"task": "pusht"}, "bootstrap": {"resamples": 200}})
+    assert "sample_dispersion_entropy_max" not in out["monitors"]
+    assert "samples" in str(out["excluded"].get("sample_dispersion_entropy_max", ""))
+    bad = [dict(e) for e in episodes]
+    bad[0]["samples"] = [[[[1.0, 2.0, 3.0]]]] * 6     # D = 3 samples of a D = 2 policy
+    with pytest.raises(ValueError, match=r"episodes\[0\]\.samples\[0\]: every sample must have the same"):
+        select_monitors({"episodes": bad})

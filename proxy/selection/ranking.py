@@ -21,7 +21,9 @@ computed from them by ``offline_metrics``:
   1 <= K_i <= H_i) each chunk is the whole raw chunk the policy sent, its unexecuted tail ``raw[K_i:]``
   included (record ``tail``); without it each chunk holds only its executed steps (K_i = H_i, tails not
   recorded: a robot's run folder). ``states`` (the observed state per chunk, null where the observation had
-  none; record ``state``) and ``received_at`` (arrival per chunk, seconds; record ``timing``) are optional.
+  none; record ``state``) and ``received_at`` (arrival per chunk, seconds; record ``timing``) are optional, as
+  is ``samples`` (sample dispersion: per chunk the N samples the proxy got for its observation, each (H_s, D) rows
+  or null where missing, the first the robot's chunk; null for a chunk without; record ``samples``).
 
 A family whose ``needs`` an episode's record does not cover is not computed from invented data: its metrics
 are missing for that episode, and ``excluded`` says which records they need when too few episodes have them.
@@ -63,9 +65,11 @@ MIN_PER_CLASS = 5
 TOP_GROUP_MARGIN = 0.05
 LENGTH_CONFOUND_MARGIN = 0.05
 _BODY_KEYS = {"episodes", "config", "bootstrap", "alpha"}
-_RECORD_KEYS = {"actions", "chunks", "executed", "states", "received_at", "observations"}
+_RECORD_KEYS = {"actions", "chunks", "executed", "states", "received_at", "observations", "samples"}
 #: At most this many numbers per chunk's observation (state vectors; never camera frames).
 MAX_OBSERVATION_NUMBERS = 4096
+#: At most this many numbers per chunk's sample set (N samples of H x D: 16 x 256 x 16 at most).
+MAX_SAMPLE_NUMBERS = 65_536
 _EPISODE_KEYS = {"success", "metrics", "id", "seed", "steps"} | _RECORD_KEYS
 
 
@@ -161,12 +165,43 @@ def recorded_chunks(i: int, ep: Mapping[str, Any]) -> tuple[list[ChunkView], fro
     if arrivals is not None:
         times = _rows(f"episodes[{i}].received_at", [arrivals], "seconds")[0].tolist() if n else []
         records.add("timing")
+    sample_sets = _sample_sets(i, ep, n, raws[0].shape[1])
+    if sample_sets is not None:
+        records.add("samples")
     views, step = [], 0
     for c, (raw, k) in enumerate(zip(raws, ks, strict=True)):
         views.append(ChunkView(raw[:k], raw, state=states[c], step_start=step, chunk_index=c, received_at=times[c],
-                               observation=observations[c]))
+                               observation=observations[c],
+                               samples=None if sample_sets is None else sample_sets[c]))
         step += k
     return views, frozenset(records)
+
+
+def _sample_sets(i: int, ep: Mapping[str, Any], n: int, dim: int) -> list[np.ndarray | None] | None:
+    """``samples`` of a chunk record → per chunk an (N, H_s, D) float64 set (missing samples NaN) or None."""
+    given = _per_chunk(i, ep, "samples", n)
+    if given is None:
+        return None
+    out: list[np.ndarray | None] = []
+    for c, chunk in enumerate(given):
+        where = f"episodes[{i}].samples[{c}]"
+        if chunk is None:
+            out.append(None)
+            continue
+        if not isinstance(chunk, list) or not chunk:
+            raise ValueError(f"{where} must be a non-empty list of samples (H x D rows, or null) or null")
+        sets = [None if s is None else _rows(f"{where}[{j}]", s, "H x D") for j, s in enumerate(chunk)]
+        shapes = {a.shape for a in sets if a is not None}
+        if len(shapes) > 1 or any(sh[1] != dim for sh in shapes):
+            raise ValueError(f"{where}: every sample must have the same (H, {dim}) shape, got {sorted(shapes)}")
+        if not shapes:
+            out.append(None)
+            continue
+        shape = shapes.pop()
+        if len(sets) * shape[0] * shape[1] > MAX_SAMPLE_NUMBERS:
+            raise ValueError(f"{where} has more than {MAX_SAMPLE_NUMBERS} numbers")
+        out.append(np.stack([np.full(shape, np.nan) if a is None else a for a in sets]))
+    return out
 
 
 def _parse_episode(i: int, ep: Any, config: MonitorConfig) -> tuple[bool, dict[str, float | None], dict[str, str]]:

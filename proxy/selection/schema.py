@@ -43,6 +43,11 @@ BODY_SCHEMA: dict[str, Any] = {
                     {"type": "null"}]},
                     "description": "the robot's observation values {key: (S,)} at each chunk's request, null "
                                    "where none (state vectors, for the fitted families)"},
+                "samples": {"type": "array", "items": {"anyOf": [
+                    {"type": "array", "minItems": 1, "items": {"anyOf": [_ROWS, {"type": "null"}]}},
+                    {"type": "null"}]},
+                    "description": "sample dispersion: per chunk the N samples of its observation (H_s, D), "
+                                   "null where missing (the first: the robot's chunk); null for a chunk without"},
                 "metrics": {"type": "object", "minProperties": 1,
                             "additionalProperties": {"anyOf": [_NUMBER, {"type": "null"}]}},
                 "id": {}, "seed": {}, "steps": {},
