@@ -122,6 +122,7 @@ SLOW_TESTS: frozenset[tuple[str, str]] = frozenset(
         ("test_sample_dispersion.py", "test_the_deterministic_expert_has_no_dispersion"),
         ("test_sample_dispersion.py", "test_a_dying_extra_connection_never_breaks_the_robot_session"),
         ("test_sample_dispersion.py", "test_late_samples_are_missing_and_the_robot_waits_at_most_the_bound"),
+        ("test_sample_dispersion.py", "test_the_rest_api_refuses_a_contract_with_a_bad_sample_count"),
         ("test_sample_dispersion.py", "test_the_robot_records_the_sample_sets_and_offline_scoring_recomputes_them"),
     }
 )

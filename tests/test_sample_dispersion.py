@@ -147,6 +147,20 @@ def test_the_cli_refuses_a_bad_sample_count(capsys) -> None:
     assert "--samples must be an integer in 1..16" in capsys.readouterr().err
 
 
+def test_the_rest_api_refuses_a_contract_with_a_bad_sample_count(tmp_path) -> None:
+    token = "test-token-0123456789"
+    body = Contract.box(lower=-1.0, upper=1.0, max_delta=0.1, dim=2, name="b").to_dict()
+    cfg = ProxyConfig(upstream="ws://127.0.0.1:9", port=0, token=token, db_path=tmp_path / "p.db", log_level="warning")
+    with ProxyServer(cfg) as srv:
+        auth = {"Authorization": f"Bearer {token}"}
+        r = httpx.put(f"{srv.http_url}/v1/contracts/b", headers=auth,
+                      json={**body, "metadata": {**body.get("metadata", {}), "samples": 99}})
+        assert r.status_code == 422 and "metadata.samples must be an integer in 1..16" in r.text
+        r = httpx.put(f"{srv.http_url}/v1/contracts/b", headers=auth,
+                      json={**body, "metadata": {**body.get("metadata", {}), "samples": 8}})
+        assert r.status_code in (200, 201)
+
+
 def test_a_contract_names_its_own_sample_count() -> None:
     contract = Contract.box(lower=-1.0, upper=1.0, max_delta=0.1, dim=2, name="b")
     body = contract.to_dict()
