@@ -137,7 +137,7 @@ class ExperimentConfig:
             raise ExperimentError(f"layout must be auto, shared or per-policy, got {self.layout!r}")
         if self.calibration_episodes is not None and not self.detection:
             raise ExperimentError("--calibration-episodes needs --detection")
-        from safecontract.proxy.service.config import MAX_SAMPLES
+        from safecontract.proxy.monitors.sample_dispersion import MAX_SAMPLES
 
         if isinstance(self.samples, bool) or not isinstance(self.samples, int) or not 1 <= self.samples <= MAX_SAMPLES:
             raise ExperimentError(f"--samples must be an integer in 1..{MAX_SAMPLES}, got {self.samples!r}")

@@ -41,7 +41,11 @@ import numpy as np
 from safecontract.proxy.monitors.base import ChunkView, MonitorFamily, register
 from safecontract.proxy.monitors.config import MonitorConfig
 
-__all__ = ["SampleDispersion", "chunk_dispersion", "dispersion_scale", "sample_entropy", "sample_mmd"]
+__all__ = ["MAX_SAMPLES", "SampleDispersion", "chunk_dispersion", "dispersion_scale", "sample_entropy", "sample_mmd"]
+
+#: The most samples per observation (``samples: N``: the proxy's ``--samples``, a contract's ``metadata["samples"]``,
+#: the experiment's ``--samples``): N − 1 extra upstream connections per robot session, each one more inference.
+MAX_SAMPLES = 16
 
 
 def dispersion_scale(config: MonitorConfig, dim: int) -> np.ndarray:

@@ -15,11 +15,8 @@ from typing import Any
 TOKEN_ENV = "SAFECONTRACT_TOKEN"
 DB_ENV = "SAFECONTRACT_DB"
 from safecontract.proxy.enforcement.modes import mode_names  # noqa: E402
+from safecontract.proxy.monitors.sample_dispersion import MAX_SAMPLES  # noqa: E402
 from safecontract.wire.msgpack_numpy import WireLimits  # noqa: E402
-
-#: The most samples per observation (``--samples N``, a contract's ``metadata["samples"]``): N − 1 extra upstream
-#: connections per robot session, each one more inference per chunk.
-MAX_SAMPLES = 16
 
 
 def check_samples(value: Any, where: str = "--samples") -> int:
