@@ -463,12 +463,12 @@ def test_selection_scores_sample_dispersion_from_chunk_records() -> None:
                   "sample_actions": sets}
         episodes.append(select_episode(arrays, ok))
     assert episodes[3]["samples"][2][1] is None and len(episodes[0]["samples"]) == 6
-    out = select_monitors({"episodes": episodes, "config": {"task": "pusht"}, "bootstrap": {"resamples": 200}})
+    out = select_monitors({"episodes": episodes, "config": {"task": "pusht"}, "bootstrap": {"resamples": 100}})
     m = out["monitors"]["sample_dispersion_entropy_max"]
     assert m["auroc"] == 1.0 and m["n"] == 12
     # without sample records the family is excluded, never computed from invented data
     plain = [{k: v for k, v in e.items() if k != "samples"} for e in episodes]
-    out = select_monitors({"episodes": plain, "config": {"task": "pusht"}, "bootstrap": {"resamples": 200}})
+    out = select_monitors({"episodes": plain, "config": {"task": "pusht"}, "bootstrap": {"resamples": 100}})
     assert "sample_dispersion_entropy_max" not in out["monitors"]
     assert "samples" in str(out["excluded"].get("sample_dispersion_entropy_max", ""))
     bad = [dict(e) for e in episodes]

@@ -91,8 +91,8 @@ def sample_mmd(previous: np.ndarray, previous_executed: int, samples: np.ndarray
     y = y.reshape(y.shape[0], -1)
 
     def mean_kernel(a: np.ndarray, b: np.ndarray) -> float:
-        sq = (a * a).sum(1)[:, None] + (b * b).sum(1)[None, :] - 2.0 * (a @ b.T)
-        return float(np.exp(-np.maximum(sq, 0.0) / (2.0 * length)).mean())
+        diff = a[:, None, :] - b[None, :, :]    # direct differences (N <= 16): no cancellation at large positions
+        return float(np.exp(-np.einsum("ijk,ijk->ij", diff, diff) / (2.0 * length)).mean())
 
     return max(0.0, mean_kernel(x, x) + mean_kernel(y, y) - 2.0 * mean_kernel(x, y))
 
