@@ -519,6 +519,10 @@ class GuardedSession:
         s.upstream = None
         if self.extra_samples is not None:
             self.extra_samples.close()
+            t = self.extra_samples.totals
+            log.info("session %s: %d samples per observation cost %d extra inferences; %d samples missing (%d late, "
+                     "%d failed, %d skipped on a busy connection)", s.id, self.extra_samples.n, t["extra_inferences"],
+                     t["missing"], t["late"], t["failed"], t["busy"])
         self._on_close(self, reason)
         self.bus.publish("session_end", s.id, {
             "reason": reason, "chunks": s.chunks, "holds": s.holds, "violations": sum(s.violations.values()),
