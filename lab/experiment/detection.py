@@ -11,7 +11,8 @@ chunks (``chunk_start``), the raw executed actions (``raw_actions``; the recorde
 tail, so ``chunk_consistency`` has nothing to compare unless a policy's chunks overlap), and the observation
 values the robot sent at each chunk's request (``obs_<key>``: the LeRobot keys ``observation.*``, state
 vectors only; privileged simulator keys such as ``sim_state`` are left out), the contract's ``state_key`` as
-the robot's state.
+the robot's state, and with ``--samples N`` each chunk's sample set (``sample_actions``, whole chunks: the
+``sample_dispersion`` family computes offline exactly what the proxy computed).
 
 Fitted families (``observation_novelty``, ``dynamics_consistency``) are fitted on the calibration rollouts
 themselves, **cross-fitted**: the calibration episodes are split into ``FOLDS`` folds by index, each fold's
@@ -55,7 +56,7 @@ def observation_keys(arrays: Sequence[Mapping[str, np.ndarray]]) -> list[str]:
 
 def episode_views(arrays: Mapping[str, np.ndarray], keys: Sequence[str], state_key: str | None) -> list[Any]:
     """The ChunkViews the proxy built for one recorded episode (module docstring), in order."""
-    from safecontract.clients.episode import OBSERVATION_PREFIX
+    from safecontract.clients.episode import OBSERVATION_PREFIX, SAMPLE_ACTIONS
     from safecontract.clients.runfolder import chunk_bounds
     from safecontract.proxy.monitors.base import ChunkView
 
@@ -64,13 +65,19 @@ def episode_views(arrays: Mapping[str, np.ndarray], keys: Sequence[str], state_k
            if OBSERVATION_PREFIX + k in arrays}
     state_arr = np.asarray(arrays[OBSERVATION_PREFIX + state_key], dtype=np.float64) \
         if state_key and OBSERVATION_PREFIX + state_key in arrays else None
+    # sample dispersion's per-chunk sample sets (C, N, H, D), one row per chunk start (clients/episode.py)
+    bounds = chunk_bounds(arrays)
+    sample_sets = np.asarray(arrays[SAMPLE_ACTIONS], dtype=np.float64) if SAMPLE_ACTIONS in arrays else None
+    if sample_sets is not None and sample_sets.shape[0] != len(bounds):
+        sample_sets = None
     views: list[Any] = []
     prev: tuple[np.ndarray, int] | None = None
-    for i, (a, b) in enumerate(chunk_bounds(arrays)):
+    for i, (a, b) in enumerate(bounds):
         chunk = raw[a:b]
+        samples = None if sample_sets is None or np.isnan(sample_sets[i, 0]).all() else sample_sets[i]
         views.append(ChunkView(chunk, chunk, None if prev is None else prev[0], 0 if prev is None else prev[1],
                                None if state_arr is None else state_arr[a], a, i, None,
-                               {k: v[a] for k, v in obs.items()} if obs else None))
+                               {k: v[a] for k, v in obs.items()} if obs else None, samples))
         prev = (chunk, b - a)
     return views
 
@@ -107,6 +114,7 @@ def score_rollouts(cal_eps: Sequence[tuple[dict[str, Any], dict[str, np.ndarray]
     from safecontract.proxy.alarm.policy_alarm import cross_fitted_traces, fit_families
     from safecontract.proxy.alarm.policy_calibration import monitor_traces
     from safecontract.proxy.monitors.action_stream import BASELINE_METRICS
+    from safecontract.proxy.monitors.sample_dispersion import SampleDispersion
     from safecontract.proxy.selection.detection import score_detection
 
     cal_eps, test_eps = _usable(cal_eps), _usable(test_eps)
@@ -133,7 +141,10 @@ def score_rollouts(cal_eps: Sequence[tuple[dict[str, Any], dict[str, np.ndarray]
     # episode_length is the length baseline, not a monitor: as a threshold on the steps so far it alarms on any
     # episode that outlasts the calibration ones, a few steps before a time-out (the length-only alarm is the
     # baseline the scoring reports instead).
-    names = [m for m in cal_traces[0].values if m not in BASELINE_METRICS]
+    # Sample dispersion scores only rollouts that recorded samples (--samples N); without, it would be a row of zeros.
+    sampled = any(v.samples is not None for views in cal_views for v in views)
+    names = [m for m in cal_traces[0].values if m not in BASELINE_METRICS
+             and (sampled or m not in SampleDispersion.metrics)]
     pairs = [(a, b) for i, a in enumerate(PAIR_METRICS) for b in PAIR_METRICS[i + 1:] if a in names and b in names]
     det = score_detection(cal_traces, test_traces, shift_traces, beta=beta, expert_success=expert_success or {},
                           monitors=names, pairs=pairs, fallback="all")

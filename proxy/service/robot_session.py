@@ -33,6 +33,11 @@ frame) is answered with a hold for the request in flight and then, on the robot'
 answer; ``proxy_timing.prev_total_ms`` / ``prev_added_ms`` report the previous request's whole time in
 the proxy, encode and send included (the openpi server's ``prev_total_ms`` convention).
 
+Sample dispersion (``samples: N`` > 1, samples.py): the extra samples of each request are launched before the
+robot's own exchange and collected after its answer (at most ``samples_wait`` s), then the robot's chunk is
+enforced as with one sample; the response's ``safety.samples`` carries their cost and this chunk's dispersion,
+``safety.sample_actions`` (H, N, D) the set. An extra sample never faults, holds or latches the session.
+
 Over 400 lines: the request path, the watchdog and the holds share the session's state and are
 read together; splitting them would scatter one invariant (one-in/one-out) over files.
 """
@@ -44,7 +49,7 @@ import logging
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -63,6 +68,9 @@ from safecontract.proxy.service.upstream import (
     check_response,
     metadata_horizon,
 )
+
+if TYPE_CHECKING:
+    from safecontract.proxy.service.samples import ExtraSamples, SampleRound
 
 log = logging.getLogger("safecontract.proxy")
 
@@ -126,6 +134,7 @@ class Answer:
     hold_source: str | None = None    # "guard" | "fault" | "latched" when the robot got a hold
     observed: bool = False            # the chunk is monitored in after_send (a hold is not)
     observation: RobotBody | None = None  # the robot's observation body, sampled for the dashboard's camera
+    samples: dict[str, Any] | None = None  # sample dispersion: this chunk's cost and dispersion (safety["samples"])
 
 
 class GuardedSession:
@@ -142,6 +151,7 @@ class GuardedSession:
         connector: UpstreamConnector,
         on_close: Callable[[GuardedSession, str], None],
         clock: Callable[[], float] = time.perf_counter,
+        extra_samples: ExtraSamples | None = None,
     ) -> None:
         self.state = state
         self._hello = hello
@@ -157,15 +167,22 @@ class GuardedSession:
         self.state_key: str | None = getattr(guard, "state_key", None)
         #: the observation keys the guard's monitor families read (their fitted parameters name them)
         self.observation_keys: tuple[str, ...] = guard.observation_keys
-        #: the top-level observation values a door must hand ``answer`` (it reads nothing else)
+        #: sample dispersion's N − 1 extra upstream connections (samples.py), None when N = 1
+        self.extra_samples = extra_samples
+        if extra_samples is not None:
+            state.samples = extra_samples.totals
         #: with --record-rollouts, the observation values each recorded chunk keeps: the state, what the fitted
         #: families read, and the keys the proxy was told to record
         self.rollout_keys: tuple[str, ...] = tuple(dict.fromkeys(
             (*(() if self.state_key is None else (self.state_key,)), *self.observation_keys,
              *self.config.rollout_keys))) if self.config.record_rollouts else ()
+        #: the top-level observation values a door must hand ``answer`` (it reads nothing else)
         self.wanted_keys: tuple[str, ...] = tuple(dict.fromkeys(
             ("reset", *(() if self.state_key is None else (self.state_key,)), *self.observation_keys,
-             *self.rollout_keys)))
+             *self.rollout_keys, *(() if extra_samples is None else ("seed",)))))
+        # (guard chunk index, (N, H, D) samples, executed K) of the last chunk with samples: the per-chunk MMD's
+        # previous set (the same chain the sample_dispersion family follows)
+        self._sample_prev: tuple[int, np.ndarray, int] | None = None
         #: the last observation's ``obs[state_key]`` as (D,) float64, None when absent or unusable
         self.observed_state: np.ndarray | None = None
         self._rollout_observation: dict[str, list[float]] | None = None
@@ -209,6 +226,9 @@ class GuardedSession:
             return self._hold(t0, s.fault, source="latched")
 
         upstream = s.upstream
+        extra = self.extra_samples
+        # The extra samples go out first, so they run in parallel with the robot's own exchange.
+        rnd = await extra.launch(observation, body) if extra is not None and upstream is not None else None
         t_send = self.clock()
         try:
             if upstream is None:
@@ -223,9 +243,9 @@ class GuardedSession:
             if problem is not None:
                 raise UpstreamFault("invalid_response", f"upstream response is invalid: {problem}")
         except TimeoutError:
-            return self._fault(t0, "timeout", f"upstream did not answer within {deadline:g} s")
+            return self._fault(t0, "timeout", f"upstream did not answer within {deadline:g} s", rnd)
         except UpstreamClosed as exc:
-            return self._fault(t0, "disconnected", str(exc))
+            return self._fault(t0, "disconnected", str(exc), rnd)
         except UpstreamFault as exc:
             if exc.detail is not None:
                 log.error("session %s: upstream error frame: %.500s", s.id, exc.detail)
@@ -233,15 +253,19 @@ class GuardedSession:
                 self.metrics.malformed_frames.labels(side="upstream").inc()
             if exc.kind == "upstream_error" and not self.config.hold_on_upstream_error:
                 self._upstream_error = exc.detail or exc.message
-            return self._fault(t0, exc.kind, exc.message)
+            return self._fault(t0, exc.kind, exc.message, rnd)
         self._first_answer = False
 
         raw: np.ndarray = response["actions"]
+        samples = sample_cost = None
+        if rnd is not None and extra is not None:
+            # At most config.samples_wait s: the robot's answer never waits longer for the extra samples.
+            samples, sample_cost = await extra.collect(rnd, np.asarray(raw, dtype=np.float64))
         t_guard = self.clock()
         try:
             # Enforcement only: monitors and change detection run after the send (after_send).
             enforced, report = s.guard.enforce_chunk(raw, current_state=self.observed_state, received_at=t0,
-                                                     observation=self._monitored(observation))
+                                                     observation=self._monitored(observation), samples=samples)
         except NoSafeActionError as exc:
             raise NoSafeHold(f"no safe hold is possible: {exc}") from exc
         except Exception:
@@ -260,6 +284,12 @@ class GuardedSession:
         safety = {**enforcement_dict, **report.monitoring.to_dict(), "session_id": s.id}
         if raw.shape[:1] == enforced.shape[:1]:
             safety["raw_actions"] = raw  # same leading dimension: ActionChunkBroker slices it per step
+        if samples is not None and sample_cost is not None:
+            sample_cost = {**sample_cost, **self._dispersion(report, samples)}
+            safety["samples"] = sample_cost
+            if samples.shape[1] == enforced.shape[0]:  # (H, N, D): the broker slices it per step, like raw_actions
+                safety["sample_actions"] = samples.transpose(1, 0, 2).astype(
+                    raw.dtype if raw.dtype.kind == "f" else np.float64)
         out["safety"] = safety
         out["proxy_timing"] = timing
         self._finish_timing(timing, t0)
@@ -273,7 +303,24 @@ class GuardedSession:
             self._observation_published_at = t0
             observation = body
         return Answer(out, report, enforcement_dict, raw, enforced, timing, hold_source=held_source, observed=True,
-                      observation=observation)
+                      observation=observation, samples=sample_cost)
+
+    def _dispersion(self, report: ChunkReport, samples: np.ndarray) -> dict[str, float]:
+        """This chunk's ``sample_dispersion_mmd`` / ``_entropy`` (monitors/sample_dispersion.py; NaN = none), on the
+        chain of chunks the family follows: the previous set counts when it is the guard's previous chunk."""
+        from safecontract.proxy.monitors.sample_dispersion import chunk_dispersion, dispersion_scale
+
+        enf = report.enforcement
+        config = self.state.guard.monitor_config
+        if enf.raw is None or config is None:   # a chunk the guard could not use: the family skips it too
+            self._sample_prev = None
+            return {"sample_dispersion_mmd": float("nan"), "sample_dispersion_entropy": float("nan")}
+        prev = self._sample_prev
+        previous = prev[1] if prev is not None and prev[0] == enf.chunk - 1 else None
+        values = chunk_dispersion(samples, previous, 0 if previous is None else prev[2],  # type: ignore[index]
+                                  dispersion_scale(config, samples.shape[2]))
+        self._sample_prev = (enf.chunk, samples, enf.executed_steps)
+        return values
 
     def after_send(self, answer: Answer, *, received_at: float | None = None) -> None:
         """Monitors, p-values and the detector for the chunk just sent, then its events.
@@ -306,9 +353,11 @@ class GuardedSession:
 
     # ------------------------------------------------------------------ faults and holds
 
-    def _fault(self, t0: float, kind: str, message: str) -> Answer:
+    def _fault(self, t0: float, kind: str, message: str, rnd: SampleRound | None = None) -> Answer:
         """Trip the watchdog: latch, drop the upstream, raise fault + alarm, answer with a hold."""
         s = self.state
+        if rnd is not None and self.extra_samples is not None:
+            self.extra_samples.abandon(rnd)   # the extra samples of a request the robot got no answer to
         chunk = s.guard.next_chunk  # the hold below is that chunk (the guard's per-episode index)
         # What the robot reads: no upstream address (the fault event and the log carry it).
         fault = {"kind": kind, "message": message, "latched": True, "chunk": chunk,
@@ -441,6 +490,8 @@ class GuardedSession:
                 "episode": self.state.episode, "policy": meta.get("policy") if isinstance(meta, Mapping) else None,
                 "raw": raw.tolist() if raw is not None and np.isfinite(raw).all() else None,
                 "executed": self.config.exec_steps, "observation": self._rollout_observation}
+        if answer.samples is not None:
+            event["samples"] = answer.samples
         self.bus.publish("chunk", sid, event)
         violations = report.violations
         if violations:
@@ -502,9 +553,16 @@ class GuardedSession:
         if s.upstream is not None:
             s.upstream.drop()
         s.upstream = None
+        if self.extra_samples is not None:
+            self.extra_samples.close()
+            t = self.extra_samples.totals
+            log.info("session %s: %d samples per observation cost %d extra inferences; %d samples missing (%d late, "
+                     "%d failed, %d skipped on a busy connection)", s.id, self.extra_samples.n, t["extra_inferences"],
+                     t["missing"], t["late"], t["failed"], t["busy"])
         self._on_close(self, reason)
         self.bus.publish("session_end", s.id, {
             "reason": reason, "chunks": s.chunks, "holds": s.holds, "violations": sum(s.violations.values()),
             "alarms": s.alarms, "faulted": s.fault is not None,
             "duration_s": (s.ended_at or time.time()) - s.started_at, "summary": s.guard.summary(),
+            "samples": None if self.extra_samples is None else self.extra_samples.summary(),
         })
