@@ -1,9 +1,9 @@
-"""`safecontract demo` end to end, small: real policy server, real proxy, real robots, the .rrd read back.
+"""`safecontract demo --synthetic` end to end, small: real policy server, real proxy, real robots, the .rrd read back
+(the learned-policy default: tests/test_demo_learned.py).
 
-Two runs of ``--synthetic`` (the learned-policy default: tests/test_demo_learned.py): the synthetic sources, whose recording must hold what each robot saw (camera
-frames, its state) and each session's panel; and learned sources, two tiny random-weight LeRobot ACT
-checkpoints found under ``$SAFECONTRACT_CHECKPOINTS/pusht`` (the path issue 16's trained checkpoints
-will take), which the demo must pick up and name as learned.
+Two runs: the synthetic sources, whose recording must hold what each robot saw (camera frames, its state) and
+each session's panel; and learned sources, two tiny random-weight LeRobot ACT checkpoints found under
+``$SAFECONTRACT_CHECKPOINTS/pusht``, which the demo must pick up and name as learned.
 """
 
 from __future__ import annotations
