@@ -184,9 +184,11 @@ def test_run_folder_reopens_in_the_dashboard_and_in_select(run_a: tuple[Path, di
         assert all(sum(len(c) for c in e["chunks"]) >= len(e["chunks"]) >= 1 for e in body["episodes"])
 
 
-def test_same_command_same_table(run_a: tuple[Path, dict[str, Any]], tmp_path: Path) -> None:
+def test_same_command_same_table(run_a: tuple[Path, dict[str, Any]], tmp_path: Path,
+                                 monkeypatch: pytest.MonkeyPatch) -> None:
     out_a, results_a = run_a
-    results_b = run_experiment(_cfg(tmp_path / "b"))
+    monkeypatch.chdir(tmp_path)  # a relative --out: the proxies run in folders of their own, one database for all
+    results_b = run_experiment(_cfg(Path("b")))
     assert _without_timings(results_b) == _without_timings(results_a)
     assert (tmp_path / "b" / "table.md").read_text() == (out_a / "table.md").read_text()
 

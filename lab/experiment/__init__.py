@@ -103,7 +103,7 @@ def run_experiment(cfg: ExperimentConfig) -> dict[str, Any]:
         log.warning("--demos %d: fewer than the %d held-out episodes the alarm guarantee at beta=%g needs",
                     cfg.demos, min_alarm_episodes(cfg.beta), cfg.beta)
     t0 = time.perf_counter()
-    out = Path(cfg.out)
+    out = Path(cfg.out).resolve()  # the stacks run their processes in folders of their own: one db path for all
     folders = prepare_folder(cfg, out)
     (out / "stack").mkdir(exist_ok=True)
     db = out / "stack" / "proxy.db"
