@@ -258,6 +258,32 @@ def _with_ci(x: float | None, ci: Sequence[float] | None) -> str:
     return _num(x) + (f" [{ci[0]:.2f}, {ci[1]:.2f}]" if ci else "")
 
 
+def finding_lines(det: Mapping[str, Any], monitor: str = ALARM_MONITOR) -> list[str]:
+    """The finding, per shifted world: the policy alarm's monitor warns of the shift's failures only where the
+    statistics say so, i.e. where its TPR's Wilson interval lies above its FPR's on in-distribution successes (and
+    both sides have episodes); otherwise it says the sample cannot tell."""
+    if "error" in det or not det.get("shifts"):
+        return []
+    lines = ["", "== finding =="]
+    n_succ = int((det.get("in_distribution") or {}).get("successes") or 0)
+    for world, wd in det["shifts"].items():
+        m = (wd.get("monitors") or {}).get(monitor)
+        if not m or m.get("tpr_shift_ci") is None or m.get("fpr_id_ci") is None:
+            lines.append(f"  {world}: not enough episodes to say (a side without failures or successes)")
+            continue
+        tpr_lo, fpr_hi = m["tpr_shift_ci"][0], m["fpr_id_ci"][1]
+        said = (f"{monitor} alarmed on {m['alarmed_failures']}/{m['failures']} of its failures (TPR "
+                f"{_with_ci(m['tpr_shift'], m['tpr_shift_ci'])}), median {_num(m.get('lead_steps_median'), '.0f')} "
+                f"steps before the episode ended, and on {round(m['fpr_id'] * n_succ)}/{n_succ} in-distribution "
+                f"successes (FPR {_with_ci(m['fpr_id'], m['fpr_id_ci'])}); length alone: balanced accuracy "
+                f"{_num(wd.get('length_only_balanced_accuracy'))}")
+        if tpr_lo > fpr_hi:
+            lines.append(f"  {world}: the proxy warns before this shift's failures. {said}")
+        else:
+            lines.append(f"  {world}: not told apart at this sample size (the intervals overlap). {said}")
+    return lines
+
+
 def format_learned_summary(results: Mapping[str, Any]) -> str:
     """The learned demo's closing lines: success per world, the detection table, the live alarm, trust."""
     det = results.get("detection") or {}
@@ -297,6 +323,7 @@ def format_learned_summary(results: Mapping[str, Any]) -> str:
         if res:
             lines.append(f"  in distribution: {ALARM_MONITOR} alarms on {_num(res.get('fpr_id'))} of successes and "
                          f"{_num(res.get('tpr_id'))} of failures (the policy's own time-outs)")
+    lines += finding_lines(det)
     live = results.get("live") or {}
     lines += ["", "== the proxy's live alarm in the same episodes (the policy alarm, calibrated above) =="]
     for world, e in live.items():
@@ -316,5 +343,6 @@ def format_learned_summary(results: Mapping[str, Any]) -> str:
 
 
 __all__: Sequence[str] = ("ALARM_MONITOR", "DEFAULT_CALIBRATION_EPISODES", "DEFAULT_CHECKPOINT", "DEFAULT_POLICY_BETA",
-                          "DEFAULT_SHIFT", "DEFAULT_TEST_EPISODES", "checkpoint_fingerprint", "format_learned_summary",
+                          "DEFAULT_SHIFT", "DEFAULT_TEST_EPISODES", "checkpoint_fingerprint", "finding_lines",
+                          "format_learned_summary",
                           "live_alarms", "policy_body", "rollout_cache", "run_learned_demo")

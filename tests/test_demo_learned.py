@@ -123,3 +123,22 @@ def test_checkpoint_flag_errors_are_clear(tmp_path: Path, capsys: pytest.Capture
     assert "--checkpoint runs the learned-policy demo" in capsys.readouterr().err
     assert cli_main(["demo", "--calibration-episodes", "3", "--out", str(tmp_path / "d")]) == 2
     assert "--calibration-episodes must be >= 5" in capsys.readouterr().err
+
+
+def test_the_finding_names_a_warning_only_where_the_intervals_part() -> None:
+    from safecontract.lab.demo_learned import finding_lines
+
+    def det(tpr_ci: list[float], fpr_ci: list[float]) -> dict:
+        m = {"tpr_shift": 0.9, "tpr_shift_ci": tpr_ci, "fpr_id": 0.0, "fpr_id_ci": fpr_ci, "alarmed_failures": 9,
+             "failures": 10, "lead_steps_median": 200.0}
+        return {"in_distribution": {"successes": 4},
+                "shifts": {"block_scale=1.4": {"monitors": {"dynamics_residual": m},
+                                               "length_only_balanced_accuracy": 0.5}}}
+
+    told = "\n".join(finding_lines(det([0.6, 0.98], [0.0, 0.49])))
+    assert "the proxy warns before this shift's failures" in told and "9/10" in told and "0/4" in told
+    assert "not told apart" in "\n".join(finding_lines(det([0.6, 0.98], [0.0, 0.7])))
+    missing = det([0.6, 0.98], [0.0, 0.49])
+    missing["shifts"]["block_scale=1.4"]["monitors"]["dynamics_residual"]["fpr_id_ci"] = None
+    assert "not enough episodes" in "\n".join(finding_lines(missing))
+    assert finding_lines({"error": "too few"}) == []
