@@ -149,3 +149,12 @@ def test_experiment_detection_end_to_end(tmp_path: Path) -> None:
             assert z["obs_observation.state"].shape == (steps, 2)
             assert z["obs_observation.environment_state"].shape == (steps, 16)
     assert "## Failure detection" in (out / "table.md").read_text()
+    # re-scored at the folder's own beta, the study is what results.json holds; at another, the thresholds move
+    from safecontract.lab.experiment.rescore import main as rescore_main
+
+    assert rescore_main([str(out), "--beta", "0.05", "--beta", "0.5", "--out", str(tmp_path / "r.json")]) == 0
+    scored = json.loads((tmp_path / "r.json").read_text())
+    for spec, entry in results["policies"].items():
+        assert scored["0.05"][spec]["shifts"] == entry["detection"]["shifts"]
+        assert scored["0.5"][spec]["calibration"]["rank"] < entry["detection"]["calibration"]["rank"]
+    assert rescore_main([str(out), "--beta", "2"]) == 2
