@@ -26,6 +26,9 @@ Event payloads (``Event.payload``; every event also has ``seq``, ``kind``, ``ses
     latched); ``enforced`` is exactly what the robot received. ``samples`` (sample dispersion on, samples.py):
     ``{"n", "received", "missing", "busy", "late", "failed", "extra_inferences", "extra_wait_ms",
     "sample_dispersion_mmd", "sample_dispersion_entropy"}`` (NaN = no value), as in the robot's ``safety``.
+    ``rollout`` (``--record-rollouts`` only; stored by the audit writer in ``rollout_chunks``, never an audit row):
+    ``{"episode": int, "policy": str | None, "raw": list (H, D) | None, "executed": int | None,
+    "observation": {key: list}}``.
 ``violation`` (one per chunk that had violations, not one per violation)
     ``{"chunk": int, "step_start": int, "counts": {kind: n}, "total": int,
     "violations": [Violation.to_dict(), ...] (first 16), "truncated": bool}``
