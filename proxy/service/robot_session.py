@@ -84,10 +84,10 @@ _EVENT_VIOLATION_LIMIT = 16
 ROLLOUT_MAX_ELEMENTS = 4096
 
 
-def rollout_observation(observation: Mapping[str, Any], keys: tuple[str, ...]) -> dict[str, list[float]]:
-    """The values of KEYS the robot sent that are finite numeric arrays of at most ``ROLLOUT_MAX_ELEMENTS``
-    elements, flattened to lists (what a recorded rollout keeps: ``--record-rollouts``)."""
-    out: dict[str, list[float]] = {}
+def finite_values(observation: Mapping[str, Any], keys: tuple[str, ...]) -> dict[str, np.ndarray]:
+    """The values of KEYS the robot sent that are non-empty finite numeric arrays, as float64 (others left out:
+    nothing is invented)."""
+    out: dict[str, np.ndarray] = {}
     for key in keys:
         value = observation.get(key)
         if value is None or isinstance(value, (str, bytes)):
@@ -96,9 +96,16 @@ def rollout_observation(observation: Mapping[str, Any], keys: tuple[str, ...]) -
             arr = np.asarray(value, dtype=np.float64)
         except (TypeError, ValueError):
             continue
-        if 0 < arr.size <= ROLLOUT_MAX_ELEMENTS and np.isfinite(arr).all():
-            out[key] = arr.ravel().tolist()
+        if arr.size and np.isfinite(arr).all():
+            out[key] = arr
     return out
+
+
+def rollout_observation(observation: Mapping[str, Any], keys: tuple[str, ...]) -> dict[str, list[float]]:
+    """The ``finite_values`` of KEYS with at most ``ROLLOUT_MAX_ELEMENTS`` elements, flattened to lists (what a
+    recorded rollout keeps: ``--record-rollouts``)."""
+    return {k: v.ravel().tolist() for k, v in finite_values(observation, keys).items()
+            if v.size <= ROLLOUT_MAX_ELEMENTS}
 
 
 class NoSafeHold(Exception):
@@ -431,20 +438,7 @@ class GuardedSession:
     def _monitored(self, observation: Mapping[str, Any]) -> dict[str, np.ndarray] | None:
         """The values of ``observation_keys`` the robot sent, as finite float64 arrays (others left out), or
         None when the monitors read none. A monitor sees what the robot sent, never an invented value."""
-        if not self.observation_keys:
-            return None
-        out: dict[str, np.ndarray] = {}
-        for key in self.observation_keys:
-            value = observation.get(key)
-            if value is None:
-                continue
-            try:
-                arr = np.asarray(value, dtype=np.float64)
-            except (TypeError, ValueError):
-                continue
-            if arr.size and np.isfinite(arr).all():
-                out[key] = arr
-        return out
+        return finite_values(observation, self.observation_keys) if self.observation_keys else None
 
     def _read_state(self, observation: Mapping[str, Any]) -> np.ndarray | None:
         """``observation[state_key]`` as a finite (D,) float64 array, else None (nothing invented)."""
